@@ -1,0 +1,272 @@
+"""Generate demonstrations with the scripted experts, in ManiSkill's trajectory format.
+
+    python -m torchrl_playbook.data.collect --task PushCube-v1 --episodes 10000 --out demos/PushCube-v1.h5
+
+Attempts run in parallel worker processes; each finished attempt is written at once (atomically) to
+``OUT.parts/``, so a killed run keeps what it wrote and the same command resumes it. When enough successful
+episodes exist, the first ``--episodes`` of them (in attempt order, so the result does not depend on the
+number of workers) are merged into ``OUT`` (``.h5``) and ``OUT.json``, and the parts are removed.
+
+Episode ``i`` of attempt ``j`` uses ManiSkill seed ``seed + j``; the expert's strategy, speed and noise are
+drawn from the same seed, so a file can be regenerated exactly.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from torchrl_playbook.data.experts import EXPERTS
+from torchrl_playbook.data.trajectories import json_path, write_episode
+
+logger = logging.getLogger(__name__)
+
+CONTROL_MODE = "pd_ee_delta_pose"
+REWARD_MODE = "normalized_dense"
+_WORKER: dict = {}
+
+
+def _make_env(task: str):
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401
+
+    from torchrl_playbook.envs.maniskill import check_vulkan
+
+    check_vulkan()
+    return gym.make(
+        task,
+        obs_mode="state",
+        control_mode=CONTROL_MODE,
+        reward_mode=REWARD_MODE,
+        sim_backend="physx_cpu",
+        render_backend="cpu",
+    )
+
+
+def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int) -> dict:
+    """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``."""
+    import torch
+
+    obs, _ = env.reset(seed=seed)
+    expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed))
+    obs_l, act_l, rew_l, term_l, succ_l = [obs[0].numpy()], [], [], [], []
+    first = None
+    for t in range(max_steps):
+        action = expert.act()
+        obs, reward, terminated, _, info = env.step(torch.from_numpy(action)[None])
+        obs_l.append(obs[0].numpy())
+        act_l.append(action)
+        rew_l.append(float(reward[0]))
+        term_l.append(bool(terminated[0]))
+        succ_l.append(bool(info["success"][0]))
+        if succ_l[-1] and first is None:
+            first = t
+        if first is not None and t - first >= hold_steps:
+            break
+    T = len(act_l)
+    truncated = np.zeros(T, bool)
+    truncated[-1] = True  # the episode was cut here, by the time limit or after the hold
+    return dict(
+        obs=np.stack(obs_l).astype(np.float32),
+        actions=np.stack(act_l).astype(np.float32),
+        rewards=np.asarray(rew_l, np.float32),
+        terminated=np.asarray(term_l, bool),
+        truncated=truncated,
+        success=np.asarray(succ_l, bool),
+        meta=dict(
+            episode_seed=seed,
+            strategy=expert.strategy,
+            speed=round(expert.speed, 4),
+            noise=round(expert.noise, 4),
+            elapsed_steps=T,
+            first_success_step=first,
+            success=first is not None,
+        ),
+    )
+
+
+def _worker_init(task: str) -> None:
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    _WORKER["env"] = _make_env(task)
+    _WORKER["task"] = task
+
+
+def _worker_attempt(job: tuple[int, int, str, int, int]) -> tuple[int, dict]:
+    attempt, seed, parts, max_steps, hold_steps = job
+    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps)
+    final = Path(parts) / f"attempt_{attempt:07d}.npz"
+    tmp = final.with_suffix(".tmp.npz")
+    meta = ep.pop("meta")
+    np.savez(tmp, meta=json.dumps(meta), **ep)
+    os.replace(tmp, final)  # atomic: a part is either whole or absent
+    return attempt, meta
+
+
+def _read_part(path: Path) -> tuple[dict, dict]:
+    with np.load(path) as z:
+        meta = json.loads(str(z["meta"]))
+        ep = {k: z[k] for k in z.files if k != "meta"}
+    return ep, meta
+
+
+def _progress(total, initial, desc):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="ep", dynamic_ncols=True)
+
+
+def collect(
+    task: str,
+    episodes: int,
+    out: str | os.PathLike,
+    *,
+    workers: int | None = None,
+    seed: int = 0,
+    max_steps: int | None = None,
+    hold_steps: int = 5,
+    keep_failed: bool = False,
+) -> dict:
+    """Generate ``episodes`` demonstrations of ``task`` into ``out`` (.h5 + .json); returns the statistics."""
+    if task not in EXPERTS:
+        raise ValueError(f"no scripted expert for {task!r}; experts exist for: {', '.join(EXPERTS)}")
+    from torchrl_playbook.envs.maniskill import max_episode_steps
+
+    max_steps = max_steps or max_episode_steps(task)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = Path(str(out) + ".parts")
+    parts.mkdir(exist_ok=True)
+    config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE)
+    cfg_path = parts / "config.json"
+    if cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        if old != config:
+            raise ValueError(f"{parts} holds a run with other settings {old}; remove it or use those settings")
+    else:
+        cfg_path.write_text(json.dumps(config))
+
+    done: dict[int, dict] = {}
+    for path in sorted(parts.glob("attempt_*.npz")):
+        if path.name.endswith(".tmp.npz"):
+            path.unlink()
+            continue
+        try:
+            done[int(path.stem.split("_")[1])] = _read_part(path)[1]
+        except Exception:  # a part cut short by a crash before os.replace cannot exist; be safe anyway
+            path.unlink()
+    kept = lambda: sum(1 for m in done.values() if m["success"] or keep_failed)  # noqa: E731
+    workers = workers or max(1, (os.cpu_count() or 1))
+    start, t0, resumed = time.time(), time.time(), len(done)
+    bar = _progress(episodes, min(kept(), episodes), f"{task} demos")
+    ctx = mp.get_context("spawn")  # SAPIEN's renderer is not fork-safe
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(task,)) as pool:
+        next_attempt = max(done) + 1 if done else 0
+        while kept() < episodes:
+            rate = max(0.2, kept() / max(1, len(done))) if done else 0.9
+            n = int((episodes - kept()) / rate * 1.05) + workers
+            jobs = [(a, seed + a, str(parts), max_steps, hold_steps) for a in range(next_attempt, next_attempt + n)]
+            next_attempt += n
+            for attempt, meta in pool.imap_unordered(_worker_attempt, jobs, chunksize=4):
+                done[attempt] = meta
+                bar.n = min(kept(), episodes)
+                bar.set_postfix(attempt_success=f"{np.mean([m['success'] for m in done.values()]):.2f}")
+                bar.refresh()
+    bar.close()
+    elapsed = time.time() - t0
+
+    # merge the first `episodes` kept attempts, in attempt order
+    chosen = [a for a in sorted(done) if done[a]["success"] or keep_failed][:episodes]
+    last = chosen[-1]
+    attempted = [a for a in sorted(done) if a <= last]
+    tmp = out.with_suffix(".tmp.h5")
+    episodes_meta = []
+    with h5py.File(tmp, "w") as h5:
+        for i, a in enumerate(chosen):
+            ep, meta = _read_part(parts / f"attempt_{a:07d}.npz")
+            write_episode(h5, i, ep)
+            episodes_meta.append(
+                dict(
+                    episode_id=i,
+                    episode_seed=meta["episode_seed"],
+                    reset_kwargs=dict(seed=meta["episode_seed"]),
+                    control_mode=CONTROL_MODE,
+                    elapsed_steps=meta["elapsed_steps"],
+                    info=dict(success=meta["success"]),
+                    **{k: meta[k] for k in ("success", "strategy", "speed", "noise", "first_success_step")},
+                )
+            )
+    per_strategy: dict[str, list[bool]] = defaultdict(list)
+    for a in attempted:
+        per_strategy[done[a]["strategy"]].append(done[a]["success"])
+    stats = dict(
+        episodes=len(chosen),
+        attempts=len(attempted),
+        attempt_success_rate=float(np.mean([done[a]["success"] for a in attempted])),
+        kept_success_rate=float(np.mean([done[a]["success"] for a in chosen])),
+        per_strategy={
+            s: dict(attempts=len(v), attempt_success_rate=float(np.mean(v))) for s, v in sorted(per_strategy.items())
+        },
+        mean_length=float(np.mean([done[a]["elapsed_steps"] for a in chosen])),
+        workers=workers,
+        wall_time_s=round(elapsed, 1),
+        resumed_attempts=resumed,
+        episodes_per_min=round(60 * (len(done) - resumed) / elapsed, 1) if elapsed > 0 else None,
+    )
+    metadata = dict(
+        env_info=dict(
+            env_id=task,
+            max_episode_steps=max_steps,
+            env_kwargs=dict(
+                obs_mode="state",
+                control_mode=CONTROL_MODE,
+                reward_mode=REWARD_MODE,
+                sim_backend="physx_cpu",
+                render_backend="cpu",
+            ),
+        ),
+        source_type="scripted",
+        source_desc="torchrl_playbook.data.experts: scripted pd_ee_delta_pose experts, multi-strategy, mixed speed/noise",
+        generator=dict(config, keep_failed=keep_failed, **stats),
+        episodes=episodes_meta,
+    )
+    json_tmp = json_path(out).with_suffix(".tmp.json")
+    json_tmp.write_text(json.dumps(metadata, indent=1))
+    os.replace(tmp, out)
+    os.replace(json_tmp, json_path(out))
+    shutil.rmtree(parts)
+    logger.info("wrote %s: %s", out, stats)
+    return stats
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m torchrl_playbook.data.collect", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, choices=sorted(EXPERTS))
+    p.add_argument("--episodes", type=int, default=1000, help="successful episodes to keep")
+    p.add_argument("--out", required=True, help="output .h5 (a .json is written beside it)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="seed of attempt 0; attempt j uses seed + j")
+    p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's, 50)")
+    p.add_argument("--hold-steps", type=int, default=5, help="steps recorded after the first success")
+    p.add_argument("--keep-failed", action="store_true", help="keep failed attempts too")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    stats = collect(
+        args.task, args.episodes, args.out, workers=args.workers, seed=args.seed, max_steps=args.max_steps,
+        hold_steps=args.hold_steps, keep_failed=args.keep_failed,
+    )
+    json.dump(stats, sys.stdout, indent=1)
+    print()
+
+
+if __name__ == "__main__":
+    main()

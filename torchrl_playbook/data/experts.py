@@ -1,0 +1,198 @@
+"""Scripted end-effector experts that make multi-modal, mixed-quality demonstrations.
+
+Each expert reads privileged state from the ManiSkill env (object and TCP poses) and emits
+``pd_ee_delta_pose`` actions: ``[dx, dy, dz, drx, dry, drz, gripper]`` in [-1, 1] (1 ~ 0.1 m or 0.1 rad of
+target motion, ``gripper`` -1 closed, 1 open). Every episode samples
+
+* a **strategy**: a genuinely different path or grasp, so the action distribution in a given state is
+  multi-modal (a single Gaussian policy averages the modes);
+* a **speed** (gain on the position error) and an **action noise** level, so the data is of mixed quality.
+
+Why scripts rather than motion planning or RL experts: ManiSkill's planners need ``mplib``, which crashes or
+needs numpy<2 here, and RL experts cost hours of CPU; a script runs at simulator speed and its strategies are
+known and documented. The strategies are listed in :data:`STRATEGIES` and in the README.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _quat_x_axis(q: np.ndarray) -> np.ndarray:
+    """World direction of a body's local x axis, from its (w, x, y, z) quaternion."""
+    w, x, y, z = q
+    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
+
+
+class ScriptedExpert:
+    """Base class: a per-episode plan over phases, followed by a proportional position controller."""
+
+    strategies: tuple[str, ...] = ()
+
+    def __init__(self, env, rng: np.random.Generator, strategy: str | None = None):
+        self.env = env  # ManiSkill BaseEnv with num_envs == 1
+        self.rng = rng
+        if strategy is None:
+            strategy = self.strategies[rng.integers(len(self.strategies))]
+        if strategy not in self.strategies:
+            raise ValueError(f"{type(self).__name__}: unknown strategy {strategy!r}; known: {self.strategies}")
+        self.strategy = strategy
+        self.speed = float(rng.uniform(0.5, 1.0))
+        self.noise = float(rng.uniform(0.0, 0.15))
+        self.phase = 0
+        self.t = 0
+
+    # -- privileged state ----------------------------------------------------------------------------------
+    @property
+    def tcp(self) -> np.ndarray:
+        return self.env.agent.tcp.pose.p[0].cpu().numpy().astype(np.float64)
+
+    def success(self) -> bool:
+        return bool(self.env.evaluate()["success"][0])
+
+    def move(self, target: np.ndarray, gripper: float, gain: float = 25.0) -> np.ndarray:
+        action = np.zeros(7)
+        action[:3] = np.clip((target - self.tcp) * gain * self.speed, -1.0, 1.0)
+        action[6] = gripper
+        return action
+
+    def act(self) -> np.ndarray:
+        """The next action (float32, shape [7]), with this episode's noise."""
+        if self.success():
+            action = np.zeros(7)  # hold still: demonstrations then show what to do once the task is done
+            action[6] = self.hold_gripper
+        else:
+            action = self.plan()
+            action[:6] += self.rng.normal(0.0, self.noise, 6)
+        self.t += 1
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    hold_gripper = -1.0
+
+    def plan(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def reached(self, target: np.ndarray, tol: float = 0.012) -> bool:
+        return bool(np.linalg.norm(target - self.tcp) < tol)
+
+
+class _CubeMover(ScriptedExpert):
+    """Push (``direction`` +1) or pull (-1) the cube along x: reach the contact side, then sweep to the goal.
+
+    Strategies: ``over`` goes above the contact point and descends; ``left`` / ``right`` descend beside the
+    cube and slide around it at table height, so the three paths to the same contact point differ.
+    """
+
+    strategies = ("over", "left", "right")
+    direction = 1.0
+    contact = 0.045  # TCP offset from the cube centre on the contact side
+    low = 0.02
+
+    def __init__(self, env, rng, strategy=None):
+        super().__init__(env, rng, strategy)
+        self.side = float(rng.uniform(0.06, 0.09))
+        self.clearance = float(rng.uniform(0.06, 0.1))
+
+    def plan(self) -> np.ndarray:
+        cube = self.env.obj.pose.p[0].cpu().numpy()
+        goal = self.env.goal_region.pose.p[0].cpu().numpy()
+        behind = cube - np.array([self.direction * self.contact, 0.0, 0.0])
+        behind[2] = self.low
+        if self.strategy == "over":
+            waypoints = [behind + [0, 0, self.clearance], behind]
+        else:
+            y = self.side if self.strategy == "left" else -self.side
+            beside = np.array([cube[0], cube[1] + y, self.low])
+            waypoints = [beside + [0, 0, self.clearance], beside, np.array([behind[0], cube[1] + y, self.low]), behind]
+        if self.phase < len(waypoints):
+            target = waypoints[self.phase]
+            if self.reached(target):
+                self.phase += 1
+            return self.move(target, -1.0)
+        # sweep: keep the TCP on the cube's contact side, aimed at the goal centre
+        aim = goal - np.array([self.direction * (self.contact - 0.02), 0.0, 0.0])
+        target = np.array([aim[0], cube[1] + 0.5 * (goal[1] - cube[1]), self.low])
+        return self.move(target, -1.0)
+
+
+class PushCubeExpert(_CubeMover):
+    direction = 1.0
+
+
+class PullCubeExpert(_CubeMover):
+    direction = -1.0
+
+
+class LiftPegUprightExpert(ScriptedExpert):
+    """Tip the lying peg upright about one of its ends.
+
+    Strategies: ``far_end`` grasps the end away from the robot and swings it up and back over the near end;
+    ``near_end`` grasps the near end and swings it up and forward over the far end. The lower end stays on the
+    table as a pivot and the peg turns in a half-closed gripper, then the expert centres the grasp over the
+    pivot until the peg stands.
+    """
+
+    strategies = ("far_end", "near_end")
+    hold_gripper = 0.0
+
+    def __init__(self, env, rng, strategy=None):
+        super().__init__(env, rng, strategy)
+        self.end = 1.0 if self.strategy == "far_end" else -1.0
+        self.offset = float(rng.uniform(0.085, 0.095))
+        self.dphi = float(rng.uniform(0.13, 0.17))
+        self.speed = float(rng.uniform(0.8, 1.0))
+        self.noise = float(rng.uniform(0.0, 0.05))  # the pivot is delicate: less noise than the cube tasks
+        self.grip = 0.0
+        self.phi = 0.0
+        self.pivot = None
+        self.k = 0
+
+    def plan(self) -> np.ndarray:
+        peg = self.env.peg.pose.p[0].cpu().numpy().astype(np.float64)
+        axis = _quat_x_axis(self.env.peg.pose.q[0].cpu().numpy().astype(np.float64))
+        grasp = peg + axis * self.end * self.offset
+        if self.phase == 0:  # above the grasp point
+            target = grasp + [0.0, 0.0, 0.06]
+            if np.linalg.norm(target[:2] - self.tcp[:2]) < 0.01:
+                self.phase = 1
+            return self.move(target, 1.0, gain=25.0)
+        if self.phase == 1:  # descend
+            target = grasp.copy()
+            target[2] = 0.02
+            if abs(target[2] - self.tcp[2]) < 0.008:
+                self.phase = 2
+            return self.move(target, 1.0)
+        if self.phase == 2:  # close half-way so the peg can turn in the fingers
+            self.k += 1
+            if self.k >= 2:
+                self.phase = 3
+                self.pivot = peg - axis * self.end * 0.12
+                self.pivot[2] = 0.0
+            return self.move(self.tcp, self.grip)
+        if self.phase == 3:  # arc about the pivot
+            self.phi = min(np.pi / 2, self.phi + self.dphi)
+            d = np.array([self.end, 0.0, 0.0])
+            radius = 0.12 + self.offset
+            target = self.pivot + radius * np.cos(self.phi) * d + [0.0, 0.0, radius * np.sin(self.phi) + 0.02]
+            action = self.move(target, self.grip)
+            action[4] = 1.0 if self.phi < np.pi / 2 else 0.0
+            if self.phi >= np.pi / 2:
+                self.phase = 4
+            return action
+        # stand it: move the grasp over the bottom end, bottom end onto the table
+        up = axis * np.sign(axis[2] if axis[2] != 0 else 1.0)
+        bottom = peg - up * 0.12
+        top = peg + up * self.offset
+        target = self.tcp.copy()
+        target[:2] += 2.0 * (bottom[:2] - top[:2])
+        target[2] -= bottom[2]
+        return self.move(target, self.grip)
+
+
+EXPERTS: dict[str, type[ScriptedExpert]] = {
+    "PushCube-v1": PushCubeExpert,
+    "PullCube-v1": PullCubeExpert,
+    "LiftPegUpright-v1": LiftPegUprightExpert,
+}
+
+#: task -> its experts' strategies
+STRATEGIES = {task: cls.strategies for task, cls in EXPERTS.items()}
