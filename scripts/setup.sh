@@ -42,10 +42,23 @@ fi
 
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null || PY=python3
+if ! "$PY" -c "import ensurepip, venv" 2>/dev/null; then  # Debian splits venv out of python3
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-venv python3-dev >/dev/null
+fi
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-PIP="$VENV/bin/python -m pip"
+
+pip_quiet() {  # pip, minus the local mirror's "location is ignored" chatter; keeps pip's exit status
+  "$VENV/bin/python" -m pip "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
+  return "${PIPESTATUS[0]}"
+}
 # torch first, pinned to the CPU build on local disk; a bare 'torch' dependency would pull a CUDA build.
 "$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null \
-  || $PIP install -q torch==2.13.0
-$PIP install -q -e ".${EXTRAS}"
+  || pip_quiet install -q torch==2.13.0
+# the package and its dependencies; skipped when an editable install of this tree with these extras is there
+stamp="$VENV/.torchrl_playbook-installed${EXTRAS}"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  pip_quiet install -q -e ".${EXTRAS}"
+  touch "$stamp"
+fi
 echo "setup.sh: ready ($VENV)"

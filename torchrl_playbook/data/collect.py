@@ -23,11 +23,10 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from torchrl_playbook.data.experts import EXPERTS
-from torchrl_playbook.data.trajectories import json_path, write_episode
+from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
 
 logger = logging.getLogger(__name__)
 
@@ -190,7 +189,7 @@ def collect(
     attempted = [a for a in sorted(done) if a <= last]
     tmp = out.with_suffix(".tmp.h5")
     episodes_meta = []
-    with h5py.File(tmp, "w") as h5:
+    with create_file(tmp) as h5:
         for i, a in enumerate(chosen):
             ep, meta = _read_part(parts / f"attempt_{a:07d}.npz")
             write_episode(h5, i, ep)

@@ -46,12 +46,18 @@ def json_path(h5_path: str | os.PathLike) -> Path:
 def write_episode(h5: h5py.File, episode_id: int, ep: dict[str, np.ndarray], compression: str = "gzip") -> None:
     """Write one episode group ``traj_<episode_id>`` in ManiSkill's layout."""
     group = h5.create_group(f"traj_{episode_id}")
+    # only the 2-D arrays are worth a compressed chunk; a chunk index costs more than a short 1-D array
     opts = dict(compression=compression, shuffle=True) if compression else {}
     group.create_dataset("obs", data=np.asarray(ep["obs"], np.float32), **opts)
     group.create_dataset("actions", data=np.asarray(ep["actions"], np.float32), **opts)
-    group.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32), **opts)
+    group.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32))
     for key in ("terminated", "truncated", "success"):
-        group.create_dataset(key, data=np.asarray(ep[key], bool), **opts)
+        group.create_dataset(key, data=np.asarray(ep[key], bool))
+
+
+def create_file(path: str | os.PathLike) -> h5py.File:
+    """A new trajectory file; the newest HDF5 layout keeps thousands of small groups compact."""
+    return h5py.File(path, "w", libver="latest")
 
 
 def read_metadata(h5_path: str | os.PathLike) -> dict:

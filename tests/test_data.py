@@ -1,0 +1,223 @@
+"""Generator -> ManiSkill trajectory file -> TorchRL replay buffer, with real files on disk."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from torchrl_playbook.data import TrajectoryFileError, iter_episodes, load_demonstrations
+from torchrl_playbook.data.trajectories import write_episode
+
+from conftest import ROOT
+
+
+def _write(path, episodes, env_id="PushCube-v1"):
+    with h5py.File(path, "w") as h5:
+        for i, ep in enumerate(episodes):
+            write_episode(h5, i, ep)
+    path.with_suffix(".json").write_text(json.dumps({"env_info": {"env_id": env_id}, "episodes": []}))
+    return path
+
+
+def _episode(T, obs_dim=5, act_dim=7, seed=0):
+    rng = np.random.default_rng(seed)
+    success = np.zeros(T, bool)
+    success[-2:] = True
+    return dict(
+        obs=rng.normal(size=(T + 1, obs_dim)).astype(np.float32),
+        actions=rng.uniform(-1, 1, size=(T, act_dim)).astype(np.float32),
+        rewards=rng.uniform(size=T).astype(np.float32),
+        terminated=success.copy(),
+        truncated=np.eye(1, T, T - 1, dtype=bool)[0],
+        success=success,
+    )
+
+
+def test_generator_writes_maniskill_format(push_demos):
+    meta = json.loads(push_demos.with_suffix(".json").read_text())
+    assert meta["env_info"]["env_id"] == "PushCube-v1"
+    assert meta["env_info"]["env_kwargs"]["control_mode"] == "pd_ee_delta_pose"
+    assert len(meta["episodes"]) == 6
+    with h5py.File(push_demos) as h5:
+        assert sorted(h5.keys()) == [f"traj_{i}" for i in range(6)]
+        for i, ep in enumerate(meta["episodes"]):
+            g = h5[f"traj_{i}"]
+            T = ep["elapsed_steps"]
+            assert g["actions"].shape == (T, 7) and g["obs"].shape == (T + 1, 35)
+            assert g["success"][()].any() == ep["info"]["success"]
+            assert ep["strategy"] in ("over", "left", "right")
+            assert (np.abs(g["actions"][()]) <= 1).all()
+
+
+def test_generator_episode_replays_in_maniskill(push_demos):
+    """The recorded seed and actions reproduce the recorded observations in a fresh ManiSkill env."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401
+
+    meta = json.loads(push_demos.with_suffix(".json").read_text())
+    ep = next(iter_episodes(push_demos))
+    env = gym.make("PushCube-v1", obs_mode="state", control_mode="pd_ee_delta_pose", sim_backend="physx_cpu",
+                   render_backend="cpu")
+    obs, _ = env.reset(seed=meta["episodes"][0]["episode_seed"])
+    np.testing.assert_allclose(obs[0].numpy(), ep.obs[0], atol=1e-5)
+    for t in range(5):
+        obs, *_ = env.step(torch.from_numpy(ep.actions[t])[None])
+        np.testing.assert_allclose(obs[0].numpy(), ep.obs[t + 1], atol=1e-4)
+    env.close()
+
+
+def test_round_trip_values(push_demos, tmp_path):
+    data = load_demonstrations(push_demos, scratch_dir=tmp_path / "rb")
+    stored = data.storage[: data.num_steps]
+    row = 0
+    for k, ep in enumerate(iter_episodes(push_demos)):
+        T = len(ep)
+        sl = slice(row, row + T)
+        assert torch.equal(stored["observation"][sl], torch.from_numpy(ep.obs[:-1]))
+        assert torch.equal(stored["next", "observation"][sl], torch.from_numpy(ep.obs[1:]))
+        assert torch.equal(stored["action"][sl], torch.from_numpy(ep.actions))
+        assert torch.equal(stored["next", "reward"][sl, 0], torch.from_numpy(ep.rewards))
+        assert torch.equal(stored["next", "success"][sl, 0], torch.from_numpy(ep.success))
+        assert (stored["episode"][sl] == k).all() and stored["next", "done"][row + T - 1]
+        row += T
+    assert row == data.num_steps
+    # the storage really is on disk, memory-mapped
+    assert any(p.stat().st_size > 0 for p in (tmp_path / "rb").rglob("*.memmap"))
+
+
+def test_windows_stay_inside_episodes(tmp_path):
+    lengths = [12, 15, 10, 30]
+    path = _write(tmp_path / "d.h5", [_episode(T, seed=i) for i, T in enumerate(lengths)])
+    data = load_demonstrations(path, min_length=10)
+    H = 10
+    rb = data.window_buffer(H, batch_size=64)
+    full = data.storage[: data.num_steps]
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    for _ in range(20):
+        w = rb.sample()
+        assert w["action"].shape == (64, H, 7)
+        for i in range(64):
+            ep, t = int(w["episode"][i]), int(w["step_count"][i])
+            assert t + H <= lengths[ep]
+            row = starts[ep] + t
+            assert torch.equal(w["observation"][i], full["observation"][row])
+            assert torch.equal(w["action"][i], full["action"][row : row + H])
+            # s_{t+H} is the observation H steps later, inside the same episode
+            assert torch.equal(w["next", "observation"][i], full["next", "observation"][row + H - 1])
+    # the 10-step episode (id 2) fits exactly one window, starting at 0
+    seen = set()
+    for _ in range(30):
+        w = rb.sample()
+        seen |= {int(t) for e, t in zip(w["episode"], w["step_count"]) if int(e) == 2}
+    assert seen == {0}
+
+
+def test_padding_tasks_and_stats(tmp_path):
+    a = _write(tmp_path / "a.h5", [_episode(10, obs_dim=4, seed=1), _episode(11, obs_dim=4, seed=2)], "PushCube-v1")
+    b = _write(tmp_path / "b.h5", [_episode(12, obs_dim=6, seed=3)], "LiftPegUpright-v1")
+    data = load_demonstrations([a, b], obs_pad_to=8)
+    assert data.tasks == ["PushCube-v1", "LiftPegUpright-v1"] and data.obs_dim == 8
+    stored = data.storage[: data.num_steps]
+    assert stored["task"].tolist() == [0] * 21 + [1] * 12
+    assert (stored["observation"][:21, 4:] == 0).all() and (stored["observation"][21:, 6:] == 0).all()
+    obs = stored["observation"].double()
+    torch.testing.assert_close(data.obs_loc.double(), obs.mean(0), atol=1e-5, rtol=0)
+    std = obs.std(0, unbiased=False)
+    std[std < 1e-6] = 1.0
+    torch.testing.assert_close(data.obs_scale.double(), std, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(data.action_loc.double(), stored["action"].double().mean(0), atol=1e-5, rtol=0)
+    with pytest.raises(TrajectoryFileError, match="not among"):
+        load_demonstrations([a, b], tasks=["PushCube-v1"])
+
+
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("missing", "no such demonstration file"),
+        ("corrupt", "not a readable HDF5"),
+        ("no_actions", "missing key 'actions'"),
+        ("action_dim", "dimension 6, but the environment expects 7"),
+        ("nan", "NaN or inf"),
+        ("short", "fewer than the window of 10"),
+        ("obs_len", "expected \\[T\\+1"),
+    ],
+)
+def test_bad_input_errors_name_file_and_key(tmp_path, case, match):
+    path = tmp_path / f"{case}.h5"
+    if case == "corrupt":
+        path.write_bytes(b"\x89HDF\r\n\x1a\n" + os.urandom(256))
+    elif case == "no_actions":
+        with h5py.File(path, "w") as h5:
+            h5.create_group("traj_0").create_dataset("obs", data=np.zeros((3, 4)))
+    elif case == "action_dim":
+        _write(path, [_episode(12, act_dim=6)])
+    elif case == "nan":
+        ep = _episode(12)
+        ep["obs"][3, 1] = np.nan
+        _write(path, [ep])
+    elif case == "short":
+        _write(path, [_episode(12), _episode(4, seed=1)])
+    elif case == "obs_len":
+        ep = _episode(12)
+        ep["obs"] = ep["obs"][:-1]
+        _write(path, [ep])
+    with pytest.raises(TrajectoryFileError, match=match) as err:
+        load_demonstrations(path, action_dim=7, min_length=10)
+    assert str(path) in str(err.value)
+    if case in ("no_actions", "nan", "short", "obs_len"):
+        assert "traj_" in str(err.value)
+
+
+def test_drop_short(tmp_path):
+    path = _write(tmp_path / "s.h5", [_episode(12), _episode(4, seed=1), _episode(11, seed=2)])
+    data = load_demonstrations(path, min_length=10, drop_short=True)
+    assert data.num_episodes == 2 and data.num_steps == 23
+
+
+def test_generator_resumes_after_kill(tmp_path):
+    out = tmp_path / "push.h5"
+    cmd = [sys.executable, "-m", "torchrl_playbook.data.collect", "--task", "PushCube-v1", "--episodes", "500",
+           "--out", str(out), "--workers", "1", "--seed", "5"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    parts = tmp_path / "push.h5.parts"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(parts.glob("attempt_*.npz"))) < 3:
+        time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = sorted(p.name for p in parts.glob("attempt_*.npz"))
+    assert len(kept) >= 3 and not out.exists()
+    before = {name: np.load(parts / name)["actions"] for name in kept[:3]}
+
+    from torchrl_playbook.data.collect import collect
+
+    stats = collect("PushCube-v1", 3, out, workers=1, seed=5)
+    assert stats["resumed_attempts"] >= 3 and stats["episodes"] == 3
+    eps = list(iter_episodes(out))
+    for ep, name in zip(eps, kept[:3]):  # the merged file holds exactly what the killed run wrote
+        np.testing.assert_array_equal(ep.actions, before[name])
+    assert not parts.exists()
+
+
+SHIPPED = ["PushCube-v1", "LiftPegUpright-v1"]
+
+
+@pytest.mark.parametrize("task", SHIPPED)
+def test_shipped_data(task, tmp_path):
+    path = ROOT / "datasets" / f"{task}.h5"
+    meta = json.loads(path.with_suffix(".json").read_text())
+    data = load_demonstrations(path, min_length=10, action_dim=7, scratch_dir=tmp_path)
+    assert data.num_episodes == len(meta["episodes"]) >= 900
+    recorded = np.mean([e["info"]["success"] for e in meta["episodes"]])
+    assert data.success_rate() == pytest.approx(recorded, abs=1e-6)
+    assert data.success_rate() >= 0.95
+    gen = meta["generator"]
+    assert gen["kept_success_rate"] == pytest.approx(recorded)
+    strategies = {e["strategy"] for e in meta["episodes"]}
+    assert len(strategies) >= 2 and strategies == set(gen["per_strategy"])

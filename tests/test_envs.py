@@ -1,0 +1,103 @@
+"""ManiSkill3 tasks as TorchRL envs, on the real CPU simulator."""
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_playbook.envs import TASKS, ManiSkillEnv, VulkanUnavailableError
+from torchrl_playbook.envs import maniskill as ms
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_specs_and_rollout(task):
+    env = ManiSkillEnv(task, max_episode_steps=6)
+    try:
+        check_env_specs(env)
+        assert env.action_dim == 7  # pd_ee_delta_pose
+        rollout = env.rollout(8, break_when_any_done=False)
+        assert rollout.batch_size == (1, 8)
+        assert rollout["next", "success"].dtype == torch.bool
+        assert all(env.action_spec.is_in(rollout["action"][:, t]) for t in range(8))
+        # truncation at the requested length, then an automatic reset
+        truncated = rollout["next", "truncated"].reshape(-1)
+        assert truncated.nonzero().flatten().tolist() == [5]
+        assert not rollout["next", "terminated"].any()  # ignore_terminations: ManiSkill's eval protocol
+        assert torch.isfinite(rollout["next", "reward"]).all()
+    finally:
+        env.close()
+
+
+def test_registered_episode_length():
+    assert ms.max_episode_steps("PushCube-v1") == 50
+    env = ManiSkillEnv("PushCube-v1")
+    assert env.max_episode_steps == 50
+    env.close()
+
+
+def test_padding_and_seeding():
+    env = ManiSkillEnv("LiftPegUpright-v1", obs_pad_to=48)
+    try:
+        env.set_seed(7)
+        a = env.reset()["observation"]
+        env.set_seed(7)
+        b = env.reset()["observation"]
+        env.set_seed(8)
+        c = env.reset()["observation"]
+        assert a.shape == (1, 48)
+        assert torch.equal(a, b) and not torch.equal(a, c)
+        assert (a[:, env.raw_obs_dim :] == 0).all() and a[:, : env.raw_obs_dim].abs().sum() > 0
+        with pytest.raises(ValueError, match="smaller than"):
+            ManiSkillEnv("LiftPegUpright-v1", obs_pad_to=4)
+    finally:
+        env.close()
+
+
+def test_cpu_refuses_many_envs():
+    if torch.cuda.is_available():
+        pytest.skip("GPU simulator present")
+    with pytest.raises(ValueError, match="ParallelEnv"):
+        ManiSkillEnv("PushCube-v1", num_envs=4)
+
+
+def test_missing_vulkan_is_a_clear_error(monkeypatch):
+    # Mocked: this machine has a Vulkan driver; the test removes it from view.
+    monkeypatch.setattr(ms, "_vulkan_icds", lambda: [])
+    with pytest.raises(VulkanUnavailableError, match="mesa-vulkan-drivers"):
+        ManiSkillEnv("PushCube-v1")
+
+
+def test_success_reported_from_maniskill_info():
+    """A scripted push reaches the goal; ("next", "success") must turn True, as ManiSkill's info says."""
+    from torchrl_playbook.data.experts import PushCubeExpert
+    import numpy as np
+
+    env = ManiSkillEnv("PushCube-v1")
+    try:
+        env.set_seed(0)
+        td = env.reset()
+        expert = PushCubeExpert(env.unwrapped, np.random.default_rng(0), strategy="over")
+        seen = []
+        for _ in range(50):
+            td["action"] = torch.from_numpy(expert.act())[None]
+            td = env.step(td)
+            seen.append(bool(td["next", "success"]))
+            assert seen[-1] == bool(env.unwrapped.evaluate()["success"][0])
+            td = td["next"].clone()
+        assert any(seen)
+    finally:
+        env.close()
+
+
+def test_video_recording(tmp_path):
+    import imageio.v3 as iio
+
+    from torchrl_playbook.evaluation import evaluate
+
+    env = ManiSkillEnv("PushCube-v1", max_episode_steps=4, render_size=64)
+    try:
+        result = evaluate(lambda td: td.set("action", torch.zeros(1, 7)), env, 2, video_dir=tmp_path, progress=False)
+        assert len(result.videos) == 1
+        frames = iio.imread(result.videos[0])
+        assert frames.shape[0] == 5 and frames.shape[1:3] == (64, 64)
+        assert frames.std() > 0  # a rendered scene, not a blank image
+    finally:
+        env.close()
