@@ -8,6 +8,7 @@ shaped for the playbook::
 
     observation          [B, D]     s_t
     action               [B, H, A]  a_{t:t+H}
+    ("window", "observation") [B, H, D]  s_{t:t+H}
     ("next", "observation") [B, D]  s_{t+H}
     episode, task, step_count  [B]
 
@@ -63,6 +64,7 @@ def windows(batch: TensorDictBase, horizon: int) -> TensorDictBase:
         {
             "observation": seq["observation"][:, 0],
             "action": seq["action"],
+            ("window", "observation"): seq["observation"],
             ("next", "observation"): seq["next", "observation"][:, -1],
             "episode": seq["episode"][:, 0],
             "task": seq["task"][:, 0],

@@ -1,0 +1,100 @@
+"""State-play data (Appendix C): demonstrations converted by a trained playbook.
+
+Every H steps of every episode, the playbook's embedding model picks the play of the window
+(s_t, a_{t:t+H}); one entry per window is written to its own on-disk storage with keys
+``observation`` (s_t), ``play_index``, ``("next", "observation")`` (s_{t+H}), ``("next", "done")`` (last window
+of its episode), ``episode``, ``task`` and ``step_count`` (t). Windows are in episode order, so planners can read
+state-play sequences from it with a ``SliceSampler`` on ``episode``.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
+
+from torchrl_playbook.data.buffer import Demonstrations
+
+
+@dataclass
+class StatePlayData:
+    """A converted dataset; ``storage`` holds ``num_windows`` entries."""
+
+    storage: LazyMemmapStorage
+    num_windows: int
+    num_plays: int
+    horizon: int
+    tasks: list[str]
+
+    def buffer(self, batch_size: int, task: Optional[int] = None) -> TensorDictReplayBuffer:
+        """Uniformly sampled (state, play) pairs; with ``task``, only that task's (copied to memory: it is small)."""
+        if task is None:
+            return TensorDictReplayBuffer(storage=self.storage, sampler=RandomSampler(), batch_size=batch_size)
+        data = self.storage[: self.num_windows]
+        data = data[data["task"] == task]
+        if len(data) == 0:
+            raise ValueError(f"no state-play entries for task id {task} ({self.tasks})")
+        storage = LazyTensorStorage(len(data))
+        rb = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
+        rb.extend(data)
+        return rb
+
+    def sequence_buffer(self, length: int, batch_size: int) -> TensorDictReplayBuffer:
+        """Sequences of ``length`` consecutive plays inside one episode (for trajectory models and planners)."""
+        sampler = SliceSampler(slice_len=length, traj_key="episode", strict_length=True, cache_values=True)
+        return TensorDictReplayBuffer(storage=self.storage, sampler=sampler, batch_size=batch_size * length)
+
+    def play_histogram(self, task: Optional[int] = None) -> torch.Tensor:
+        data = self.storage[: self.num_windows]
+        idx = data["play_index"] if task is None else data["play_index"][data["task"] == task]
+        return torch.bincount(idx, minlength=self.num_plays)
+
+
+@torch.no_grad()
+def convert(playbook, demos: Demonstrations, *, scratch_dir: Optional[str | os.PathLike] = None,
+            batch_size: int = 4096) -> StatePlayData:
+    """Run ``playbook`` (in eval mode: the mean action latent) over every demonstration, one play per H steps."""
+    H = playbook.horizon
+    lengths = demos.episode_lengths
+    starts = torch.cumsum(lengths, 0) - lengths
+    rows, episode, step = [], [], []
+    for e, (s, T) in enumerate(zip(starts.tolist(), lengths.tolist())):
+        t = torch.arange(0, T - H + 1, H)
+        rows.append(s + t)
+        episode.append(torch.full_like(t, e))
+        step.append(t)
+    rows, episode, step = torch.cat(rows), torch.cat(episode), torch.cat(step)
+    last = torch.ones_like(rows, dtype=torch.bool)
+    last[:-1] = episode[1:] != episode[:-1]
+    scratch_dir = Path(scratch_dir) if scratch_dir else Path(tempfile.mkdtemp(prefix="playbook_stateplay_"))
+    storage = LazyMemmapStorage(len(rows), scratch_dir=scratch_dir, existsok=True)
+    was_training = playbook.training
+    playbook.eval()
+    embed = playbook.embedding_module()
+    offsets = torch.arange(H)
+    for i in range(0, len(rows), batch_size):
+        r = rows[i : i + batch_size]
+        first = demos.storage[r]
+        actions = demos.storage[(r[:, None] + offsets).flatten()]["action"].reshape(len(r), H, -1)
+        td = embed(TensorDict(observation=first["observation"], action=actions, batch_size=[len(r)]))
+        out = TensorDict(
+            {
+                "observation": first["observation"],
+                "play_index": td["play_index"],
+                ("next", "observation"): demos.storage[r + H - 1]["next", "observation"],
+                ("next", "done"): last[i : i + batch_size].unsqueeze(-1),
+                "episode": episode[i : i + batch_size],
+                "task": first["task"],
+                "step_count": step[i : i + batch_size],
+            },
+            batch_size=[len(r)],
+        )
+        storage.set(torch.arange(i, i + len(r)), out)
+    playbook.train(was_training)
+    return StatePlayData(storage=storage, num_windows=len(rows), num_plays=playbook.plays.num_plays, horizon=H,
+                         tasks=list(demos.tasks))

@@ -1,0 +1,161 @@
+"""The playbook (sec 3): embedding model, play set, primitives, MCP composite, IB models, one config.
+
+:class:`Playbook` holds the networks (plain ``nn.Module`` s) and hands out the ``TensorDictModule`` s that
+use them, so training, conversion and acting share one set of parameters:
+
+* :meth:`Playbook.embedding_module`: ``observation``, ``action`` [B, H, A] -> ``play_raw``, ``play_index``,
+  ``play_weights`` (straight-through), ``action_latent``;
+* :meth:`Playbook.composite_actor`: a TorchRL ``ProbabilisticActor`` over ``observation`` and ``play_weights``
+  that writes ``prim_loc`` / ``prim_scale`` [..., M, A], ``loc`` / ``scale`` and ``action``.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import IndependentNormal, ProbabilisticActor
+
+from torchrl_playbook.modules.encoders import LatentMapping, StateActionEmbedding, StateVAE
+from torchrl_playbook.modules.mcp import MixtureOfPrimitives, mcp_composite
+from torchrl_playbook.modules.plays import PlaySet
+from torchrl_playbook.modules.primitives import Primitives
+
+
+@dataclass
+class PlaybookConfig:
+    """Sizes and switches of a playbook."""
+
+    obs_dim: int
+    """state size (after zero-padding)"""
+    action_dim: int
+    """action size (7 for pd_ee_delta_pose)"""
+    horizon: int = 10
+    """window size H: steps per play"""
+    num_plays: int = 32
+    """N"""
+    num_primitives: int = 16
+    """M"""
+    hidden: int = 256
+    """width of the embedding, IB and VAE networks"""
+    ib_hidden: int = 128
+    """width of the latent mapping xi (scored on B x K pairs per step, so kept narrow)"""
+    primitive_hidden: int = 64
+    """width of each primitive's own MLP (M of them run side by side)"""
+    action_latent_dim: int = 16
+    """size of z^a"""
+    state_latent_dim: int = 32
+    """size of z^s"""
+    composite: Literal["product", "mixture"] = "product"
+    """MCP product of primitives (eq. 2), or a Gaussian mixture (ablation delta)"""
+    fixed_one_hot: bool = False
+    """ablation gamma: N = M fixed one-hot plays"""
+    min_scale: float = 1e-2
+    """smallest primitive standard deviation"""
+
+
+class Normalizer(nn.Module):
+    """(x - loc) / scale with fixed statistics (from the demonstrations)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("loc", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+
+    def set(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        self.loc.copy_(loc)
+        self.scale.copy_(scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.loc) / self.scale
+
+
+class _Embed(nn.Module):
+    def __init__(self, pb: "Playbook"):
+        super().__init__()
+        self.pb = pb
+
+    def forward(self, observation, action):
+        w, z, _, _ = self.pb.embedding(self.pb.normalizer(observation), action)
+        w_st, index, _ = self.pb.plays(w)
+        return w, index, w_st, z
+
+
+class _Primitives(nn.Module):
+    def __init__(self, pb: "Playbook"):
+        super().__init__()
+        self.pb = pb
+
+    def forward(self, observation):
+        return self.pb.primitives(self.pb.normalizer(observation))
+
+
+class _Product(nn.Module):
+    def forward(self, play_weights, prim_loc, prim_scale):
+        return mcp_composite(play_weights, prim_loc, prim_scale)
+
+
+class Playbook(nn.Module):
+    """All networks of a playbook, built from a :class:`PlaybookConfig`."""
+
+    def __init__(self, config: PlaybookConfig):
+        super().__init__()
+        c = config
+        self.config = c
+        self.normalizer = Normalizer(c.obs_dim)
+        self.embedding = StateActionEmbedding(c.obs_dim, c.action_dim, c.horizon, c.num_primitives,
+                                              c.action_latent_dim, c.hidden)
+        self.plays = PlaySet(c.num_plays, c.num_primitives, fixed_one_hot=c.fixed_one_hot)
+        self.primitives = Primitives(c.obs_dim, c.action_dim, c.num_primitives, c.primitive_hidden,
+                                     min_scale=c.min_scale)
+        self.latent_mapping = LatentMapping(c.obs_dim, c.action_latent_dim, c.state_latent_dim, c.ib_hidden)
+        self.state_vae = StateVAE(c.obs_dim, c.state_latent_dim, c.hidden)
+
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)
+
+    def embedding_module(self) -> TensorDictModule:
+        return TensorDictModule(
+            _Embed(self),
+            in_keys=["observation", "action"],
+            out_keys=["play_raw", "play_index", "play_weights", "action_latent"],
+        )
+
+    def composite_module(self) -> TensorDictSequential:
+        """``observation``, ``play_weights`` -> ``prim_loc``, ``prim_scale`` (and ``loc``, ``scale`` for MCP)."""
+        prims = TensorDictModule(_Primitives(self), in_keys=["observation"], out_keys=["prim_loc", "prim_scale"])
+        if self.config.composite == "mixture":
+            return TensorDictSequential(prims)
+        product = TensorDictModule(_Product(), in_keys=["play_weights", "prim_loc", "prim_scale"],
+                                   out_keys=["loc", "scale"])
+        return TensorDictSequential(prims, product)
+
+    def composite_actor(self, spec=None, module: Optional[TensorDictModule] = None) -> ProbabilisticActor:
+        """The composite policy pi(a | s, w) as a ``ProbabilisticActor``.
+
+        Args:
+            spec: the env's action spec; samples are then projected into its bounds (``safe=True``).
+            module: what runs before the primitives (e.g. a play scheduler that writes ``play_weights``).
+        """
+        composite = self.composite_module()
+        if module is not None:
+            composite = TensorDictSequential(module, composite)
+        if self.config.composite == "mixture":
+            in_keys = {"weights": "play_weights", "prim_loc": "prim_loc", "prim_scale": "prim_scale"}
+            dist = MixtureOfPrimitives
+        else:
+            in_keys, dist = ["loc", "scale"], IndependentNormal
+        return ProbabilisticActor(
+            composite, in_keys=in_keys, distribution_class=dist, spec=spec, safe=spec is not None,
+            out_keys=["action"],
+        )
+
+    @torch.no_grad()
+    def set_normalization(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        self.normalizer.set(loc, scale)

@@ -1,0 +1,142 @@
+"""The play set: N learnable plays in (0, 1)^M, a subset of R^M_{>0} and vector quantization onto them (eq. 1; van den Oord 2017).
+
+Plays are kept in (0, 1)^M as the sigmoid of free parameters (as MCP's gating does), so each one is a valid
+set of MCP weights. Bounded, not merely positive: scaling every weight by k multiplies the composite's
+precision by k, so with unbounded plays the likelihood term alone drives weights (and the codebook loss)
+without limit, which is what an unbounded version of this set did in training. The
+forward pass returns the nearest play to each raw vector w, with a straight-through gradient to w, and its
+index. The codebook and commitment terms of eq. 3 are computed by :class:`~torchrl_playbook.objectives.PlaybookLoss`.
+
+Dead plays: the set keeps an exponential moving average of how often each play is chosen in training;
+:meth:`PlaySet.reseed_dead` moves plays whose usage fell below a threshold onto raw vectors of the current
+batch, so a play that never wins does not stay wasted. The set can :meth:`grow` for continual play learning.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _logit(x: torch.Tensor) -> torch.Tensor:
+    x = x.clamp(1e-4, 1 - 1e-4)
+    return torch.log(x) - torch.log1p(-x)
+
+
+def straight_through(x: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Value of ``q``, gradient of ``x``."""
+    return x + (q - x).detach()
+
+
+class PlaySet(nn.Module):
+    """N plays of dimension M (the number of primitives).
+
+    Args:
+        num_plays: N.
+        num_primitives: M.
+        fixed_one_hot: ablation gamma: N = M fixed one-hot plays (each play is one primitive, no mixing).
+        usage_decay: EMA decay of the per-play usage statistics.
+    """
+
+    def __init__(self, num_plays: int, num_primitives: int, *, fixed_one_hot: bool = False, usage_decay: float = 0.99):
+        super().__init__()
+        self.fixed_one_hot = fixed_one_hot
+        if fixed_one_hot:
+            if num_plays != num_primitives:
+                raise ValueError(f"fixed one-hot plays need num_plays == num_primitives, got {num_plays} != {num_primitives}")
+            self.register_buffer("_fixed", torch.eye(num_primitives))
+            self.free = None
+        else:
+            init = torch.empty(num_plays, num_primitives).uniform_(0.1, 0.9)
+            self.free = nn.Parameter(_logit(init))
+        self.usage_decay = usage_decay
+        self.register_buffer("usage", torch.full((num_plays,), 1.0 / num_plays))
+        self.register_buffer("initialized", torch.tensor(fixed_one_hot))
+
+    @property
+    def num_plays(self) -> int:
+        return self.usage.shape[0]
+
+    @property
+    def num_primitives(self) -> int:
+        return self.plays.shape[1]
+
+    @property
+    def plays(self) -> torch.Tensor:
+        """[N, M] play vectors in (0, 1)."""
+        return self._fixed if self.fixed_one_hot else torch.sigmoid(self.free)
+
+    def nearest(self, w: torch.Tensor) -> torch.Tensor:
+        """Index of the nearest play, [...] long (eq. 1)."""
+        plays = self.plays
+        d = w.pow(2).sum(-1, keepdim=True) - 2 * w @ plays.T + plays.pow(2).sum(-1)  # [..., N]
+        return d.argmin(-1)
+
+    def weights_from_index(self, index: torch.Tensor) -> torch.Tensor:
+        """[..., M] play weights for play indices [...]."""
+        return self.plays[index]
+
+    def forward(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Quantize raw weights w [..., M].
+
+        Returns:
+            (quantized w with straight-through gradient, play index, play vector with gradient to the plays).
+        """
+        if self.training and not bool(self.initialized):
+            self.init_from(w.detach())
+        index = self.nearest(w.detach())
+        play = self.weights_from_index(index)
+        if self.training:
+            self._update_usage(index)
+        return straight_through(w, play), index, play
+
+    @torch.no_grad()
+    def _update_usage(self, index: torch.Tensor) -> None:
+        counts = torch.bincount(index.flatten(), minlength=self.num_plays).float()
+        self.usage.mul_(self.usage_decay).add_(counts / counts.sum(), alpha=1 - self.usage_decay)
+
+    @torch.no_grad()
+    def init_from(self, w: torch.Tensor) -> None:
+        """Place the plays on raw vectors of a batch (k-means++-like start without the cost)."""
+        if self.fixed_one_hot:
+            return
+        w = w.reshape(-1, w.shape[-1])
+        pick = torch.randint(len(w), (self.num_plays,), device=w.device)
+        self.free.copy_(_logit(w[pick]))
+        self.initialized.fill_(True)
+
+    @torch.no_grad()
+    def reseed_dead(self, w: torch.Tensor, threshold: float | None = None) -> int:
+        """Move plays with EMA usage below ``threshold`` (default 1 / (10 N)) onto raw vectors of ``w``.
+
+        Returns the number of plays re-seeded.
+        """
+        if self.fixed_one_hot:
+            return 0
+        threshold = 1.0 / (10 * self.num_plays) if threshold is None else threshold
+        dead = torch.nonzero(self.usage < threshold).flatten()
+        if len(dead) == 0:
+            return 0
+        w = w.reshape(-1, w.shape[-1])
+        pick = torch.randint(len(w), (len(dead),), device=w.device)
+        self.free[dead] = _logit(w[pick] + 0.01 * torch.randn_like(w[pick]))
+        self.usage[dead] = 1.0 / self.num_plays
+        return len(dead)
+
+    def perplexity(self, index: torch.Tensor) -> torch.Tensor:
+        """exp(entropy) of the play histogram of ``index``: N when all plays are used evenly, 1 when one is."""
+        p = torch.bincount(index.flatten(), minlength=self.num_plays).float()
+        p = p / p.sum()
+        return torch.exp(-(p * torch.log(p.clamp_min(1e-12))).sum())
+
+    @torch.no_grad()
+    def grow(self, new_plays: int, new_primitives: int = 0) -> None:
+        """Add plays (and primitive dimensions, with weight ~0 in the old plays) for continual play learning."""
+        if self.fixed_one_hot:
+            raise ValueError("fixed one-hot plays cannot grow")
+        old = self.plays
+        N, M = old.shape
+        plays = torch.full((N + new_plays, M + new_primitives), 1e-3, device=old.device)
+        plays[:N, :M] = old
+        plays[N:] = torch.empty(new_plays, M + new_primitives, device=old.device).uniform_(0.1, 0.9)
+        self.free = nn.Parameter(_logit(plays))
+        self.usage = torch.cat([self.usage, self.usage.new_full((new_plays,), 1.0 / (N + new_plays))])

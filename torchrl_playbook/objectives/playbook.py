@@ -1,0 +1,168 @@
+"""PlaybookLoss: eq. 3 + c3 * IB (eq. 5) + c4 * beta-VAE, each term its own ``loss_*`` entry.
+
+Per window (s_t, a_{t:t+H}, s_{t+H}) with raw weights w, nearest play w_hat = B[id(w)]:
+
+* ``loss_nll``        -mean_k log pi_hat(a_{t+k} | s_{t+k}, w_hat)   (straight-through gradient to w)
+* ``loss_codebook``   c1 * ||sg[w] - w_hat||^2                         (moves the plays)
+* ``loss_commitment`` c2 * ||w - sg[w_hat]||^2                         (keeps w near its play)
+* ``loss_ib``         c3 * -(log p_xi(z^s | s_t, z^a) - log E_{z^a'} p_xi(z^s | s_t, z^a') - beta KL(p_psi || N(0, I)))
+  with z^s = the state VAE's latent of s_{t+H} (detached: the VAE is trained only by its own loss) and the
+  expectation over z^a' estimated with the other windows of the batch;
+* ``loss_vae``        c4 * (reconstruction + beta_vae * KL) of the state VAE on s_t and s_{t+H}.
+
+Ablations (sec 6.5): ``alpha`` is ``ib_beta=0`` (no KL penalty), ``beta`` is ``c3=0`` (no IB), ``gamma`` and
+``delta`` are switches of :class:`~torchrl_playbook.modules.PlaybookConfig`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_playbook.modules.encoders import gaussian_log_prob, kl_to_standard_normal
+from torchrl_playbook.modules.playbook import Playbook
+
+
+class PlaybookLoss(LossModule):
+    """Loss of a :class:`~torchrl_playbook.modules.Playbook` on windows from ``Demonstrations.window_buffer``.
+
+    Args:
+        playbook: the networks.
+        c1, c2, c3, c4: weights of the codebook, commitment, IB and VAE terms.
+        ib_beta: beta of eq. 4/5 (KL penalty on the action latent).
+        vae_beta: beta of the state beta-VAE.
+        ib_negatives: latents of the batch that estimate log E_{z^a}[p_xi] (the window's own plus K - 1 others);
+            the batch size gives the paper's estimate, fewer cost less (the pair term is O(B K)).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads.
+
+        Attributes:
+            observation: s_t, [B, D].
+            action: a_{t:t+H}, [B, H, A].
+            window_observation: s_{t:t+H}, [B, H, D].
+            next_observation: s_{t+H}, [B, D].
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        window_observation: NestedKey = ("window", "observation")
+        next_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, playbook: Playbook, *, c1: float = 1.0, c2: float = 0.25, c3: float = 0.1, c4: float = 0.1,
+                 ib_beta: float = 1e-2, vae_beta: float = 1e-3, ib_negatives: int = 32):
+        super().__init__()
+        self.playbook = playbook
+        self.actor = playbook.composite_actor()
+        self.c1, self.c2, self.c3, self.c4 = c1, c2, c3, c4
+        self.ib_beta, self.vae_beta = ib_beta, vae_beta
+        self.ib_negatives = ib_negatives
+
+    @property
+    def in_keys(self):
+        k = self.tensor_keys
+        return [k.observation, k.action, k.window_observation, k.next_observation]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    # -- terms, each usable alone ----------------------------------------------------------------------------
+    def encode(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
+        pb = self.playbook
+        obs = pb.normalizer(tensordict.get(self.tensor_keys.observation))
+        w, z, z_loc, z_scale = pb.embedding(obs, tensordict.get(self.tensor_keys.action))
+        w_st, index, play = pb.plays(w)
+        return dict(obs=obs, w=w, w_st=w_st, index=index, play=play, z=z, z_loc=z_loc, z_scale=z_scale)
+
+    def nll_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
+        actions = tensordict.get(self.tensor_keys.action)  # [B, H, A]
+        B, H = actions.shape[:2]
+        td = TensorDict(
+            observation=tensordict.get(self.tensor_keys.window_observation),
+            play_weights=enc["w_st"].unsqueeze(1).expand(B, H, -1),
+            batch_size=[B, H],
+        )
+        dist = self.actor.get_dist(td)
+        log_prob = dist.log_prob(actions)  # [B, H]
+        scale = td.get("scale", None)
+        meta = {"action_scale": scale.mean().detach()} if scale is not None else {}
+        return -log_prob.mean(), meta
+
+    def vq_losses(self, enc: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        codebook = (enc["w"].detach() - enc["play"]).pow(2).sum(-1).mean()
+        commitment = (enc["w"] - enc["play"].detach()).pow(2).sum(-1).mean()
+        return codebook, commitment
+
+    def ib_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
+        pb = self.playbook
+        next_obs = pb.normalizer(tensordict.get(self.tensor_keys.next_observation))
+        with torch.no_grad():
+            z_s = pb.state_vae.encode(next_obs)  # [B, Zs]
+        obs, z = enc["obs"], enc["z"]
+        B = obs.shape[0]
+        joint = gaussian_log_prob(z_s, *pb.latent_mapping(obs, z))  # log p_xi(z^s_i | s_i, z^a_i), [B]
+        # log E_{z^a} p_xi(z^s_i | s_i, z^a): the joint and K - 1 latents of other windows of the batch
+        K = min(B, self.ib_negatives)
+        others = torch.randperm(B, device=z.device)[: K - 1]
+        log_p = gaussian_log_prob(z_s.unsqueeze(1), *pb.latent_mapping.pairwise(obs, z[others]))  # [B, K-1]
+        log_p = log_p.masked_fill(others.unsqueeze(0) == torch.arange(B, device=z.device).unsqueeze(1), -torch.inf)
+        marginal = torch.logsumexp(torch.cat([joint.unsqueeze(1), log_p], 1), dim=1) - math.log(K)
+        mi = (joint - marginal).mean()
+        kl = kl_to_standard_normal(enc["z_loc"], enc["z_scale"]).mean()
+        return -(mi - self.ib_beta * kl), {"ib_mi": mi.detach(), "ib_kl": kl.detach()}
+
+    def vae_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        pb = self.playbook
+        states = torch.cat([
+            pb.normalizer(tensordict.get(self.tensor_keys.observation)),
+            pb.normalizer(tensordict.get(self.tensor_keys.next_observation)),
+        ])
+        loss, recon, kl = pb.state_vae.loss(states, self.vae_beta)
+        return loss, {"vae_recon": recon.detach(), "vae_kl": kl.detach()}
+
+    # -- the whole loss --------------------------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        enc = self.encode(tensordict)
+        nll, meta = self.nll_loss(tensordict, enc)
+        codebook, commitment = self.vq_losses(enc)
+        out = {
+            "loss_nll": nll,
+            "loss_codebook": self.c1 * codebook,
+            "loss_commitment": self.c2 * commitment,
+        }
+        if self.c3 > 0:
+            ib, ib_meta = self.ib_loss(tensordict, enc)
+            out["loss_ib"] = self.c3 * ib
+            meta.update(ib_meta)
+        if self.c4 > 0:
+            vae, vae_meta = self.vae_loss(tensordict)
+            out["loss_vae"] = self.c4 * vae
+            meta.update(vae_meta)
+        plays = self.playbook.plays
+        meta["perplexity"] = plays.perplexity(enc["index"])
+        meta["dead_plays"] = (plays.usage < 1.0 / (10 * plays.num_plays)).sum().float()
+        out.update(meta)
+        return TensorDict(out, batch_size=[])
+
+    @torch.no_grad()
+    def reseed_dead_plays(self, tensordict: TensorDictBase) -> int:
+        """Re-seed plays the batch statistics call dead onto raw vectors w of this batch; returns how many."""
+        pb = self.playbook
+        w, *_ = pb.embedding(pb.normalizer(tensordict.get(self.tensor_keys.observation)),
+                             tensordict.get(self.tensor_keys.action))
+        return pb.plays.reseed_dead(w)
+
+
+def total_loss(loss_td: TensorDictBase) -> torch.Tensor:
+    """Sum of the ``loss_*`` entries (metrics without the prefix are only logged)."""
+    return sum(v for k, v in loss_td.items() if k.startswith("loss_"))

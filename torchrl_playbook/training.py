@@ -1,0 +1,135 @@
+"""An offline training loop with checkpoints that resume exactly.
+
+:class:`OfflineTrainer` samples a replay buffer, optimizes a loss, logs through a TorchRL logger and saves a
+checkpoint (modules, optimizer, step and every RNG state) every ``checkpoint_every`` steps, atomically. A run
+started again with the same checkpoint path continues from the last checkpoint and, because the RNG states
+are restored, ends with the same parameters as a run that was never interrupted.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import random
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+
+def rng_state() -> dict:
+    return dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), python=random.getstate())
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def atomic_save(obj, path: str | os.PathLike) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class OfflineTrainer:
+    """Optimize ``loss_fn(batch) -> TensorDict of loss_* terms and metrics`` on batches of ``sample()``.
+
+    Args:
+        name: metric namespace and progress-bar label (``"playbook"`` logs ``playbook/loss_nll`` ...).
+        module: everything whose ``state_dict`` is checkpointed (an ``nn.Module`` or ``nn.ModuleDict``).
+        loss_fn: the loss (e.g. a TorchRL ``LossModule``).
+        optimizer: over the trainable parameters.
+        sample: returns the next batch (e.g. ``replay_buffer.sample``).
+        steps: total optimization steps.
+        checkpoint: file of the checkpoint; when it exists the run resumes from it.
+        hooks: ``hook(step, batch, loss_td)`` called after every step (e.g. dead-play reseeding, target updates).
+        logger: a TorchRL logger (``torchrl.record.loggers``) or None.
+    """
+
+    def __init__(self, name: str, module: nn.Module, loss_fn: Callable[[TensorDictBase], TensorDictBase],
+                 optimizer: torch.optim.Optimizer, sample: Callable[[], TensorDictBase], steps: int, *,
+                 checkpoint: Optional[str | os.PathLike] = None, checkpoint_every: int = 1000,
+                 log_every: int = 100, grad_clip: Optional[float] = 10.0, hooks: tuple = (), logger=None,
+                 progress: bool = True):
+        self.name, self.module, self.loss_fn, self.optimizer = name, module, loss_fn, optimizer
+        self.sample, self.steps = sample, steps
+        self.checkpoint = Path(checkpoint) if checkpoint else None
+        self.checkpoint_every, self.log_every, self.grad_clip = checkpoint_every, log_every, grad_clip
+        self.hooks, self.logger, self.progress = hooks, logger, progress
+        self.step = 0
+        self.history: list[dict] = []
+
+    def state_dict(self) -> dict:
+        return dict(step=self.step, module=self.module.state_dict(), optimizer=self.optimizer.state_dict(),
+                    rng=rng_state(), history=self.history)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.module.load_state_dict(state["module"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = state["step"]
+        self.history = state.get("history", [])
+        set_rng_state(state["rng"])
+
+    def save(self) -> None:
+        if self.checkpoint is not None:
+            atomic_save(self.state_dict(), self.checkpoint)
+
+    def maybe_resume(self) -> bool:
+        if self.checkpoint is not None and self.checkpoint.exists():
+            self.load_state_dict(torch.load(self.checkpoint, weights_only=False))
+            logger.info("%s: resumed from %s at step %d", self.name, self.checkpoint, self.step)
+            return True
+        return False
+
+    def run(self, stop_at: Optional[int] = None) -> list[dict]:
+        """Train to ``steps`` (or stop early at ``stop_at``, e.g. to test resuming); returns the logged history."""
+        from tqdm.auto import tqdm
+
+        self.maybe_resume()
+        end = self.steps if stop_at is None else min(stop_at, self.steps)
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        bar = tqdm(total=self.steps, initial=self.step, desc=self.name, disable=not self.progress, leave=False,
+                   dynamic_ncols=True)
+        t0 = time.time()
+        while self.step < end:
+            batch = self.sample()
+            loss_td = self.loss_fn(batch)
+            loss = sum(v for k, v in loss_td.items() if k.startswith("loss_"))
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.grad_clip:
+                torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+            self.optimizer.step()
+            self.step += 1
+            for hook in self.hooks:
+                hook(self.step, batch, loss_td)
+            if self.step % self.log_every == 0 or self.step == end:
+                row = {k: float(v) for k, v in loss_td.items() if v.numel() == 1}
+                row["loss"] = float(loss)
+                row["steps_per_s"] = self.log_every / max(time.time() - t0, 1e-9)
+                t0 = time.time()
+                self.history.append(dict(step=self.step, **row))
+                if self.logger is not None:
+                    for k, v in row.items():
+                        self.logger.log_scalar(f"{self.name}/{k}", v, step=self.step)
+                bar.set_postfix(loss=f"{row['loss']:.3f}")
+            if self.checkpoint is not None and (self.step % self.checkpoint_every == 0 or self.step == self.steps):
+                self.save()
+            bar.update(1)
+        bar.close()
+        return self.history
