@@ -72,7 +72,7 @@ class PlaybookTrainConfig:
     """MCP product, or Gaussian mixture (ablation delta)"""
     fixed_one_hot: bool = False
     """fixed one-hot plays (ablation gamma; needs num_plays == num_primitives)"""
-    reseed_every: int = 250
+    reseed_every: int = 1000
     """steps between dead-play re-seeding (0: never)"""
 
 

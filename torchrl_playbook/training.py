@@ -119,8 +119,8 @@ class OfflineTrainer:
             for hook in self.hooks:
                 hook(self.step, batch, loss_td)
             if self.step % self.log_every == 0 or self.step == end:
-                row = {k: float(v) for k, v in loss_td.items() if v.numel() == 1}
-                row["loss"] = float(loss)
+                row = {k: float(v.detach()) for k, v in loss_td.items() if v.numel() == 1}
+                row["loss"] = float(loss.detach())
                 row["steps_per_s"] = self.log_every / max(time.time() - t0, 1e-9)
                 t0 = time.time()
                 self.history.append(dict(step=self.step, **row))

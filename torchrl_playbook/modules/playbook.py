@@ -93,8 +93,17 @@ class _Primitives(nn.Module):
 
 
 class _Product(nn.Module):
+    """MCP product with the play's weights normalized to sum to one.
+
+    The product's precision is linear in the weights, so their overall scale acts as a temperature: with raw
+    weights the likelihood can widen the composite by shrinking every weight instead of separating action
+    modes into different plays (a bimodal toy collapsed onto one play with weights -> 0 that way). Normalizing
+    removes that direction; the primitives' own variances set the spread.
+    """
+
     def forward(self, play_weights, prim_loc, prim_scale):
-        return mcp_composite(play_weights, prim_loc, prim_scale)
+        weights = play_weights / play_weights.sum(-1, keepdim=True).clamp_min(1e-8)
+        return mcp_composite(weights, prim_loc, prim_scale)
 
 
 class Playbook(nn.Module):

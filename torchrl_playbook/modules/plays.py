@@ -105,10 +105,13 @@ class PlaySet(nn.Module):
         self.initialized.fill_(True)
 
     @torch.no_grad()
-    def reseed_dead(self, w: torch.Tensor, threshold: float | None = None) -> int:
-        """Move plays with EMA usage below ``threshold`` (default 1 / (10 N)) onto raw vectors of ``w``.
+    def reseed_dead(self, w: torch.Tensor, threshold: float | None = None, min_error: float = 0.05) -> int:
+        """Move dead plays onto the raw vectors of ``w`` that the play set serves worst.
 
-        Returns the number of plays re-seeded.
+        A play is dead when its EMA usage is below ``threshold`` (default 1 / (10 N)). Each dead play moves onto
+        one of the batch vectors farthest from their nearest play, among those farther than ``min_error``
+        (RMS per dimension); when every vector is that close to a play, nothing moves, so spare plays do not
+        keep splitting clusters that are already well served. Returns the number of plays re-seeded.
         """
         if self.fixed_one_hot:
             return 0
@@ -117,8 +120,16 @@ class PlaySet(nn.Module):
         if len(dead) == 0:
             return 0
         w = w.reshape(-1, w.shape[-1])
-        pick = torch.randint(len(w), (len(dead),), device=w.device)
-        self.free[dead] = _logit(w[pick] + 0.01 * torch.randn_like(w[pick]))
+        alive = torch.ones(self.num_plays, dtype=torch.bool, device=w.device)
+        alive[dead] = False
+        plays = self.plays[alive] if alive.any() else self.plays
+        error = torch.cdist(w, plays).min(-1).values / self.num_primitives**0.5  # [B]
+        order = torch.argsort(error, descending=True)
+        order = order[error[order] > min_error][: len(dead)]
+        if len(order) == 0:
+            return 0
+        dead = dead[: len(order)]
+        self.free[dead] = _logit(w[order])
         self.usage[dead] = 1.0 / self.num_plays
         return len(dead)
 

@@ -1,0 +1,129 @@
+"""Maths of the playbook's modules, against float64 closed forms and brute force."""
+import math
+
+import pytest
+import torch
+
+from torchrl_playbook.modules import MixtureOfPrimitives, PlaySet, Primitives, mcp_composite
+
+
+def test_mcp_matches_normalized_product_of_gaussians():
+    """The composite density equals prod_m N(a; mu_m, s_m^2)^{w_m}, normalized numerically on a grid."""
+    torch.manual_seed(0)
+    M, A = 5, 3
+    w = torch.rand(M, dtype=torch.float64) * 2
+    loc = torch.randn(M, A, dtype=torch.float64)
+    scale = torch.rand(M, A, dtype=torch.float64) + 0.2
+    c_loc, c_scale = mcp_composite(w, loc, scale)
+    grid = torch.linspace(-8, 8, 200001, dtype=torch.float64)
+    for j in range(A):
+        log_unnorm = (w[:, None] * torch.distributions.Normal(loc[:, j, None], scale[:, j, None]).log_prob(grid)).sum(0)
+        density = torch.exp(log_unnorm - log_unnorm.max())
+        density = density / torch.trapezoid(density, grid)
+        mean = torch.trapezoid(grid * density, grid)
+        var = torch.trapezoid((grid - mean) ** 2 * density, grid)
+        assert mean.item() == pytest.approx(c_loc[j].item(), abs=1e-6)
+        assert var.sqrt().item() == pytest.approx(c_scale[j].item(), rel=1e-5)
+
+
+def test_mcp_is_eq6_elementwise():
+    torch.manual_seed(1)
+    w = torch.rand(4, 8, dtype=torch.float64)
+    loc = torch.randn(4, 8, 6, dtype=torch.float64)
+    var = torch.rand(4, 8, 6, dtype=torch.float64) + 0.1
+    c_loc, c_scale = mcp_composite(w, loc, var.sqrt())
+    for b in range(4):
+        for j in range(6):
+            s = sum(w[b, m] / var[b, m, j] for m in range(8))
+            mu = sum(w[b, m] / var[b, m, j] * loc[b, m, j] for m in range(8)) / s
+            assert c_loc[b, j].item() == pytest.approx(mu.item(), rel=1e-12)
+            assert c_scale[b, j].item() ** 2 == pytest.approx((1 / s).item(), rel=1e-12)
+    # float32 agrees with float64
+    c32, s32 = mcp_composite(w.float(), loc.float(), var.sqrt().float())
+    torch.testing.assert_close(c32.double(), c_loc, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(s32.double(), c_scale, atol=1e-5, rtol=1e-5)
+
+
+def test_one_hot_weights_select_one_primitive():
+    loc, scale = torch.randn(2, 3, 4), torch.rand(2, 3, 4) + 0.1
+    w = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    c_loc, c_scale = mcp_composite(w, loc, scale)
+    torch.testing.assert_close(c_loc, torch.stack([loc[0, 1], loc[1, 2]]))
+    torch.testing.assert_close(c_scale, torch.stack([scale[0, 1], scale[1, 2]]))
+
+
+def test_mixture_log_prob_and_mode():
+    torch.manual_seed(2)
+    w = torch.rand(5, 3, dtype=torch.float64)
+    loc, scale = torch.randn(5, 3, 2, dtype=torch.float64), torch.rand(5, 3, 2, dtype=torch.float64) + 0.1
+    a = torch.randn(5, 2, dtype=torch.float64)
+    dist = MixtureOfPrimitives(w, loc, scale)
+    p = w / w.sum(-1, keepdim=True)
+    comp = torch.distributions.Normal(loc, scale).log_prob(a[:, None]).sum(-1)  # [5, 3]
+    expected = torch.log((p * comp.exp()).sum(-1))
+    torch.testing.assert_close(dist.log_prob(a), expected)
+    torch.testing.assert_close(dist.deterministic_sample, loc[torch.arange(5), w.argmax(-1)])
+
+
+def test_quantization_nearest_and_straight_through():
+    torch.manual_seed(3)
+    plays = PlaySet(7, 4)
+    w = torch.rand(50, 4, requires_grad=True)
+    q, index, play = plays(w)
+    brute = torch.cdist(w.detach(), plays.plays.detach()).argmin(-1)
+    assert torch.equal(index, brute)
+    torch.testing.assert_close(q, plays.plays[index])  # forward value: the play
+    c = torch.randn(50, 4)
+    (q * c).sum().backward()
+    torch.testing.assert_close(w.grad, c)  # backward: identity to w
+    assert plays.free.grad is None  # the plays learn from the codebook term, not through the straight-through path
+    assert ((plays.plays > 0) & (plays.plays < 1)).all()
+    plays.eval()
+    q_eval, idx_eval, _ = plays(w.detach())
+    torch.testing.assert_close(q_eval, plays.weights_from_index(idx_eval))
+
+
+def test_dead_plays_are_reseeded_onto_the_batch():
+    torch.manual_seed(4)
+    plays = PlaySet(6, 3)
+    plays.initialized.fill_(True)
+    w = torch.full((64, 3), 0.5) + 0.01 * torch.randn(64, 3)
+    for _ in range(300):  # every window picks the same play: the other five die
+        plays(w)
+    dead = plays.usage < 1 / 60
+    assert int(dead.sum()) >= 4
+    alive_before = plays.plays[~dead].detach().clone()
+    n = plays.reseed_dead(w)
+    assert n == int(dead.sum())
+    d = torch.cdist(plays.plays.detach(), w).min(-1).values
+    assert (d[dead] < 0.1).all()  # the re-seeded plays sit on data
+    torch.testing.assert_close(plays.plays[~dead].detach(), alive_before)  # the others are untouched
+
+
+def test_playset_grow_keeps_old_plays():
+    plays = PlaySet(4, 3)
+    old = plays.plays.detach().clone()
+    plays.grow(2, 1)
+    assert plays.plays.shape == (6, 4)
+    torch.testing.assert_close(plays.plays[:4, :3], old, atol=1e-4, rtol=0)
+    assert (plays.plays[:4, 3] < 1e-3).all()
+
+
+def test_fixed_one_hot_plays():
+    plays = PlaySet(3, 3, fixed_one_hot=True)
+    torch.testing.assert_close(plays.plays, torch.eye(3))
+    with pytest.raises(ValueError):
+        PlaySet(4, 3, fixed_one_hot=True)
+
+
+def test_primitives_are_independent():
+    torch.manual_seed(5)
+    prims = Primitives(5, 2, num_primitives=4, hidden=8)
+    obs = torch.randn(10, 5)
+    loc, scale = prims(obs)
+    assert loc.shape == scale.shape == (10, 4, 2) and (scale > 0).all()
+    loc[:, 1].sum().backward()
+    # only primitive 1's parameters receive gradient
+    for layer in list(prims.hidden) + [prims.out]:
+        g = layer.weight.grad.abs().sum(dim=(1, 2))
+        assert g[1] > 0 and torch.all(g[[0, 2, 3]] == 0)

@@ -1,0 +1,180 @@
+"""PlaybookLoss, play BC, conversion, the acting policy and checkpoints, on small real data."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_playbook.modules import Playbook, PlaybookConfig
+from torchrl_playbook.objectives import PlayBCLoss, PlaybookLoss
+
+H, D, A = 4, 3, 2
+
+
+def _batch(B=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(B, H, D, generator=g)
+    mode = torch.randint(0, 2, (B,), generator=g) * 2 - 1
+    actions = (0.8 * mode.float())[:, None, None].expand(B, H, A) + 0.05 * torch.randn(B, H, A, generator=g)
+    return TensorDict({"observation": obs[:, 0], "action": actions, ("window", "observation"): obs,
+                       ("next", "observation"): torch.rand(B, D, generator=g)}, batch_size=[B])
+
+
+def _playbook(**kw):
+    torch.manual_seed(0)
+    cfg = dict(obs_dim=D, action_dim=A, horizon=H, num_plays=6, num_primitives=4, hidden=32, primitive_hidden=16,
+               ib_hidden=16, action_latent_dim=4, state_latent_dim=4)
+    cfg.update(kw)
+    return Playbook(PlaybookConfig(**cfg))
+
+
+def test_loss_terms_and_keys():
+    loss = PlaybookLoss(_playbook())
+    out = loss(_batch())
+    assert {"loss_nll", "loss_codebook", "loss_commitment", "loss_ib", "loss_vae"} <= set(out.keys())
+    assert 1 <= float(out["perplexity"]) <= 6
+    loss.set_keys(window_observation="obs_seq")
+    b = _batch()
+    b["obs_seq"] = b.pop("window")["observation"]
+    assert torch.isfinite(loss(b)["loss_nll"])
+    with pytest.raises(ValueError):
+        loss.set_keys(not_a_key="x")
+
+
+@pytest.mark.parametrize("term", ["loss_nll", "loss_codebook", "loss_commitment", "loss_ib", "loss_vae"])
+def test_each_term_decreases_alone(term):
+    pb = _playbook()
+    loss = PlaybookLoss(pb)
+    batch = _batch()
+    loss(batch)  # initializes the plays from the batch
+    pb.plays.reseed_dead(torch.rand(8, 4))  # move plays off the batch so codebook/commitment start > 0
+    opt = torch.optim.Adam(pb.parameters(), 3e-3)
+    torch.manual_seed(1)
+    first = float(loss(batch)[term].detach())
+    for _ in range(60):
+        value = loss(batch)[term]
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+    torch.manual_seed(1)
+    assert float(loss(batch)[term].detach()) < first - 0.05 * abs(first) - 1e-6
+
+
+def test_gradient_isolation_of_vq_terms():
+    pb = _playbook()
+    loss = PlaybookLoss(pb)
+    batch = _batch()
+    out = loss(batch)
+    out["loss_codebook"].backward(retain_graph=True)
+    assert pb.plays.free.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in pb.embedding.parameters())
+    pb.zero_grad()
+    out["loss_commitment"].backward(retain_graph=True)
+    assert pb.plays.free.grad is None or pb.plays.free.grad.abs().sum() == 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pb.embedding.parameters())
+    pb.zero_grad()
+    out["loss_vae"].backward()
+    assert all(p.grad is None for p in pb.primitives.parameters())
+
+
+def test_bimodal_playbook_keeps_both_modes_single_gaussian_averages():
+    """Two action modes (+0.8 / -0.8) in the same states: Playbook+BC reproduces both, a Gaussian BC averages."""
+    from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    pb = _playbook(num_plays=4, num_primitives=4)
+    loss = PlaybookLoss(pb, c3=0.0, c4=0.0)
+    opt = torch.optim.Adam(pb.parameters(), 3e-3)
+    for i in range(300):
+        batch = _batch(128, seed=i)
+        out = loss(batch)
+        opt.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        opt.step()
+    pb.eval()
+    # convert: the play of each window, then play BC on (state, play)
+    data = _batch(512, seed=10_000)
+    plays = pb.embedding_module()(data.clone())["play_index"]
+    mode = data["action"][:, 0, 0] > 0
+    # the two modes land on different plays
+    assert set(plays[mode].tolist()).isdisjoint(set(plays[~mode].tolist()))
+    bc = PlayBC(D, 4, hidden=32)
+    bc_loss = PlayBCLoss(bc.td_module())
+    bc_opt = torch.optim.Adam(bc.parameters(), 3e-3)
+    train = TensorDict(observation=data["observation"], play_index=plays, batch_size=[512])
+    for _ in range(200):
+        bc_opt.zero_grad()
+        bc_loss(train)["loss_play_bc"].backward()
+        bc_opt.step()
+    policy = make_playbook_policy(pb, bc.td_module())
+    states = TensorDict(observation=torch.rand(2000, D), batch_size=[2000])
+    with set_exploration_type(ExplorationType.RANDOM):
+        acts = policy(states.clone())["action"][:, 0]
+    near_mode = ((acts - 0.8).abs() < 0.25) | ((acts + 0.8).abs() < 0.25)
+    assert near_mode.float().mean() > 0.8
+    assert 0.25 < (acts > 0).float().mean() < 0.75
+
+    # a single Gaussian (one play, one primitive) fitted to the same data
+    g = _playbook(num_plays=1, num_primitives=1)
+    g_loss = PlaybookLoss(g, c3=0.0, c4=0.0)
+    g_opt = torch.optim.Adam(g.parameters(), 3e-3)
+    for i in range(400):
+        out = g_loss(_batch(128, seed=i))
+        g_opt.zero_grad()
+        out["loss_nll"].backward()
+        g_opt.step()
+    g.eval()
+    td = TensorDict(observation=torch.rand(2000, D), play_weights=torch.ones(2000, 1), batch_size=[2000])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        mean_action = g.composite_actor()(td)["action"][:, 0]
+    assert mean_action.abs().mean() < 0.3  # the average of the modes, which is neither
+    assert (((mean_action - 0.8).abs() < 0.25) | ((mean_action + 0.8).abs() < 0.25)).float().mean() < 0.1
+
+
+def test_conversion_one_play_per_window(tmp_path):
+    from torchrl_playbook.data import load_demonstrations
+    from torchrl_playbook.data.state_play import convert
+    from test_data import _episode, _write
+
+    lengths = [9, 12, 4]
+    path = _write(tmp_path / "d.h5", [_episode(T, obs_dim=D, act_dim=A, seed=i) for i, T in enumerate(lengths)])
+    demos = load_demonstrations(path, min_length=H, drop_short=True)
+    pb = _playbook()
+    pb.eval()
+    sp = convert(pb, demos, scratch_dir=tmp_path / "sp")
+    data = sp.storage[: sp.num_windows]
+    # windows at t = 0, 4 of the 9-step episode, 0, 4, 8 of the 12-step one; the 4-step one fits one
+    assert data["episode"].tolist() == [0, 0, 1, 1, 1, 2]
+    assert data["step_count"].tolist() == [0, 4, 0, 4, 8, 0]
+    assert data["next", "done"].reshape(-1).tolist() == [False, True, False, False, True, True]
+    full = demos.storage[: demos.num_steps]
+    starts = [0, 9, 21]
+    for k in range(sp.num_windows):
+        row = starts[int(data["episode"][k])] + int(data["step_count"][k])
+        td = TensorDict(observation=full["observation"][row : row + 1], action=full["action"][row : row + H][None],
+                        batch_size=[1])
+        assert int(pb.embedding_module()(td)["play_index"]) == int(data["play_index"][k])
+        assert torch.equal(data["next", "observation"][k], full["next", "observation"][row + H - 1])
+
+
+def test_scheduler_holds_plays_for_h_steps():
+    from torchrl_playbook.modules.policy import PlayScheduler
+    from tensordict.nn import TensorDictModule
+
+    pb = _playbook()
+    calls = []
+
+    def logits(obs):
+        calls.append(1)
+        return torch.randn(obs.shape[0], 6)
+
+    sched = PlayScheduler(TensorDictModule(logits, ["observation"], ["play_logits"]), pb.plays, horizon=3)
+    td = TensorDict(observation=torch.rand(2, D), batch_size=[2])
+    seen = []
+    for t in range(7):
+        td = sched(td)
+        seen.append(td["play_index"].clone())
+        td = TensorDict(observation=torch.rand(2, D), play_index=td["next", "play_index"],
+                        play_steps_left=td["next", "play_steps_left"], batch_size=[2])
+    assert len(calls) == 3  # t = 0, 3, 6
+    assert torch.equal(seen[0], seen[1]) and torch.equal(seen[1], seen[2])
+    assert torch.equal(seen[3], seen[4]) and torch.equal(seen[4], seen[5])
