@@ -205,8 +205,12 @@ def make_playbook(cfg: PlaybookTrainConfig, demos):
 
 
 # -- stages --------------------------------------------------------------------------------------------------
-def train_playbook(cfg: PlaybookTrainConfig, demos, run_dir: Path, log=None, progress: bool = True):
-    """Train (or resume) a playbook on ``demos``; returns (playbook, trainer)."""
+def train_playbook(cfg: PlaybookTrainConfig, demos, run_dir: Path, log=None, progress: bool = True,
+                   stop_at: Optional[int] = None):
+    """Train (or resume) a playbook on ``demos``; returns (playbook, trainer).
+
+    ``stop_at`` ends this call early at that step (the checkpoint is kept): training in several sittings.
+    """
     from torchrl_playbook.objectives import PlaybookLoss
     from torchrl_playbook.training import OfflineTrainer
 
@@ -222,8 +226,8 @@ def train_playbook(cfg: PlaybookTrainConfig, demos, run_dir: Path, log=None, pro
 
     trainer = OfflineTrainer("playbook", pb, loss, torch.optim.Adam(pb.parameters(), cfg.lr), rb.sample, cfg.steps,
                              checkpoint=run_dir / "checkpoints" / "playbook.pt", hooks=(reseed,), logger=log,
-                             progress=progress)
-    trainer.run()
+                             progress=progress, checkpoint_every=min(1000, max(1, cfg.steps // 10)))
+    trainer.run(stop_at=stop_at)
     return pb, trainer
 
 

@@ -128,7 +128,7 @@ class OfflineTrainer:
                     for k, v in row.items():
                         self.logger.log_scalar(f"{self.name}/{k}", v, step=self.step)
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
-            if self.checkpoint is not None and (self.step % self.checkpoint_every == 0 or self.step == self.steps):
+            if self.checkpoint is not None and (self.step % self.checkpoint_every == 0 or self.step == end):
                 self.save()
             bar.update(1)
         bar.close()

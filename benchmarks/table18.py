@@ -1,0 +1,260 @@
+"""Table 18 of the paper on our data: BC, CQL, IQL (TorchRL) against Playbook+BC, same data, same evaluation.
+
+    python benchmarks/table18.py                 # PushCube-v1 + LiftPegUpright-v1, 3 seeds, 100 episodes each
+    python benchmarks/table18.py --quick         # a few minutes: 1 seed, short training, 10 episodes
+    python benchmarks/table18.py --tasks PushCube-v1 PullCube-v1 --seeds 0 1 2
+
+Per (method, task, seed) cell the result is cached in ``OUT/cells/``; an interrupted run started again skips
+finished cells. Writes ``OUT/table18.md`` (mean ± std over seeds of the per-seed success rate, with the
+paper's numbers beside ours), ``OUT/episodes.csv`` (every evaluation episode) and ``OUT/table18.png``.
+
+Playbook+BC trains one playbook per seed on all tasks' data (zero-padded states, as in App. K) and one play
+BC per task; the baselines train per task. Every policy is evaluated by the same
+``torchrl_playbook.evaluation.evaluate`` on the same episode seeds.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchrl_playbook.baselines import METHODS, BaselineConfig, make_baseline  # noqa: E402
+from torchrl_playbook.experiment import (  # noqa: E402
+    DataConfig, EvalConfig, PlaybookBCConfig, PlaybookTrainConfig, PlayBCTrainConfig, evaluate_policy,
+    make_demonstrations, make_playbook, run_playbook_bc,
+)
+
+PAPER = {  # Table 18 of the paper: mean ± std over 3 seeds x 100 episodes
+    "PushCube-v1": dict(bc="0.67 ± 0.06", cql="0.57 ± 0.13", iql="0.67 ± 0.04", playbook_bc="0.76 ± 0.04"),
+    "PullCube-v1": dict(bc="0.45 ± 0.11", cql="0.36 ± 0.11", iql="0.43 ± 0.15", playbook_bc="0.58 ± 0.04"),
+    "PokeCube-v1": dict(bc="0.56 ± 0.13", cql="0.41 ± 0.09", iql="0.58 ± 0.09", playbook_bc="0.66 ± 0.10"),
+    "LiftPegUpright-v1": dict(bc="0.30 ± 0.12", cql="0.16 ± 0.03", iql="0.19 ± 0.04", playbook_bc="0.46 ± 0.08"),
+}
+ALL_METHODS = ("bc", "cql", "iql", "playbook_bc")
+
+
+@dataclass
+class Table18Config:
+    """Table 18 benchmark."""
+
+    tasks: tuple[str, ...] = ("PushCube-v1", "LiftPegUpright-v1")
+    """ManiSkill tasks (PullCube-v1 needs its data: python -m torchrl_playbook.data.collect ...)"""
+    data_dir: str = "datasets"
+    """folder of {task}.h5 demonstration files"""
+    methods: tuple[str, ...] = ALL_METHODS
+    """methods to run"""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """training seeds (evaluation seed = training seed)"""
+    episodes: int = 100
+    """evaluation episodes per (method, task, seed)"""
+    out: str = "results"
+    """output folder"""
+    quick: bool = False
+    """a smoke-sized run: 1 seed, short training, 10 episodes (overrides the sizes below)"""
+    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    max_episodes_per_file: Optional[int] = None
+    """read at most this many demonstrations per task"""
+    progress: bool = True
+    """progress bars"""
+
+
+def quick(cfg: Table18Config) -> Table18Config:
+    cfg.seeds = cfg.seeds[:1]
+    cfg.episodes = min(cfg.episodes, 10)
+    cfg.playbook = dataclasses.replace(cfg.playbook, steps=min(cfg.playbook.steps, 400), batch_size=64)
+    cfg.play_bc = dataclasses.replace(cfg.play_bc, steps=min(cfg.play_bc.steps, 300))
+    cfg.baseline = dataclasses.replace(cfg.baseline, steps=min(cfg.baseline.steps, 150))
+    cfg.max_episodes_per_file = cfg.max_episodes_per_file or 300
+    return cfg
+
+
+def cell_path(out: Path, method: str, task: str, seed: int) -> Path:
+    return out / "cells" / f"{method}__{task}__{seed}.json"
+
+
+def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
+    if all(cell_path(out, "playbook_bc", t, seed).exists() for t in cfg.tasks):
+        return
+    run = PlaybookBCConfig(
+        data=DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
+                        max_episodes_per_file=cfg.max_episodes_per_file),
+        playbook=cfg.playbook, play_bc=cfg.play_bc, eval=EvalConfig(episodes=cfg.episodes, seed=seed, video=False),
+        seed=seed, run_dir=str(out / "runs" / f"playbook_bc__{seed}"), progress=cfg.progress,
+    )
+    result = run_playbook_bc(run)
+    for row in result["rows"]:
+        row = dict(row, method="playbook_bc", train_seed=seed)
+        write_cell(cell_path(out, "playbook_bc", row["task"], seed), row)
+
+
+def write_cell(path: Path, row: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(row))
+    tmp.replace(path)
+
+
+def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, seed: int, match_params: int) -> None:
+    from torchrl.data import Bounded
+
+    from torchrl_playbook.training import OfflineTrainer, seed_everything
+
+    path = cell_path(out, method, task, seed)
+    if path.exists():
+        return
+    seed_everything(seed)
+    run_dir = out / "runs" / f"{method}__{task}__{seed}"
+    data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
+    demos = make_demonstrations(data, run_dir, horizon=1)
+    spec = Bounded(-torch.ones(demos.action_dim), torch.ones(demos.action_dim), (demos.action_dim,))
+    baseline = make_baseline(method, cfg.baseline, demos, spec, match_params=match_params)
+    optimizer = torch.optim.Adam(baseline.loss.parameters(), cfg.baseline.lr)
+    trainer = OfflineTrainer(f"{method}_{task}", baseline.loss, baseline.loss_fn(), optimizer,
+                             demos.step_buffer(cfg.baseline.batch_size).sample, cfg.baseline.steps,
+                             checkpoint=run_dir / "checkpoint.pt", hooks=(baseline.hook(),), progress=cfg.progress,
+                             checkpoint_every=max(1, cfg.baseline.steps // 10))
+    t = time.time()
+    trainer.run()
+    train_s = time.time() - t
+    baseline.actor.eval()
+
+    def make_policy(env):
+        from torchrl_playbook.baselines import make_actor
+
+        actor = make_actor(demos.obs_dim, demos.action_dim, baseline.hidden, cfg.baseline.depth, env.action_spec,
+                           demos.obs_loc, demos.obs_scale, tanh=method != "bc")
+        actor.load_state_dict(baseline.actor.state_dict())
+        return actor
+
+    summary = evaluate_policy(make_policy, task, demos.obs_dim, EvalConfig(episodes=cfg.episodes, seed=seed,
+                                                                            video=False), run_dir / "eval",
+                              cfg.progress)
+    write_cell(path, dict(summary, method=method, train_seed=seed, params=baseline.num_params(),
+                          hidden=baseline.hidden, train_s=train_s))
+
+
+def playbook_param_count(cfg: Table18Config) -> int:
+    """Parameters of the playbook every baseline is matched to (built on the first task's data)."""
+    tmp = Path(cfg.out) / "runs" / "param_count"
+    demos = make_demonstrations(DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
+                                           max_episodes_per_file=5), tmp, cfg.playbook.horizon)
+    return sum(p.numel() for p in make_playbook(cfg.playbook, demos).parameters())
+
+
+def write_outputs(cfg: Table18Config, out: Path) -> str:
+    rows = {}
+    for method in cfg.methods:
+        for task in cfg.tasks:
+            for seed in cfg.seeds:
+                p = cell_path(out, method, task, seed)
+                if p.exists():
+                    rows[(method, task, seed)] = json.loads(p.read_text())
+    with open(out / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "task", "seed", "episode", "episode_seed", "success_once", "success_at_end"])
+        for (method, task, seed), r in sorted(rows.items()):
+            for i, (once, end, es) in enumerate(zip(r["success_once_per_episode"], r["success_at_end_per_episode"],
+                                                   r["episode_seeds"])):
+                w.writerow([method, task, seed, i, es, int(once), int(end)])
+    table = table_from_csv(out / "episodes.csv", cfg.methods, cfg.tasks)
+    (out / "table18.md").write_text(table + "\n")
+    bar_chart(out / "episodes.csv", cfg.methods, cfg.tasks, out / "table18.png")
+    return table
+
+
+def _per_seed(csv_path: Path) -> dict:
+    """{(method, task): {seed: success_once rate}} from an episodes CSV."""
+    acc: dict = {}
+    with open(csv_path) as f:
+        for r in csv.DictReader(f):
+            acc.setdefault((r["method"], r["task"]), {}).setdefault(int(r["seed"]), []).append(int(r["success_once"]))
+    return {k: {s: float(np.mean(v)) for s, v in seeds.items()} for k, seeds in acc.items()}
+
+
+def table_from_csv(csv_path: Path, methods=ALL_METHODS, tasks=None) -> str:
+    """The paper's layout: one row per task, one column per method (ours, then the paper's in brackets)."""
+    stats = _per_seed(csv_path)
+    tasks = tasks or sorted({t for _, t in stats})
+    head = "| Task | " + " | ".join(f"{m} (ours) | {m} (paper)" for m in methods) + " |"
+    lines = [head, "| --- |" + " --- | --- |" * len(methods)]
+    for task in tasks:
+        cells = []
+        for m in methods:
+            v = list(stats.get((m, task), {}).values())
+            ours = f"{np.mean(v):.2f} ± {np.std(v):.2f} (n={len(v)})" if v else "–"
+            cells += [ours, PAPER.get(task, {}).get(m, "–")]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bar_chart(csv_path: Path, methods, tasks, png: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        logging.warning("matplotlib is not installed (pip install -e '.[bench]'); no bar chart")
+        return
+    stats = _per_seed(csv_path)
+    fig, ax = plt.subplots(figsize=(2 + 1.6 * len(tasks), 3.2))
+    width = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        means = [np.mean(list(stats.get((m, t), {0: np.nan}).values())) for t in tasks]
+        stds = [np.std(list(stats.get((m, t), {0: np.nan}).values())) for t in tasks]
+        ax.bar(np.arange(len(tasks)) + k * width, means, width, yerr=stds, label=m, capsize=3)
+    ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, tasks)
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    cfg = tyro.cli(Table18Config, args=argv, description=__doc__.split("\n\n")[0])
+    if cfg.quick:
+        cfg = quick(cfg)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    unknown = set(cfg.methods) - set(ALL_METHODS)
+    if unknown:
+        raise SystemExit(f"unknown methods {sorted(unknown)}; known: {', '.join(ALL_METHODS)}")
+    for t in cfg.tasks:
+        if not (Path(cfg.data_dir) / f"{t}.h5").exists():
+            raise SystemExit(f"{Path(cfg.data_dir) / f'{t}.h5'} is missing: python -m torchrl_playbook.data.collect "
+                             f"--task {t} --episodes 1000 --out {Path(cfg.data_dir) / f'{t}.h5'}")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    match = playbook_param_count(cfg)
+    for seed in cfg.seeds:
+        if "playbook_bc" in cfg.methods:
+            run_playbook_cells(cfg, out, seed)
+        for method in cfg.methods:
+            if method in METHODS:
+                for task in cfg.tasks:
+                    run_baseline_cell(cfg, out, method, task, seed, match)
+    table = write_outputs(cfg, out)
+    print(table)
+    print(f"\nplaybook parameters (baselines matched to it): {match}; wall time {time.time() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

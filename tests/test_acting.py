@@ -1,0 +1,118 @@
+"""The playbook policy inside TorchRL collectors on a real ManiSkill env; checkpoints; the main recipe."""
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+
+from torchrl_playbook.envs import ManiSkillEnv
+from torchrl_playbook.modules import Playbook, PlaybookConfig
+from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
+
+from conftest import ROOT
+
+H = 3
+EPISODE = 7
+
+
+def _policy():
+    torch.manual_seed(0)
+    pb = Playbook(PlaybookConfig(obs_dim=35, action_dim=7, horizon=H, num_plays=6, num_primitives=4, hidden=32,
+                                 primitive_hidden=16, ib_hidden=16, action_latent_dim=4, state_latent_dim=4))
+    bc = PlayBC(35, 6, hidden=32)
+    env = ManiSkillEnv("PushCube-v1", max_episode_steps=EPISODE)
+    policy = make_playbook_policy(pb, bc.td_module(), spec=env.action_spec)
+    env.close()
+    return policy
+
+
+def make_env():
+    env = ManiSkillEnv("PushCube-v1", max_episode_steps=EPISODE)
+    return TransformedEnv(env, _policy().make_tensordict_primer())
+
+
+def _check_play_schedule(traj):
+    """Within an episode plays change only every H steps; a new episode starts a new play."""
+    left = traj["next", "play_steps_left"].reshape(-1).tolist()
+    play = traj["play_index"].reshape(-1).tolist()
+    truncated = traj["next", "truncated"].reshape(-1).tolist()
+    t = 0
+    for i in range(len(left)):
+        assert left[i] == (H - 1) - (t % H), (i, left, truncated)
+        if t % H:
+            assert play[i] == play[i - 1]
+        t = 0 if truncated[i] else t + 1
+    assert any(truncated)
+
+
+def test_policy_in_sync_collector():
+    from torchrl.collectors import SyncDataCollector
+
+    collector = SyncDataCollector(make_env, _policy(), frames_per_batch=2 * EPISODE + 3, total_frames=2 * EPISODE + 3)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert (batch["action"].abs() <= 1).all()
+    _check_play_schedule(batch.reshape(-1))
+
+
+def test_policy_in_multisync_collector():
+    from torchrl.collectors import MultiSyncDataCollector
+
+    collector = MultiSyncDataCollector([make_env, make_env], _policy(), frames_per_batch=4 * EPISODE,
+                                       total_frames=4 * EPISODE, cat_results="stack")
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape[0] == 2  # one trajectory per worker process
+    for worker in range(2):
+        _check_play_schedule(batch[worker].reshape(-1))
+
+
+def test_training_resumes_exactly(tmp_path):
+    from torchrl_playbook.data import load_demonstrations
+    from torchrl_playbook.experiment import PlaybookTrainConfig, train_playbook
+    from torchrl_playbook.training import seed_everything
+    from test_data import _episode, _write
+
+    path = _write(tmp_path / "d.h5", [_episode(30, obs_dim=6, seed=i) for i in range(6)])
+    cfg = PlaybookTrainConfig(steps=20, batch_size=16, horizon=5, num_plays=4, num_primitives=3, hidden=16,
+                              primitive_hidden=8, action_latent_dim=3, state_latent_dim=3, reseed_every=7)
+
+    def run(run_dir, stop_at=None):
+        seed_everything(0)
+        demos = load_demonstrations(path, min_length=5, scratch_dir=run_dir / "demos")
+        if stop_at is not None:  # the interrupted run: stops after stop_at steps, its checkpoint on disk
+            train_playbook(cfg, demos, run_dir, progress=False, stop_at=stop_at)
+            seed_everything(123)  # a new process: whatever RNG state it starts with
+            demos = load_demonstrations(path, min_length=5, scratch_dir=run_dir / "demos2")
+        pb, trainer = train_playbook(cfg, demos, run_dir, progress=False)
+        return pb.state_dict(), trainer
+
+    straight, _ = run(tmp_path / "a")
+    resumed, trainer = run(tmp_path / "b", stop_at=9)
+    assert trainer.step == 20 and trainer.history  # it went on from step 9 to the end
+    for k in straight:
+        torch.testing.assert_close(resumed[k], straight[k], rtol=0, atol=0, msg=k)
+
+
+@pytest.mark.slow
+def test_main_recipe_smoke(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "recipes" / "maniskill_bc.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+           "--no-progress"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for task in ("PushCube-v1", "LiftPegUpright-v1"):
+        assert f"| {task} |" in out.stdout
+        result = json.loads((run_dir / "eval" / f"{task}.json").read_text())
+        assert result["episodes"] == 2 and len(result["success_once_per_episode"]) == 2
+        assert (run_dir / "eval" / f"{task}_seed0_ep0.mp4").stat().st_size > 0
+        assert (run_dir / "checkpoints" / f"play_bc_{task}.pt").exists()
+    assert (run_dir / "checkpoints" / "playbook.pt").exists()
+    assert (run_dir / "metrics").exists()
+    # a second run on the same folder resumes: nothing is retrained or re-evaluated, the table is the same
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0
+    table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
+    assert table(again.stdout) == table(out.stdout)

@@ -1,0 +1,100 @@
+"""BC, CQL and IQL from TorchRL on our buffers; the shared evaluation; the Table-18 writer and its resume."""
+import csv
+import json
+import sys
+
+import pytest
+import torch
+from torchrl.data import Bounded
+
+from torchrl_playbook.baselines import BaselineConfig, make_baseline
+from torchrl_playbook.data import load_demonstrations
+from torchrl_playbook.training import OfflineTrainer, seed_everything
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import table18  # noqa: E402
+
+SPEC = Bounded(-torch.ones(7), torch.ones(7), (7,))
+
+
+@pytest.fixture(scope="module")
+def demos(push_demos, tmp_path_factory):
+    return load_demonstrations(push_demos, scratch_dir=tmp_path_factory.mktemp("rb"))
+
+
+@pytest.mark.parametrize("method", ["bc", "cql", "iql"])
+def test_baseline_loss_decreases(method, demos):
+    seed_everything(0)
+    b = make_baseline(method, BaselineConfig(hidden=64, depth=2), demos, SPEC)
+    batch = demos.step_buffer(128).sample()
+    loss_fn = b.loss_fn()
+    keys = [k for k in loss_fn(batch.clone()).keys() if k.startswith("loss_")]
+    first = {k: float(v) for k, v in loss_fn(batch.clone()).items() if k in keys}
+    trainer = OfflineTrainer(method, b.loss, loss_fn, torch.optim.Adam(b.loss.parameters(), 1e-3),
+                             lambda: batch.clone(), 150, hooks=(b.hook(),), progress=False)
+    trainer.run()
+    last = {k: float(v) for k, v in loss_fn(batch.clone()).items() if k in keys}
+    main = {"bc": "loss_bc", "cql": "loss_qvalue", "iql": "loss_qvalue"}[method]
+    assert last[main] < first[main]
+    if method == "bc":
+        assert set(keys) == {"loss_bc"}
+    if method == "cql":
+        assert "loss_actor_bc" not in keys  # TorchRL's warm-up loss is not optimized
+
+
+def test_param_matching(demos):
+    target = 200_000
+    for method in ("bc", "cql", "iql"):
+        b = make_baseline(method, BaselineConfig(), demos, SPEC, match_params=target)
+        assert abs(b.num_params() - target) / target < 0.2
+
+
+def test_baseline_runs_in_shared_evaluation(demos):
+    from torchrl_playbook.envs import ManiSkillEnv
+    from torchrl_playbook.evaluation import evaluate
+
+    b = make_baseline("iql", BaselineConfig(hidden=32, depth=2), demos, SPEC)
+    env = ManiSkillEnv("PushCube-v1", max_episode_steps=5)
+    try:
+        result = evaluate(b.actor, env, 2, seed=3, progress=False)
+    finally:
+        env.close()
+    assert result.episodes == 2 and result.episode_seeds == [300_000, 300_001]
+    assert all(isinstance(s, bool) for s in result.success_once)
+
+
+def _csv(path, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "task", "seed", "episode", "episode_seed", "success_once", "success_at_end"])
+        w.writerows(rows)
+
+
+def test_table_writer_rows(tmp_path):
+    rows = []
+    for seed, rate in [(0, 0.5), (1, 1.0)]:
+        for i in range(4):
+            rows.append(["bc", "PushCube-v1", seed, i, i, int(i < 4 * rate), 0])
+    rows += [["playbook_bc", "PushCube-v1", 0, i, i, 1, 1] for i in range(4)]
+    _csv(tmp_path / "e.csv", rows)
+    table = table18.table_from_csv(tmp_path / "e.csv", methods=("bc", "playbook_bc"), tasks=("PushCube-v1",))
+    lines = table.splitlines()
+    assert len(lines) == 3
+    assert lines[2].startswith("| PushCube-v1 | 0.75 ± 0.25 (n=2) | 0.67 ± 0.06 | 1.00 ± 0.00 (n=1) | 0.76 ± 0.04 |")
+
+
+def test_resume_skips_finished_cells(tmp_path, monkeypatch):
+    cfg = table18.Table18Config(tasks=("PushCube-v1",), methods=("bc",), seeds=(0,), out=str(tmp_path))
+    done = dict(task="PushCube-v1", episodes=1, success_once_per_episode=[True], success_at_end_per_episode=[True],
+                episode_seeds=[0], method="bc", train_seed=0)
+    table18.write_cell(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0), done)
+
+    def boom(*a, **k):
+        raise AssertionError("a finished cell was recomputed")
+
+    monkeypatch.setattr(table18, "make_demonstrations", boom)
+    table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
+    assert "1.00 ± 0.00" in table18.write_outputs(cfg, tmp_path)
+    assert json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text()) == done
