@@ -13,6 +13,11 @@ from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 
 from conftest import ROOT
 
+try:  # TorchRL >= 0.11 names; older releases call them SyncDataCollector / MultiSyncDataCollector
+    from torchrl.collectors import Collector as SyncDataCollector, MultiSyncCollector as MultiSyncDataCollector
+except ImportError:  # pragma: no cover
+    from torchrl.collectors import MultiSyncDataCollector, SyncDataCollector
+
 H = 3
 EPISODE = 7
 
@@ -48,8 +53,6 @@ def _check_play_schedule(traj):
 
 
 def test_policy_in_sync_collector():
-    from torchrl.collectors import SyncDataCollector
-
     collector = SyncDataCollector(make_env, _policy(), frames_per_batch=2 * EPISODE + 3, total_frames=2 * EPISODE + 3)
     batch = next(iter(collector))
     collector.shutdown()
@@ -58,8 +61,6 @@ def test_policy_in_sync_collector():
 
 
 def test_policy_in_multisync_collector():
-    from torchrl.collectors import MultiSyncDataCollector
-
     collector = MultiSyncDataCollector([make_env, make_env], _policy(), frames_per_batch=4 * EPISODE,
                                        total_frames=4 * EPISODE, cat_results="stack")
     batch = next(iter(collector))
