@@ -110,8 +110,18 @@ def test_main_recipe_smoke(tmp_path):
         assert result["episodes"] == 2 and len(result["success_once_per_episode"]) == 2
         assert (run_dir / "eval" / f"{task}_seed0_ep0.mp4").stat().st_size > 0
         assert (run_dir / "checkpoints" / f"play_bc_{task}.pt").exists()
-    assert (run_dir / "checkpoints" / "playbook.pt").exists()
     assert (run_dir / "metrics").exists()
+    # the saved playbook + play BC + config load back into a policy that acts in the env
+    from torchrl_playbook.experiment import load_playbook_bc
+
+    pb, selectors, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
+    trained = torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)["module"]
+    assert all(torch.equal(v, trained[k]) for k, v in pb.state_dict().items())
+    assert tasks == ["PushCube-v1", "LiftPegUpright-v1"] and config["playbook"]["steps"] == 60
+    env = ManiSkillEnv("PushCube-v1", obs_pad_to=pb.config.obs_dim, max_episode_steps=3)
+    rollout = env.rollout(3, make_playbook_policy(pb, selectors["PushCube-v1"].td_module(), spec=env.action_spec))
+    env.close()
+    assert rollout["action"].shape == (1, 3, 7) and (rollout["play_index"] == rollout["play_index"][:, :1]).all()
     # a second run on the same folder resumes: nothing is retrained or re-evaluated, the table is the same
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0

@@ -270,6 +270,33 @@ def evaluate_policy(make_policy, task: str, obs_dim: int, cfg: EvalConfig, out_d
     return summary
 
 
+def load_playbook_bc(path: str | Path):
+    """Load what :func:`run_playbook_bc` saved in ``checkpoints/playbook_bc.pt``.
+
+    Returns ``(playbook, selectors, tasks, config)``: the playbook in eval mode, ``{task: PlayBC}`` and the run's
+    config dict. ``make_playbook_policy(playbook, selectors[task].td_module(), spec)`` then acts.
+    """
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.modules.policy import PlayBC
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such checkpoint (run recipes/maniskill_bc.py first)")
+    state = torch.load(path, weights_only=False)
+    pb = Playbook(PlaybookConfig(**state["playbook_config"]))
+    pb.load_state_dict(state["playbook"])
+    pb.eval()
+    bc_cfg = state["config"]["play_bc"]
+    selectors = {}
+    for task, sd in state["play_bc"].items():
+        num_tasks = len(state["tasks"]) if bc_cfg["task_conditioned"] else 0
+        bc = PlayBC(pb.config.obs_dim, pb.plays.num_plays, num_tasks=num_tasks, hidden=bc_cfg["hidden"],
+                    normalizer=pb.normalizer)
+        bc.load_state_dict(sd)
+        selectors[task] = bc.eval()
+    return pb, selectors, state["tasks"], state["config"]
+
+
 def results_table(rows: list[dict]) -> str:
     lines = ["| task | success_once (mean ± std) | success_at_end (mean ± std) | episodes | wall time (s) |",
              "| --- | --- | --- | --- | --- |"]

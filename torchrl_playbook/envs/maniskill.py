@@ -213,7 +213,7 @@ class ManiSkillEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").to(self._env.device)
+        action = tensordict.get("action").detach().to(self._env.device)  # rollouts outside no_grad
         obs, reward, terminated, _, info = self._env.step(action)
         success = self._col(info.get("success", torch.zeros(self.num_envs, dtype=torch.bool)), torch.bool)
         truncated = self._col(self._env.elapsed_steps >= self.max_episode_steps, torch.bool)
