@@ -221,3 +221,22 @@ def test_shipped_data(task, tmp_path):
     assert gen["kept_success_rate"] == pytest.approx(recorded)
     strategies = {e["strategy"] for e in meta["episodes"]}
     assert len(strategies) >= 2 and strategies == set(gen["per_strategy"])
+
+
+@pytest.mark.parametrize("task", ["PushCube-v1", "PullCube-v1", "LiftPegUpright-v1", "PokeCube-v1"])
+def test_every_expert_strategy_solves_its_task(task):
+    """Each scripted strategy reaches success on at least one of three fixed seeds (real ManiSkill, CPU)."""
+    from torchrl_playbook.data.collect import _make_env, run_episode
+    from torchrl_playbook.data.experts import EXPERTS
+
+    env = _make_env(task)
+    try:
+        for strategy in EXPERTS[task].strategies:
+            outcomes = []
+            for seed in range(3):
+                ep = run_episode(env, task, seed, max_steps=50, hold_steps=0, strategy=strategy)
+                assert ep["meta"]["strategy"] == strategy
+                outcomes.append(ep["meta"]["success"])
+            assert any(outcomes), (task, strategy, outcomes)
+    finally:
+        env.close()

@@ -177,6 +177,11 @@ def resolve_files(files, root: Optional[Path] = None) -> list[Path]:
 def make_logger(cfg: LoggerConfig, run_dir: Path, exp_name: str):
     from torchrl.record.loggers import get_logger
 
+    import importlib.util
+
+    needs = {"wandb": "wandb", "tensorboard": "tensorboard"}.get(cfg.backend)
+    if needs and importlib.util.find_spec(needs) is None:
+        raise ImportError(f"--logger.backend {cfg.backend} needs the {needs!r} package: pip install -e '.[{needs}]'")
     kwargs = {}
     if cfg.backend == "wandb":
         kwargs["wandb_kwargs"] = dict(mode=cfg.wandb_mode, project=cfg.project, dir=str(run_dir))

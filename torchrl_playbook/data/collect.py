@@ -52,12 +52,15 @@ def _make_env(task: str):
     )
 
 
-def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int) -> dict:
-    """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``."""
+def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None) -> dict:
+    """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``.
+
+    ``strategy`` forces one of the expert's strategies (default: drawn from the seed).
+    """
     import torch
 
     obs, _ = env.reset(seed=seed)
-    expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed))
+    expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed), strategy=strategy)
     obs_l, act_l, rew_l, term_l, succ_l = [obs[0].numpy()], [], [], [], []
     first = None
     for t in range(max_steps):

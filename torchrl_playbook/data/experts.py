@@ -188,7 +188,68 @@ class LiftPegUprightExpert(ScriptedExpert):
         return self.move(target, self.grip)
 
 
+class PokeCubeExpert(ScriptedExpert):
+    """Grasp the peg near its tail, lift it clear of the table and poke the cube to the goal with its head.
+
+    The peg stays at yaw 0 and pushes along +x: a flat head against the cube turns the cube flush with it, so
+    the peg and cube end aligned, as success requires. Strategies: ``straight`` comes in behind the cube on
+    its line; ``left`` / ``right`` bring the head in from beside the cube's line (+y or -y) and slide across.
+    """
+
+    strategies = ("straight", "left", "right")
+
+    def __init__(self, env, rng, strategy=None):
+        super().__init__(env, rng, strategy)
+        self.grasp_back = float(rng.uniform(0.06, 0.08))  # grasp point behind the peg's centre
+        self.side = float(rng.uniform(0.05, 0.07))
+        self.noise = float(rng.uniform(0.0, 0.08))
+        self.poke_speed = float(rng.uniform(0.25, 0.4))
+        self.k = 0
+
+    def plan(self) -> np.ndarray:
+        peg = self.env.peg.pose.p[0].cpu().numpy().astype(np.float64)
+        cube = self.env.cube.pose.p[0].cpu().numpy().astype(np.float64)
+        goal = self.env.goal_region.pose.p[0].cpu().numpy().astype(np.float64)
+        head = self.env.peg_head_pos[0].cpu().numpy().astype(np.float64)
+        grasp = peg - np.array([self.grasp_back, 0.0, 0.0])
+        if self.phase == 0:
+            target = grasp + [0.0, 0.0, 0.06]
+            if np.linalg.norm(target[:2] - self.tcp[:2]) < 0.01:
+                self.phase = 1
+            return self.move(target, 1.0)
+        if self.phase == 1:
+            target = grasp.copy()
+            target[2] = 0.022
+            if abs(target[2] - self.tcp[2]) < 0.006:
+                self.phase = 2
+            return self.move(target, 1.0)
+        if self.phase == 2:
+            self.k += 1
+            if self.k >= 3:
+                self.phase = 3
+            return self.move(self.tcp, -1.0)
+        # move the grasp so that the head follows waypoints; tcp - head is fixed while the peg is held
+        offset = self.tcp - head
+        behind = np.array([cube[0] - 0.06, cube[1], 0.03])
+        if self.phase == 3:
+            y = {"straight": 0.0, "left": self.side, "right": -self.side}[self.strategy]
+            waypoint = np.array([cube[0] - 0.05 if y else behind[0], cube[1] + y, 0.035])
+            if np.linalg.norm(waypoint[:2] - head[:2]) < 0.012:
+                self.phase = 4 if y else 5
+            return self.move(waypoint + offset, -1.0)
+        if self.phase == 4:  # slide across onto the cube's line
+            if np.linalg.norm(behind[:2] - head[:2]) < 0.01:
+                self.phase = 5
+            return self.move(behind + offset, -1.0)
+        # poke, slowly (a fast hit spins the cube away): the head to where the cube's face is at the goal
+        target = np.array([goal[0] - 0.025, cube[1], 0.03])
+        action = self.move(target + offset, -1.0)
+        action[:3] = np.clip(action[:3], -self.poke_speed, self.poke_speed)
+        return action
+
+
 EXPERTS: dict[str, type[ScriptedExpert]] = {
+    "PokeCube-v1": PokeCubeExpert,
     "PushCube-v1": PushCubeExpert,
     "PullCube-v1": PullCubeExpert,
     "LiftPegUpright-v1": LiftPegUprightExpert,
