@@ -178,6 +178,8 @@ def test_drop_short(tmp_path):
     path = _write(tmp_path / "s.h5", [_episode(12), _episode(4, seed=1), _episode(11, seed=2)])
     data = load_demonstrations(path, min_length=10, drop_short=True)
     assert data.num_episodes == 2 and data.num_steps == 23
+    # each stored episode still names its source: traj_1 was dropped
+    assert data.episode_sources.tolist() == [[0, 0], [0, 2]]
 
 
 def test_generator_resumes_after_kill(tmp_path):

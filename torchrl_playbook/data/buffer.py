@@ -109,6 +109,8 @@ class Demonstrations:
     action_scale: torch.Tensor
     metadata: list[dict] = field(default_factory=list)
     episode_lengths: Optional[torch.Tensor] = None
+    episode_sources: Optional[torch.Tensor] = None
+    """[num_episodes, 2]: (index into ``files``, ``traj_<i>`` id in that file) of each stored episode"""
 
     def window_buffer(self, horizon: int, batch_size: int, *, prefetch: Optional[int] = None) -> TensorDictReplayBuffer:
         """A replay buffer of H-step windows inside one episode (``sample()`` returns [batch_size] windows)."""
@@ -201,7 +203,8 @@ def load_demonstrations(
         cursor += len(td)
         pending, pending_steps = [], 0
 
-    for f, task in zip(files, file_tasks):
+    sources = []
+    for file_index, (f, task) in enumerate(zip(files, file_tasks)):
         task_id = tasks.index(task)
         for k, ep in enumerate(iter_episodes(f, action_dim=action_dim, min_length=min_length, drop_short=drop_short)):
             if max_episodes_per_file is not None and k >= max_episodes_per_file:
@@ -232,6 +235,7 @@ def load_demonstrations(
                 )
             )
             lengths.append(T)
+            sources.append((file_index, ep.episode_id))
             episode += 1
             pending_steps += T
             if pending_steps >= _CHUNK_STEPS:
@@ -257,4 +261,5 @@ def load_demonstrations(
         action_scale=action_scale,
         metadata=metas,
         episode_lengths=torch.tensor(lengths),
+        episode_sources=torch.tensor(sources),
     )

@@ -1,0 +1,95 @@
+"""Do a trained playbook's plays line up with the strategies that made the demonstrations?
+
+    python benchmarks/plays_vs_strategies.py runs/playbook_bc__0__<time>
+
+Converts the run's demonstrations with its playbook (Appendix C) and, per task, compares the play of each
+window with the episode's ``strategy`` (from the files' JSON, written by ``torchrl_playbook.data.collect``):
+
+* ``nmi_first``: normalized mutual information between the first window's play and the strategy (1: the
+  opening play names the strategy; 0: unrelated);
+* ``purity``: share of windows whose play's most common strategy is their own (chance: the largest strategy's
+  share, printed beside it);
+* ``plays``: plays in use for the task, and how many of them serve more than one strategy (>= 10% of the
+  play's windows each).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchrl_playbook.data.state_play import convert  # noqa: E402
+from torchrl_playbook.experiment import DataConfig, load_playbook_bc, make_demonstrations  # noqa: E402
+
+
+def nmi(x: np.ndarray, y: np.ndarray) -> float:
+    """Normalized mutual information I(x; y) / sqrt(H(x) H(y)) of two label arrays."""
+    _, xi = np.unique(x, return_inverse=True)
+    _, yi = np.unique(y, return_inverse=True)
+    joint = np.zeros((xi.max() + 1, yi.max() + 1))
+    np.add.at(joint, (xi, yi), 1)
+    joint /= joint.sum()
+    px, py = joint.sum(1), joint.sum(0)
+    nz = joint > 0
+    mi = float((joint[nz] * np.log(joint[nz] / np.outer(px, py)[nz])).sum())
+    hx, hy = -(px * np.log(px)).sum(), -(py * np.log(py)).sum()
+    return mi / np.sqrt(hx * hy) if hx > 0 and hy > 0 else 0.0
+
+
+def analyse(run_dir: Path) -> list[dict]:
+    pb, _, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
+    data = config["data"]
+    with tempfile.TemporaryDirectory() as tmp:
+        demos = make_demonstrations(DataConfig(files=tuple(data["files"]), obs_pad_to=data.get("obs_pad_to"),
+                                               max_episodes_per_file=data.get("max_episodes_per_file")),
+                                    Path(tmp), pb.horizon)
+        sp = convert(pb, demos, scratch_dir=Path(tmp) / "state_play")
+        windows = sp.storage[: sp.num_windows]
+        play, episode, task, step = (windows[k].numpy() for k in ("play_index", "episode", "task", "step_count"))
+    strategies = []
+    for file_index, traj in demos.episode_sources.tolist():
+        by_id = {e["episode_id"]: e.get("strategy") for e in demos.metadata[file_index].get("episodes", [])}
+        strategies.append(by_id.get(traj))
+    if any(s is None for s in strategies):
+        raise SystemExit("some episodes have no 'strategy' in their JSON; only our generator's files carry it")
+    strat = np.array(strategies)[episode]
+    rows = []
+    for t, name in enumerate(demos.tasks):
+        m = task == t
+        p, s, first = play[m], strat[m], step[m] == 0
+        majority = {q: max(set(s[p == q]), key=list(s[p == q]).count) for q in np.unique(p)}
+        shared = sum(1 for q in np.unique(p)
+                     if sum(np.mean(s[p == q] == k) >= 0.1 for k in np.unique(s)) > 1)
+        chance = max(np.mean(s == k) for k in np.unique(s))
+        rows.append(dict(task=name, windows=int(m.sum()), nmi_first=nmi(p[first], s[first]),
+                         nmi_all=nmi(p, s), purity=float(np.mean([majority[q] == k for q, k in zip(p, s)])),
+                         chance=float(chance), plays=len(np.unique(p)), shared=shared))
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dir", type=Path, help="a run folder of recipes/maniskill_bc.py (or benchmarks/table18.py)")
+    ap.add_argument("--json", help="also write the rows here")
+    args = ap.parse_args(argv)
+    torch.manual_seed(0)
+    rows = analyse(args.run_dir)
+    print("| task | windows | nmi_first | nmi_all | purity (chance) | plays (multi-strategy) |\n"
+          "| --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['task']} | {r['windows']} | {r['nmi_first']:.2f} | {r['nmi_all']:.2f} | {r['purity']:.2f} "
+              f"({r['chance']:.2f}) | {r['plays']} ({r['shared']}) |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""The data diagnostics of benchmarks/: multi-modality of a demonstration file, plays against strategies."""
+import json
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from torchrl_playbook.data.trajectories import write_episode
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import multimodality  # noqa: E402
+import plays_vs_strategies  # noqa: E402
+
+
+def _fork_file(path, n=40, T=12, seed=0):
+    """Two strategies from the same start states: 'up' moves +x, 'down' moves -x, so states split after step 0."""
+    rng = np.random.default_rng(seed)
+    meta = []
+    with h5py.File(path, "w") as h5:
+        for i in range(n):
+            strategy = "up" if i % 2 else "down"
+            sign = 1.0 if strategy == "up" else -1.0
+            obs = np.zeros((T + 1, 3), np.float32)
+            actions = np.zeros((T, 7), np.float32)
+            actions[:, 0] = sign
+            actions[:, 1:3] = rng.normal(scale=0.01, size=(T, 2))
+            obs[1:, 0] = np.cumsum(actions[:, 0])
+            z = np.zeros(T, bool)
+            write_episode(h5, i, dict(obs=obs, actions=actions, rewards=np.zeros(T, np.float32), terminated=z,
+                                      truncated=np.eye(1, T, T - 1, dtype=bool)[0], success=z))
+            meta.append(dict(episode_id=i, strategy=strategy))
+    path.with_suffix(".json").write_text(json.dumps({"env_info": {"env_id": "PushCube-v1"}, "episodes": meta}))
+    return path
+
+
+def test_multimodality_finds_the_fork(tmp_path):
+    rows = {r["steps"]: r for r in multimodality.analyse(str(_fork_file(tmp_path / "f.h5")), 200, 5, 0)}
+    # step 0: identical start states, opposite actions
+    assert rows["0"]["mixed"] > 0.3 and rows["0"]["gap"] > 10 and rows["0"]["avg_err"] > 5
+    # afterwards the state names the strategy
+    assert rows["3-7"]["mixed"] == 0.0 and rows["3-7"]["avg_err"] == pytest.approx(1.0)
+
+
+def test_multimodality_needs_strategies(tmp_path):
+    path = _fork_file(tmp_path / "f.h5")
+    path.with_suffix(".json").write_text(json.dumps({"env_info": {"env_id": "PushCube-v1"}, "episodes": []}))
+    with pytest.raises(SystemExit, match="no 'strategy'"):
+        multimodality.analyse(str(path), 10, 3, 0)
+
+
+def test_nmi():
+    x = np.array([0, 0, 1, 1, 2, 2])
+    assert plays_vs_strategies.nmi(x, np.array(list("aabbcc"))) == pytest.approx(1.0)
+    assert plays_vs_strategies.nmi(np.array([0, 1, 0, 1]), np.array(list("aabb"))) == pytest.approx(0.0)
+    assert 0 < plays_vs_strategies.nmi(np.array([0, 0, 0, 1]), np.array(list("aabb"))) < 1
