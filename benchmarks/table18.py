@@ -102,6 +102,21 @@ def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
         write_cell(cell_path(out, "playbook_bc", row["task"], seed), row)
 
 
+def check_run_config(run_dir: Path, config: dict) -> None:
+    """Record a cell's config in its run folder; refuse to resume a checkpoint made under another config."""
+    path = run_dir / "config.json"
+    config = json.loads(json.dumps(config))
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != config:
+            diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+            raise SystemExit(f"{run_dir} holds a run with another config (differs in {', '.join(diff)}); delete the "
+                             f"folder or pick another --out")
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(config, indent=1))
+
+
 def write_cell(path: Path, row: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -119,6 +134,8 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
         return
     seed_everything(seed)
     run_dir = out / "runs" / f"{method}__{task}__{seed}"
+    check_run_config(run_dir, dict(method=method, task=task, seed=seed, baseline=dataclasses.asdict(cfg.baseline),
+                                   max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params))
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = make_demonstrations(data, run_dir, horizon=1)
     spec = Bounded(-torch.ones(demos.action_dim), torch.ones(demos.action_dim), (demos.action_dim,))

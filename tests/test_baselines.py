@@ -98,3 +98,10 @@ def test_resume_skips_finished_cells(tmp_path, monkeypatch):
     table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
     assert "1.00 ± 0.00" in table18.write_outputs(cfg, tmp_path)
     assert json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text()) == done
+
+
+def test_cell_refuses_a_checkpoint_of_another_config(tmp_path):
+    table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))
+    table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))  # same: ok
+    with pytest.raises(SystemExit, match="differs in baseline"):
+        table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=3.0)))

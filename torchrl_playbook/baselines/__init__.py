@@ -8,8 +8,11 @@
   (``reward="sparse"`` uses ``("next", "success")``), episodes end at ``("next", "terminated")``.
 
 Hyperparameters follow TorchRL's offline CQL / IQL recipes (lr 3e-4, gamma 0.99, tau 0.005; CQL alpha 1,
-10 random actions, no Lagrange; IQL expectile 0.7, temperature 3), and the MLP width is chosen so that each
-method's trainable parameters match a given count (the playbook's) within a few percent.
+10 random actions, no Lagrange; IQL expectile 0.7) except IQL's temperature: 0.5, the IQL paper's value for
+manipulation data, instead of the recipe's 3 (a locomotion value), with which IQL's advantage weighting left
+7% success on PushCube-v1 where the same actor unweighted reaches 66% (measured, see the README). The MLP
+width is chosen so that each method's trainable parameters match a given count (the playbook's) within a few
+percent.
 """
 from __future__ import annotations
 
@@ -51,8 +54,9 @@ class BaselineConfig:
     """ManiSkill's normalized dense reward, or success as a sparse reward"""
     iql_expectile: float = 0.7
     """IQL expectile"""
-    iql_temperature: float = 3.0
-    """IQL advantage temperature"""
+    iql_temperature: float = 0.5
+    """IQL advantage temperature (inverse, beta): 0.5 is the IQL paper's setting for its manipulation datasets
+    (Franka Kitchen, Adroit); TorchRL's locomotion recipe uses 3, which fails on our data (see the README)"""
     cql_alpha: float = 1.0
     """CQL conservative weight (min_q_weight)"""
 
