@@ -97,6 +97,22 @@ def test_training_resumes_exactly(tmp_path):
         torch.testing.assert_close(resumed[k], straight[k], rtol=0, atol=0, msg=k)
 
 
+def test_dead_plays_are_not_reseeded_after_reseed_until(tmp_path, monkeypatch):
+    from torchrl_playbook.data import load_demonstrations
+    from torchrl_playbook.experiment import PlaybookTrainConfig, train_playbook
+    from torchrl_playbook.modules.plays import PlaySet
+    from test_data import _episode, _write
+
+    calls = []
+    monkeypatch.setattr(PlaySet, "reseed_dead", lambda self, w, *a, **k: calls.append(len(calls)) or 0)
+    path = _write(tmp_path / "d.h5", [_episode(30, obs_dim=6, seed=i) for i in range(4)])
+    cfg = PlaybookTrainConfig(steps=40, batch_size=8, horizon=5, num_plays=4, num_primitives=3, hidden=16,
+                              primitive_hidden=8, action_latent_dim=3, state_latent_dim=3, reseed_every=10,
+                              reseed_until=0.5)
+    train_playbook(cfg, load_demonstrations(path, min_length=5, scratch_dir=tmp_path / "rb"), tmp_path, progress=False)
+    assert len(calls) == 2  # steps 10 and 20; not 30 and 40
+
+
 @pytest.mark.slow
 def test_main_recipe_smoke(tmp_path):
     run_dir = tmp_path / "run"

@@ -74,6 +74,9 @@ class PlaybookTrainConfig:
     """fixed one-hot plays (ablation gamma; needs num_plays == num_primitives)"""
     reseed_every: int = 1000
     """steps between dead-play re-seeding (0: never)"""
+    reseed_until: float = 1.0
+    """fraction of the steps after which dead plays are no longer re-seeded, so the last ones settle (1.0: to the
+    end, as in the measured tables)"""
 
 
 @dataclass
@@ -224,7 +227,7 @@ def train_playbook(cfg: PlaybookTrainConfig, demos, run_dir: Path, log=None, pro
     rb = demos.window_buffer(cfg.horizon, cfg.batch_size)
 
     def reseed(step, batch, _):
-        if cfg.reseed_every and step % cfg.reseed_every == 0:
+        if cfg.reseed_every and step % cfg.reseed_every == 0 and step <= cfg.reseed_until * cfg.steps:
             n = loss.reseed_dead_plays(batch)
             if n:
                 logger.info("step %d: re-seeded %d dead plays", step, n)
