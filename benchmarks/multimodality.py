@@ -31,26 +31,24 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_playbook.data.trajectories import iter_episodes, read_metadata  # noqa: E402
+from torchrl_playbook.data import load_demonstrations, read_metadata  # noqa: E402
 
 PHASES = ((0, 1), (1, 3), (3, 8), (8, 15), (15, 10_000))
 
 
 def load(path: str):
-    meta = read_metadata(path)
-    by_id = {e["episode_id"]: e.get("strategy") for e in meta.get("episodes", [])}
-    obs, act, strat, step, ep = [], [], [], [], []
-    for e in iter_episodes(path):
-        s = by_id.get(e.episode_id)
-        if s is None:
-            raise SystemExit(f"{path}: episode {e.episode_id} has no 'strategy' in the JSON; made by another tool?")
-        n = len(e)
-        obs.append(e.obs[:n])
-        act.append(e.actions)
-        step.append(np.arange(n))
-        strat += [s] * n
-        ep += [e.episode_id] * n
-    return (np.concatenate(obs), np.concatenate(act), np.array(strat), np.concatenate(step), np.array(ep))
+    """Per step of ``path``: observation, action, strategy, step in episode, episode."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        demos = load_demonstrations(path, scratch_dir=tmp)
+        steps = demos.storage[: demos.num_steps]
+        strategies = demos.episode_field("strategy")
+        if any(s is None for s in strategies):
+            raise SystemExit(f"{path}: some episodes have no 'strategy' in the JSON; made by another tool?")
+        ep = steps["episode"].numpy()
+        return (steps["observation"].numpy(), steps["action"].numpy(), np.array(strategies)[ep],
+                steps["step_count"].numpy(), ep)
 
 
 def analyse(path: str, samples: int, k: int, seed: int) -> list[dict]:

@@ -54,10 +54,7 @@ def analyse(run_dir: Path) -> list[dict]:
         sp = convert(pb, demos, scratch_dir=Path(tmp) / "state_play")
         windows = sp.storage[: sp.num_windows]
         play, episode, task, step = (windows[k].numpy() for k in ("play_index", "episode", "task", "step_count"))
-    strategies = []
-    for file_index, traj in demos.episode_sources.tolist():
-        by_id = {e["episode_id"]: e.get("strategy") for e in demos.metadata[file_index].get("episodes", [])}
-        strategies.append(by_id.get(traj))
+    strategies = demos.episode_field("strategy")
     if any(s is None for s in strategies):
         raise SystemExit("some episodes have no 'strategy' in their JSON; only our generator's files carry it")
     strat = np.array(strategies)[episode]

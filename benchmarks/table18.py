@@ -160,7 +160,7 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
 
     summary = evaluate_policy(make_policy, task, demos.obs_dim, EvalConfig(episodes=cfg.episodes, seed=seed,
                                                                             video=False), run_dir / "eval",
-                              cfg.progress)
+                              cfg.progress, demos=demos)
     write_cell(path, dict(summary, method=method, train_seed=seed, params=baseline.num_params(),
                           hidden=baseline.hidden, train_s=train_s))
 

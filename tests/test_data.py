@@ -242,3 +242,32 @@ def test_every_expert_strategy_solves_its_task(task):
             assert any(outcomes), (task, strategy, outcomes)
     finally:
         env.close()
+
+
+def test_episode_fields_and_held_out_evaluation(tmp_path):
+    """Per-episode JSON fields follow the stored episodes across files; evaluation seeds that the data started
+    from are counted (shipped data: ManiSkill seeds 0.. , so eval seed 0 is not held out, eval seed 1 is)."""
+    from torchrl_playbook.evaluation import episode_seeds
+    from torchrl_playbook.experiment import EvalConfig, seen_initial_states
+
+    files = [ROOT / "datasets" / f"{t}.h5" for t in SHIPPED]
+    data = load_demonstrations(files, scratch_dir=tmp_path, max_episodes_per_file=40)
+    metas = [json.loads(f.with_suffix(".json").read_text())["episodes"] for f in files]
+    steps = data.storage[: data.num_steps]
+    strategies = data.episode_field("strategy")
+    assert len(strategies) == data.num_episodes == 80
+    for (f, traj), s in zip(data.episode_sources.tolist(), strategies):
+        assert s == next(e["strategy"] for e in metas[f] if e["episode_id"] == traj)
+    # a stored episode's strategy belongs to the task of its rows
+    lift = data.task_id("LiftPegUpright-v1")
+    lift_eps = set(steps["episode"][steps["task"] == lift].tolist())
+    assert {strategies[i] for i in lift_eps} <= {"far_end", "near_end"}
+    seeds = data.episode_seeds("PushCube-v1")
+    assert seeds == {e["episode_seed"] for e in metas[0][:40]}
+    with pytest.raises(KeyError, match="Nope-v1"):
+        data.episode_seeds("Nope-v1")
+    assert episode_seeds(4, seed=2) == [200_000, 200_001, 200_002, 200_003]
+    assert episode_seeds(3, seed=0, num_envs=2) == [0, 0, 1, 1]
+    assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) == len(seeds & set(range(10)))
+    assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) >= 9
+    assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=1)) == 0

@@ -2,7 +2,9 @@
 
 Episodes run for the environment's full ``max_episode_steps`` (success does not end them) and both
 ``success_once`` (success at any step) and ``success_at_end`` are reported. Episode ``i`` of seed ``s`` is
-reset with ManiSkill seed ``s * 100_000 + i``, so every method meets the same initial states.
+reset with ManiSkill seed ``s * 100_000 + i``, so every method meets the same initial states
+(:func:`episode_seeds`). Demonstrations made with the same ManiSkill seeds start from the same states: compare
+with ``Demonstrations.episode_seeds()`` to evaluate on held-out initial states.
 """
 from __future__ import annotations
 
@@ -64,6 +66,12 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20) -> Pa
     return path
 
 
+def episode_seeds(episodes: int, seed: int = 0, num_envs: int = 1) -> list[int]:
+    """The ManiSkill reset seed of each episode :func:`evaluate` runs (one seed per round of ``num_envs``)."""
+    rounds = math.ceil(episodes / num_envs)
+    return [seed * EPISODE_SEED_STRIDE + r for r in range(rounds) for _ in range(num_envs)]
+
+
 @torch.no_grad()
 def evaluate(
     policy: Callable[[TensorDictBase], TensorDictBase],
@@ -98,8 +106,7 @@ def evaluate(
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     bar = tqdm(total=rounds * num_envs, desc=f"eval {result.task}", unit="ep", disable=not progress, leave=False)
     with set_exploration_type(mode):
-        for r in range(rounds):
-            episode_seed = seed * EPISODE_SEED_STRIDE + r
+        for r, episode_seed in enumerate(episode_seeds(episodes, seed, num_envs)[::num_envs]):
             env.set_seed(episode_seed)
             td = env.reset()
             record = video_dir is not None and r * num_envs < video_episodes

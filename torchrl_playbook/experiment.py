@@ -256,14 +256,33 @@ def train_play_bc(cfg: PlayBCTrainConfig, state_play, obs_dim: int, normalizer, 
     return bc, trainer
 
 
-def evaluate_policy(make_policy, task: str, obs_dim: int, cfg: EvalConfig, out_dir: Path, progress: bool = True):
-    """Evaluate ``make_policy(env)`` on ``task``; results are cached as ``out_dir/{task}.json``."""
+def seen_initial_states(demos, task: str, cfg: EvalConfig) -> int:
+    """How many of the evaluation episodes start from a state (ManiSkill seed) a demonstration of ``task`` started
+    from; warns when there are any, since those episodes are not held out."""
+    from torchrl_playbook.evaluation import episode_seeds
+
+    seen = demos.episode_seeds(task)
+    n = sum(s in seen for s in episode_seeds(cfg.episodes, cfg.seed))
+    if n:
+        logger.warning("%s: %d of the %d evaluation episodes (eval seed %d) start where a demonstration in %s "
+                       "started; they are not held out (generate data with another --seed, or evaluate with "
+                       "another seed)", task, n, cfg.episodes, cfg.seed, ", ".join(map(str, demos.files)))
+    return n
+
+
+def evaluate_policy(make_policy, task: str, obs_dim: int, cfg: EvalConfig, out_dir: Path, progress: bool = True,
+                    demos=None):
+    """Evaluate ``make_policy(env)`` on ``task``; results are cached as ``out_dir/{task}.json``.
+
+    With ``demos`` the summary also counts ``seen_initial_states``: episodes that start where a demonstration did.
+    """
     from torchrl_playbook.envs import ManiSkillEnv
     from torchrl_playbook.evaluation import evaluate
 
     cached = out_dir / f"{task}.json"
     if cached.exists():
         return json.loads(cached.read_text())
+    seen = seen_initial_states(demos, task, cfg) if demos is not None else None
     env = ManiSkillEnv(task, obs_pad_to=obs_dim, render_size=cfg.video_size, max_episode_steps=cfg.max_episode_steps)
     try:
         result = evaluate(make_policy(env), env, cfg.episodes, cfg.seed, video_dir=out_dir if cfg.video else None,
@@ -273,6 +292,8 @@ def evaluate_policy(make_policy, task: str, obs_dim: int, cfg: EvalConfig, out_d
     summary = result.summary()
     summary.update(success_once_per_episode=result.success_once, success_at_end_per_episode=result.success_at_end,
                    episode_seeds=result.episode_seeds, videos=result.videos)
+    if seen is not None:
+        summary["seen_initial_states"] = seen
     out_dir.mkdir(parents=True, exist_ok=True)
     cached.write_text(json.dumps(summary))
     return summary
@@ -305,6 +326,17 @@ def load_playbook_bc(path: str | Path):
     return pb, selectors, state["tasks"], state["config"]
 
 
+def playbook_bc_policy(pb, bc, task_id: int, spec):
+    """The Playbook+BC policy of one task: ``bc`` picks plays, ``pb`` acts (a task-conditioned ``bc`` is told
+    ``task_id``)."""
+    from torchrl_playbook.modules.policy import make_playbook_policy
+
+    policy = make_playbook_policy(pb, bc.td_module(), spec=spec)
+    if bc.num_tasks:
+        return lambda td: policy(td.set("task", torch.full(td.batch_size, task_id)))
+    return policy
+
+
 def results_table(rows: list[dict]) -> str:
     lines = ["| task | success_once (mean ± std) | success_at_end (mean ± std) | episodes | wall time (s) |",
              "| --- | --- | --- | --- | --- |"]
@@ -318,7 +350,6 @@ def results_table(rows: list[dict]) -> str:
 def run_playbook_bc(cfg: PlaybookBCConfig) -> dict:
     """The whole Playbook+BC pipeline; returns per-task evaluation summaries and timings."""
     from torchrl_playbook.data.state_play import convert
-    from torchrl_playbook.modules.policy import make_playbook_policy
     from torchrl_playbook.training import atomic_save, seed_everything
 
     t_start = time.time()
@@ -369,12 +400,10 @@ def run_playbook_bc(cfg: PlaybookBCConfig) -> dict:
         task_id = demos.task_id(task)
 
         def make_policy(env, bc=bc, task_id=task_id):
-            policy = make_playbook_policy(pb, bc.td_module(), spec=env.action_spec)
-            if bc.num_tasks:
-                return lambda td: policy(td.set("task", torch.full(td.batch_size, task_id)))
-            return policy
+            return playbook_bc_policy(pb, bc, task_id, env.action_spec)
 
-        summary = evaluate_policy(make_policy, task, demos.obs_dim, cfg.eval, run_dir / "eval", cfg.progress)
+        summary = evaluate_policy(make_policy, task, demos.obs_dim, cfg.eval, run_dir / "eval", cfg.progress,
+                                  demos=demos)
         rows.append(summary)
         if log is not None:
             log.log_scalar(f"eval/{task}/success_once", summary["success_once"], step=0)

@@ -131,6 +131,23 @@ class Demonstrations:
         except ValueError:
             raise KeyError(f"task {task!r} not in this dataset's tasks {self.tasks}") from None
 
+    def episode_field(self, key: str) -> list:
+        """``key`` of each stored episode's entry in its file's JSON (e.g. ``"strategy"`` or ``"episode_seed"``),
+        in storage order (index with the stored ``"episode"``); None where the JSON has no such entry."""
+        if self.episode_sources is None:
+            raise ValueError("these demonstrations do not record their episodes' sources")
+        by_file = [{e.get("episode_id"): e.get(key) for e in meta.get("episodes", [])} for meta in self.metadata]
+        return [by_file[f].get(traj) for f, traj in self.episode_sources.tolist()]
+
+    def episode_seeds(self, task: Optional[str] = None) -> set[int]:
+        """ManiSkill reset seeds of the stored episodes (of one task's files), from the files' JSON."""
+        if task is not None:
+            self.task_id(task)  # raises for an unknown task
+        file_tasks = [env_id_of(f, m) or f.stem for f, m in zip(self.files, self.metadata)]
+        seeds = self.episode_field("episode_seed")
+        return {s for (f, _), s in zip(self.episode_sources.tolist(), seeds)
+                if s is not None and (task is None or file_tasks[f] == task)}
+
     def success_rate(self, at_end: bool = False) -> float:
         """Share of episodes with a success at any step (ManiSkill's ``success_once``) or at their last step."""
         data = self.storage[: self.num_steps]

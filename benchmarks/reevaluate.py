@@ -1,0 +1,104 @@
+"""Evaluate the trained policies of finished Table-18 cells again, on other episode seeds.
+
+    python benchmarks/reevaluate.py results/shipped --train-seeds 0 --eval-seed 3
+
+``benchmarks/table18.py`` evaluates the policy of training seed s on the episodes of evaluation seed s. This
+loads the policies of the cells in ``OUT/runs`` (baselines: ``checkpoint.pt``; Playbook+BC:
+``checkpoints/playbook_bc.pt``), evaluates them with the same ``evaluate`` on ``--eval-seed``'s episodes and
+prints, per cell, both success rates and how many of each set of episodes start where a demonstration did
+(ManiSkill seed shared with the data: not held out). Results go to ``OUT/reevaluated/``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.table18 import cell_path  # noqa: E402
+from torchrl_playbook.baselines import BaselineConfig, make_baseline  # noqa: E402
+from torchrl_playbook.experiment import (  # noqa: E402
+    DataConfig, EvalConfig, evaluate_policy, load_playbook_bc, make_demonstrations, playbook_bc_policy,
+    seen_initial_states,
+)
+
+
+def baseline_policy_factory(run_dir: Path, cell: dict, demos):
+    """``make_policy(env)`` of a trained baseline cell (its actor, loaded from the run's checkpoint)."""
+    from torchrl.data import Bounded
+
+    method = cell["method"]
+    cfg = BaselineConfig(hidden=cell["hidden"])
+    spec = Bounded(-torch.ones(demos.action_dim), torch.ones(demos.action_dim), (demos.action_dim,))
+    baseline = make_baseline(method, cfg, demos, spec)
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    baseline.loss.load_state_dict(state["module"])
+    actor = baseline.actor.eval()
+    return lambda env: actor
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("out", type=Path, help="a --out folder of benchmarks/table18.py")
+    p.add_argument("--methods", nargs="+", default=["bc", "cql", "iql", "playbook_bc"])
+    p.add_argument("--tasks", nargs="+", default=["PushCube-v1", "LiftPegUpright-v1"])
+    p.add_argument("--train-seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--eval-seed", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--data-dir", default="datasets")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    rows = []
+    for method in args.methods:
+        for task in args.tasks:
+            for seed in args.train_seeds:
+                cp = cell_path(args.out, method, task, seed)
+                if not cp.exists():
+                    continue
+                cell = json.loads(cp.read_text())
+                run_dir = args.out / "runs" / (f"playbook_bc__{seed}" if method == "playbook_bc"
+                                              else f"{method}__{task}__{seed}")
+                eval_cfg = EvalConfig(episodes=args.episodes, seed=args.eval_seed, video=False)
+                scratch = args.out / "reevaluated" / "buffers" / f"{method}__{task}__{seed}"
+                if method == "playbook_bc":
+                    pb, selectors, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
+                    files = tuple(config["data"]["files"])
+                    bc = selectors[task]
+                    make_policy = (lambda env, pb=pb, bc=bc, i=tasks.index(task):
+                                   playbook_bc_policy(pb, bc, i, env.action_spec))
+                    obs_dim = pb.config.obs_dim
+                else:
+                    files = (str(Path(args.data_dir) / f"{task}.h5"),)
+                demos = make_demonstrations(DataConfig(files=files), scratch, horizon=1)
+                if method != "playbook_bc":
+                    make_policy = baseline_policy_factory(run_dir, cell, demos)
+                    obs_dim = demos.obs_dim
+                orig_seen = seen_initial_states(demos, task, EvalConfig(episodes=len(cell["episode_seeds"]),
+                                                                        seed=seed))
+                out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}"
+                new = evaluate_policy(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
+                rows.append(dict(method=method, task=task, train_seed=seed, orig=cell["success_once"],
+                                 orig_seen=orig_seen, orig_n=cell["episodes"], eval_seed=args.eval_seed,
+                                 new=new["success_once"], new_seen=new.get("seen_initial_states"),
+                                 new_n=new["episodes"]))
+    print("| method | task | train seed | success (eval seed = train seed) | seen | "
+          f"success (eval seed {args.eval_seed}) | seen |\n| --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['method']} | {r['task']} | {r['train_seed']} | {r['orig']:.2f} | {r['orig_seen']}/{r['orig_n']} "
+              f"| {r['new']:.2f} | {r['new_seen']}/{r['new_n']} |")
+    if rows:
+        (args.out / "reevaluated" / f"summary_eval{args.eval_seed}.json").write_text(json.dumps(rows, indent=1))
+        diff = np.array([r["new"] - r["orig"] for r in rows])
+        print(f"\nmean change {diff.mean():+.3f} over {len(rows)} cells")
+
+
+if __name__ == "__main__":
+    main()
