@@ -145,9 +145,9 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
                              demos.step_buffer(cfg.baseline.batch_size).sample, cfg.baseline.steps,
                              checkpoint=run_dir / "checkpoint.pt", hooks=(baseline.hook(),), progress=cfg.progress,
                              checkpoint_every=max(1, cfg.baseline.steps // 10))
-    t = time.time()
     trainer.run()
-    train_s = time.time() - t
+    # from the checkpointed log (100-step intervals), so a resumed or already finished run reports its whole training
+    train_s = sum(trainer.log_every / r["steps_per_s"] for r in trainer.history)
     baseline.actor.eval()
 
     def make_policy(env):

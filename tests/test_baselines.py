@@ -61,7 +61,7 @@ def test_baseline_runs_in_shared_evaluation(demos):
         result = evaluate(b.actor, env, 2, seed=3, progress=False)
     finally:
         env.close()
-    assert result.episodes == 2 and result.episode_seeds == [300_000, 300_001]
+    assert result.episodes == 2 and result.episode_seeds == [10**9 + 300_000, 10**9 + 300_001]
     assert all(isinstance(s, bool) for s in result.success_once)
 
 

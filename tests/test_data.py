@@ -245,8 +245,8 @@ def test_every_expert_strategy_solves_its_task(task):
 
 
 def test_episode_fields_and_held_out_evaluation(tmp_path):
-    """Per-episode JSON fields follow the stored episodes across files; evaluation seeds that the data started
-    from are counted (shipped data: ManiSkill seeds 0.. , so eval seed 0 is not held out, eval seed 1 is)."""
+    """Per-episode JSON fields follow the stored episodes across files; evaluation episodes that start where the
+    data started are counted (none for the shipped data, whose ManiSkill seeds start at 0)."""
     from torchrl_playbook.evaluation import episode_seeds
     from torchrl_playbook.experiment import EvalConfig, seen_initial_states
 
@@ -266,8 +266,17 @@ def test_episode_fields_and_held_out_evaluation(tmp_path):
     assert seeds == {e["episode_seed"] for e in metas[0][:40]}
     with pytest.raises(KeyError, match="Nope-v1"):
         data.episode_seeds("Nope-v1")
-    assert episode_seeds(4, seed=2) == [200_000, 200_001, 200_002, 200_003]
-    assert episode_seeds(3, seed=0, num_envs=2) == [0, 0, 1, 1]
-    assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) == len(seeds & set(range(10)))
+    base = 10**9
+    assert episode_seeds(4, seed=2) == [base + 200_000, base + 200_001, base + 200_002, base + 200_003]
+    assert episode_seeds(3, seed=0, num_envs=2) == [base, base, base + 1, base + 1]
+    with pytest.raises(ValueError, match="-1"):
+        episode_seeds(3, seed=-1)
+    for seed in range(3):
+        assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=100, seed=seed)) == 0
+    # a file made from the evaluation's seeds is caught
+    for meta in data.metadata:
+        for e in meta["episodes"]:
+            e["episode_seed"] += base
+    assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) == len(
+        {s + base for s in seeds} & set(episode_seeds(10)))
     assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) >= 9
-    assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=1)) == 0

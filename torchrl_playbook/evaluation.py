@@ -2,9 +2,10 @@
 
 Episodes run for the environment's full ``max_episode_steps`` (success does not end them) and both
 ``success_once`` (success at any step) and ``success_at_end`` are reported. Episode ``i`` of seed ``s`` is
-reset with ManiSkill seed ``s * 100_000 + i``, so every method meets the same initial states
-(:func:`episode_seeds`). Demonstrations made with the same ManiSkill seeds start from the same states: compare
-with ``Demonstrations.episode_seeds()`` to evaluate on held-out initial states.
+reset with ManiSkill seed ``10**9 + s * 100_000 + i`` (:func:`episode_seeds`), so every method meets the same
+initial states, and they are held out from demonstrations generated with seeds below 10**9 (the generator
+starts at 0): an episode reset with a seed a demonstration used would start from that demonstration's state.
+``Demonstrations.episode_seeds()`` gives the data's seeds to check against.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 logger = logging.getLogger(__name__)
 
+EPISODE_SEED_BASE = 10**9
 EPISODE_SEED_STRIDE = 100_000
 
 
@@ -69,7 +71,9 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20) -> Pa
 def episode_seeds(episodes: int, seed: int = 0, num_envs: int = 1) -> list[int]:
     """The ManiSkill reset seed of each episode :func:`evaluate` runs (one seed per round of ``num_envs``)."""
     rounds = math.ceil(episodes / num_envs)
-    return [seed * EPISODE_SEED_STRIDE + r for r in range(rounds) for _ in range(num_envs)]
+    if not 0 <= seed < (2**32 - EPISODE_SEED_BASE) // EPISODE_SEED_STRIDE:
+        raise ValueError(f"evaluation seed {seed} is out of range (0 <= seed < 32,949)")
+    return [EPISODE_SEED_BASE + seed * EPISODE_SEED_STRIDE + r for r in range(rounds) for _ in range(num_envs)]
 
 
 @torch.no_grad()

@@ -8,7 +8,8 @@ episodes exist, the first ``--episodes`` of them (in attempt order, so the resul
 number of workers) are merged into ``OUT`` (``.h5``) and ``OUT.json``, and the parts are removed.
 
 Episode ``i`` of attempt ``j`` uses ManiSkill seed ``seed + j``; the expert's strategy, speed and noise are
-drawn from the same seed, so a file can be regenerated exactly.
+drawn from the same seed, so a file can be regenerated exactly. Keep seeds below 10**9: evaluation episodes
+(``torchrl_playbook.evaluation``) start from seeds 10**9 and up, which keeps them held out from the data.
 """
 from __future__ import annotations
 
@@ -142,7 +143,11 @@ def collect(
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for {task!r}; experts exist for: {', '.join(EXPERTS)}")
     from torchrl_playbook.envs.maniskill import max_episode_steps
+    from torchrl_playbook.evaluation import EPISODE_SEED_BASE
 
+    if seed + 2 * episodes >= EPISODE_SEED_BASE:
+        logger.warning("seeds from %d reach the evaluation's (>= %d): evaluation episodes may start where these "
+                       "demonstrations did", seed, EPISODE_SEED_BASE)
     max_steps = max_steps or max_episode_steps(task)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
