@@ -105,3 +105,30 @@ def test_cell_refuses_a_checkpoint_of_another_config(tmp_path):
     table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))  # same: ok
     with pytest.raises(SystemExit, match="differs in baseline"):
         table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=3.0)))
+
+
+def test_quick_table18_end_to_end(tmp_path, monkeypatch):
+    """`table18.py --quick` (shrunk further: one task, 2 episodes) trains and evaluates all four methods on the
+    shipped data in real ManiSkill, writes every output, and a second run recomputes nothing."""
+    argv = ["--quick", "--tasks", "PushCube-v1", "--episodes", "2", "--max-episodes-per-file", "60",
+            "--data-dir", str(ROOT / "datasets"), "--out", str(tmp_path), "--no-progress"]
+    table18.main(argv)
+    for method in table18.ALL_METHODS:
+        cell = json.loads(table18.cell_path(tmp_path, method, "PushCube-v1", 0).read_text())
+        assert cell["episodes"] == 2 and len(cell["success_once_per_episode"]) == 2
+        assert cell["episode_seeds"] == [10**9, 10**9 + 1]  # the shared evaluation's held-out episodes
+        assert cell["seen_initial_states"] == 0
+        if method != "playbook_bc":
+            assert cell["params"] > 0 and cell["train_s"] > 0
+    lines = (tmp_path / "table18.md").read_text().splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| PushCube-v1 |") and lines[2].count("(n=1)") == 4
+    with open(tmp_path / "episodes.csv") as f:
+        assert len(list(csv.DictReader(f))) == 4 * 2
+    assert (tmp_path / "table18.png").stat().st_size > 0
+
+    def boom(*a, **k):
+        raise AssertionError("a finished cell was recomputed")
+
+    monkeypatch.setattr(table18, "run_playbook_bc", boom)
+    monkeypatch.setattr(table18, "make_baseline", boom)
+    table18.main(argv)
