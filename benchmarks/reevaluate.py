@@ -26,7 +26,6 @@ from benchmarks.table18 import cell_path  # noqa: E402
 from torchrl_playbook.baselines import BaselineConfig, make_baseline  # noqa: E402
 from torchrl_playbook.experiment import (  # noqa: E402
     DataConfig, EvalConfig, evaluate_policy, load_playbook_bc, make_demonstrations, playbook_bc_policy,
-    seen_initial_states,
 )
 
 
@@ -81,8 +80,8 @@ def main(argv=None) -> None:
                 if method != "playbook_bc":
                     make_policy = baseline_policy_factory(run_dir, cell, demos)
                     obs_dim = demos.obs_dim
-                orig_seen = seen_initial_states(demos, task, EvalConfig(episodes=len(cell["episode_seeds"]),
-                                                                        seed=seed))
+                data_seeds = demos.episode_seeds(task)
+                orig_seen = sum(s in data_seeds for s in cell["episode_seeds"])
                 out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}"
                 new = evaluate_policy(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
                 rows.append(dict(method=method, task=task, train_seed=seed, orig=cell["success_once"],
