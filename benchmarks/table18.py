@@ -3,6 +3,7 @@
     python benchmarks/table18.py                 # PushCube-v1 + LiftPegUpright-v1, 3 seeds, 100 episodes each
     python benchmarks/table18.py --quick         # a few minutes: 1 seed, short training, 10 episodes
     python benchmarks/table18.py --tasks PushCube-v1 PullCube-v1 --seeds 0 1 2
+    python benchmarks/table18.py --out results/full --report-only   # only the table, from finished cells
 
 Per (method, task, seed) cell the result is cached in ``OUT/cells/``; an interrupted run started again skips
 finished cells. Writes ``OUT/table18.md`` (mean ± std over seeds of the per-seed success rate, with the
@@ -71,6 +72,8 @@ class Table18Config:
     """read at most this many demonstrations per task"""
     progress: bool = True
     """progress bars"""
+    report_only: bool = False
+    """train and evaluate nothing: write the outputs from the finished cells (missing cells are left out)"""
 
 
 def quick(cfg: Table18Config) -> Table18Config:
@@ -261,7 +264,7 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     match = playbook_param_count(cfg)
-    for seed in cfg.seeds:
+    for seed in () if cfg.report_only else cfg.seeds:
         if "playbook_bc" in cfg.methods:
             run_playbook_cells(cfg, out, seed)
         for method in cfg.methods:

@@ -108,9 +108,10 @@ def test_cell_refuses_a_checkpoint_of_another_config(tmp_path):
 
 
 def test_quick_table18_end_to_end(tmp_path, monkeypatch):
-    """`table18.py --quick` (shrunk further: one task, 2 episodes) trains and evaluates all four methods on the
+    """`table18.py --quick` (shrunk further: one task, a few dozen steps, 2 episodes) trains and evaluates all four methods on the
     shipped data in real ManiSkill, writes every output, and a second run recomputes nothing."""
     argv = ["--quick", "--tasks", "PushCube-v1", "--episodes", "2", "--max-episodes-per-file", "60",
+            "--baseline.steps", "30", "--playbook.steps", "60", "--play-bc.steps", "60",
             "--data-dir", str(ROOT / "datasets"), "--out", str(tmp_path), "--no-progress"]
     table18.main(argv)
     for method in table18.ALL_METHODS:
@@ -132,3 +133,7 @@ def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setattr(table18, "run_playbook_bc", boom)
     monkeypatch.setattr(table18, "make_baseline", boom)
     table18.main(argv)
+    table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).unlink()
+    table18.main(argv + ["--report-only"])  # the missing cell is left out, not recomputed
+    row = (tmp_path / "table18.md").read_text().splitlines()[2]
+    assert row.count("(n=1)") == 3 and row.startswith("| PushCube-v1 | – |")
