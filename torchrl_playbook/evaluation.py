@@ -71,8 +71,9 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20) -> Pa
 def episode_seeds(episodes: int, seed: int = 0, num_envs: int = 1) -> list[int]:
     """The ManiSkill reset seed of each episode :func:`evaluate` runs (one seed per round of ``num_envs``)."""
     rounds = math.ceil(episodes / num_envs)
-    if not 0 <= seed < (2**32 - EPISODE_SEED_BASE) // EPISODE_SEED_STRIDE:
-        raise ValueError(f"evaluation seed {seed} is out of range (0 <= seed < 32,949)")
+    limit = (2**32 - EPISODE_SEED_BASE) // EPISODE_SEED_STRIDE  # ManiSkill seeds are uint32
+    if not 0 <= seed < limit:
+        raise ValueError(f"evaluation seed {seed} is out of range (0 <= seed < {limit})")
     return [EPISODE_SEED_BASE + seed * EPISODE_SEED_STRIDE + r for r in range(rounds) for _ in range(num_envs)]
 
 
