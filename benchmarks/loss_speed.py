@@ -30,9 +30,8 @@ def main() -> None:
     args = p.parse_args()
 
     import torch
-    from torchrl.data import Bounded
 
-    from torchrl_playbook.baselines import BaselineConfig, make_baseline
+    from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
     from torchrl_playbook.experiment import DataConfig, PlaybookTrainConfig, make_demonstrations, make_playbook
     from torchrl_playbook.objectives import PlaybookLoss
     from torchrl_playbook.training import OfflineTrainer
@@ -43,7 +42,7 @@ def main() -> None:
     pcfg = PlaybookTrainConfig()
     demos = make_demonstrations(DataConfig(files=(args.data,), max_episodes_per_file=args.max_episodes), tmp,
                                 horizon=pcfg.horizon)
-    spec = Bounded(-torch.ones(demos.action_dim), torch.ones(demos.action_dim), (demos.action_dim,))
+    spec = action_spec(demos.action_dim)
     match = sum(p.numel() for p in make_playbook(pcfg, demos).parameters())
     bcfg = BaselineConfig()
 

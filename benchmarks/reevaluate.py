@@ -23,24 +23,35 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.table18 import cell_path  # noqa: E402
-from torchrl_playbook.baselines import BaselineConfig, make_baseline  # noqa: E402
+from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline  # noqa: E402
 from torchrl_playbook.experiment import (  # noqa: E402
     DataConfig, EvalConfig, evaluate_policy, load_playbook_bc, make_demonstrations, playbook_bc_policy,
 )
 
 
-def baseline_policy_factory(run_dir: Path, cell: dict, demos):
-    """``make_policy(env)`` of a trained baseline cell (its actor, loaded from the run's checkpoint)."""
-    from torchrl.data import Bounded
+def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_dir: str, demos_cache: dict):
+    """``(make_policy, obs_dim, demos)`` of a finished cell: its trained policy, loaded from the run's checkpoint,
+    and the demonstrations it was trained on (shared through ``demos_cache``: a playbook's data, all tasks'
+    files, is loaded once for all its tasks)."""
 
-    method = cell["method"]
-    cfg = BaselineConfig(hidden=cell["hidden"])
-    spec = Bounded(-torch.ones(demos.action_dim), torch.ones(demos.action_dim), (demos.action_dim,))
-    baseline = make_baseline(method, cfg, demos, spec)
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    def demonstrations(files: tuple[str, ...]):
+        if files not in demos_cache:
+            scratch = out / "reevaluated" / "buffers" / str(len(demos_cache))
+            demos_cache[files] = make_demonstrations(DataConfig(files=files), scratch, horizon=1)
+        return demos_cache[files]
+
+    if method == "playbook_bc":
+        pb, selectors, tasks, config = load_playbook_bc(out / "runs" / f"playbook_bc__{seed}" / "checkpoints"
+                                                        / "playbook_bc.pt")
+        bc, task_id = selectors[task], tasks.index(task)
+        return ((lambda env: playbook_bc_policy(pb, bc, task_id, env.action_spec)), pb.config.obs_dim,
+                demonstrations(tuple(config["data"]["files"])))
+    demos = demonstrations((str(Path(data_dir) / f"{task}.h5"),))
+    baseline = make_baseline(method, BaselineConfig(hidden=cell["hidden"]), demos, action_spec(demos.action_dim))
+    state = torch.load(out / "runs" / f"{method}__{task}__{seed}" / "checkpoint.pt", weights_only=False)
     baseline.loss.load_state_dict(state["module"])
     actor = baseline.actor.eval()
-    return lambda env: actor
+    return (lambda env: actor), demos.obs_dim, demos
 
 
 def main(argv=None) -> None:
@@ -55,7 +66,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    rows = []
+    rows, cache = [], {}
     for method in args.methods:
         for task in args.tasks:
             for seed in args.train_seeds:
@@ -63,23 +74,8 @@ def main(argv=None) -> None:
                 if not cp.exists():
                     continue
                 cell = json.loads(cp.read_text())
-                run_dir = args.out / "runs" / (f"playbook_bc__{seed}" if method == "playbook_bc"
-                                              else f"{method}__{task}__{seed}")
+                make_policy, obs_dim, demos = cell_policy(args.out, method, task, seed, cell, args.data_dir, cache)
                 eval_cfg = EvalConfig(episodes=args.episodes, seed=args.eval_seed, video=False)
-                scratch = args.out / "reevaluated" / "buffers" / f"{method}__{task}__{seed}"
-                if method == "playbook_bc":
-                    pb, selectors, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
-                    files = tuple(config["data"]["files"])
-                    bc = selectors[task]
-                    make_policy = (lambda env, pb=pb, bc=bc, i=tasks.index(task):
-                                   playbook_bc_policy(pb, bc, i, env.action_spec))
-                    obs_dim = pb.config.obs_dim
-                else:
-                    files = (str(Path(args.data_dir) / f"{task}.h5"),)
-                demos = make_demonstrations(DataConfig(files=files), scratch, horizon=1)
-                if method != "playbook_bc":
-                    make_policy = baseline_policy_factory(run_dir, cell, demos)
-                    obs_dim = demos.obs_dim
                 data_seeds = demos.episode_seeds(task)
                 orig_seen = sum(s in data_seeds for s in cell["episode_seeds"])
                 out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}"

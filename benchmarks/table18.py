@@ -32,7 +32,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_playbook.baselines import METHODS, BaselineConfig, make_baseline  # noqa: E402
+from torchrl_playbook.baselines import METHODS, BaselineConfig, action_spec, make_baseline  # noqa: E402
 from torchrl_playbook.experiment import (  # noqa: E402
     DataConfig, EvalConfig, PlaybookBCConfig, PlaybookTrainConfig, PlayBCTrainConfig, evaluate_policy,
     make_demonstrations, make_playbook, run_playbook_bc,
@@ -128,7 +128,6 @@ def write_cell(path: Path, row: dict) -> None:
 
 
 def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, seed: int, match_params: int) -> None:
-    from torchrl.data import Bounded
 
     from torchrl_playbook.training import OfflineTrainer, seed_everything
 
@@ -141,7 +140,7 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
                                    max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params))
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = make_demonstrations(data, run_dir, horizon=1)
-    spec = Bounded(-torch.ones(demos.action_dim), torch.ones(demos.action_dim), (demos.action_dim,))
+    spec = action_spec(demos.action_dim)
     baseline = make_baseline(method, cfg.baseline, demos, spec, match_params=match_params)
     optimizer = torch.optim.Adam(baseline.loss.parameters(), cfg.baseline.lr)
     trainer = OfflineTrainer(f"{method}_{task}", baseline.loss, baseline.loss_fn(), optimizer,
@@ -176,14 +175,22 @@ def playbook_param_count(cfg: Table18Config) -> int:
     return sum(p.numel() for p in make_playbook(cfg.playbook, demos).parameters())
 
 
-def write_outputs(cfg: Table18Config, out: Path) -> str:
+def finished_cells(out: Path) -> dict:
+    """{(method, task, seed): cell} for every finished cell in ``OUT/cells``."""
     rows = {}
-    for method in cfg.methods:
-        for task in cfg.tasks:
-            for seed in cfg.seeds:
-                p = cell_path(out, method, task, seed)
-                if p.exists():
-                    rows[(method, task, seed)] = json.loads(p.read_text())
+    for p in sorted((out / "cells").glob("*__*__*.json")):
+        method, task, seed = p.stem.split("__")
+        if method in ALL_METHODS:
+            rows[(method, task, int(seed))] = json.loads(p.read_text())
+    return rows
+
+
+def write_outputs(cfg: Table18Config, out: Path) -> str:
+    """Writes the table, CSV and chart from every finished cell in OUT, not only this run's: a run of one method
+    or one task (e.g. ``--methods cql``) adds its column to the folder's table instead of replacing the table."""
+    rows = finished_cells(out)
+    methods = [m for m in ALL_METHODS if m in cfg.methods or any(k[0] == m for k in rows)]
+    tasks = list(cfg.tasks) + sorted({k[1] for k in rows} - set(cfg.tasks))
     with open(out / "episodes.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "task", "seed", "episode", "episode_seed", "success_once", "success_at_end"])
@@ -191,9 +198,9 @@ def write_outputs(cfg: Table18Config, out: Path) -> str:
             for i, (once, end, es) in enumerate(zip(r["success_once_per_episode"], r["success_at_end_per_episode"],
                                                    r["episode_seeds"])):
                 w.writerow([method, task, seed, i, es, int(once), int(end)])
-    table = table_from_csv(out / "episodes.csv", cfg.methods, cfg.tasks)
+    table = table_from_csv(out / "episodes.csv", methods, tasks)
     (out / "table18.md").write_text(table + "\n")
-    bar_chart(out / "episodes.csv", cfg.methods, cfg.tasks, out / "table18.png")
+    bar_chart(out / "episodes.csv", methods, tasks, out / "table18.png")
     return table
 
 

@@ -100,6 +100,26 @@ def test_resume_skips_finished_cells(tmp_path, monkeypatch):
     assert json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text()) == done
 
 
+def test_outputs_keep_the_cells_of_other_runs(tmp_path):
+    """A run of one method on one task (``--methods cql --tasks LiftPegUpright-v1``) adds to the folder's table:
+    cells that other runs finished keep their rows and columns, in the paper's method order."""
+    def cell(method, task, outcomes):
+        table18.write_cell(table18.cell_path(tmp_path, method, task, 0), dict(
+            task=task, episodes=len(outcomes), success_once_per_episode=outcomes, method=method, train_seed=0,
+            success_at_end_per_episode=outcomes, episode_seeds=list(range(len(outcomes)))))
+
+    cell("bc", "PushCube-v1", [True, False])
+    cell("playbook_bc", "PushCube-v1", [True, True])
+    cell("cql", "LiftPegUpright-v1", [False, False, False, True])
+    cfg = table18.Table18Config(tasks=("LiftPegUpright-v1",), methods=("cql",), seeds=(0,), out=str(tmp_path))
+    lines = table18.write_outputs(cfg, tmp_path).splitlines()
+    assert lines[0].startswith("| Task | bc (ours) | bc (paper) | cql (ours) | cql (paper) | playbook_bc (ours)")
+    assert lines[2].startswith("| LiftPegUpright-v1 | – | 0.30 ± 0.12 | 0.25 ± 0.00 (n=1) |")
+    assert lines[3].startswith("| PushCube-v1 | 0.50 ± 0.00 (n=1) | 0.67 ± 0.06 | – | 0.57 ± 0.13 | 1.00 ± 0.00")
+    with open(tmp_path / "episodes.csv") as f:
+        assert len(list(csv.DictReader(f))) == 8
+
+
 def test_cell_refuses_a_checkpoint_of_another_config(tmp_path):
     table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))
     table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))  # same: ok

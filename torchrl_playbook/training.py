@@ -59,13 +59,17 @@ class OfflineTrainer:
         checkpoint: file of the checkpoint; when it exists the run resumes from it.
         hooks: ``hook(step, batch, loss_td)`` called after every step (e.g. dead-play reseeding, target updates).
         logger: a TorchRL logger (``torchrl.record.loggers``) or None.
+        flush_denormal: flush subnormal floats to zero while training (CPU): on x86 CPUs arithmetic on subnormals
+            is many times slower, and CQL's loss produces them after a few hundred steps (0.37 s per step
+            becomes 1.7 s on one thread; ``python benchmarks/loss_speed.py --methods cql --steps 400``).
     """
 
     def __init__(self, name: str, module: nn.Module, loss_fn: Callable[[TensorDictBase], TensorDictBase],
                  optimizer: torch.optim.Optimizer, sample: Callable[[], TensorDictBase], steps: int, *,
                  checkpoint: Optional[str | os.PathLike] = None, checkpoint_every: int = 1000,
                  log_every: int = 100, grad_clip: Optional[float] = 10.0, hooks: tuple = (), logger=None,
-                 progress: bool = True):
+                 progress: bool = True, flush_denormal: bool = True):
+        self.flush_denormal = flush_denormal
         self.name, self.module, self.loss_fn, self.optimizer = name, module, loss_fn, optimizer
         self.sample, self.steps = sample, steps
         self.checkpoint = Path(checkpoint) if checkpoint else None
@@ -105,6 +109,17 @@ class OfflineTrainer:
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         bar = tqdm(total=self.steps, initial=self.step, desc=self.name, disable=not self.progress, leave=False,
                    dynamic_ncols=True)
+        if self.flush_denormal:
+            torch.set_flush_denormal(True)
+        try:
+            self._loop(end, params, bar)
+        finally:
+            if self.flush_denormal:
+                torch.set_flush_denormal(False)  # torch's default; it has no getter to restore another state
+            bar.close()
+        return self.history
+
+    def _loop(self, end: int, params: list, bar) -> None:
         t0 = time.time()
         while self.step < end:
             batch = self.sample()
@@ -131,5 +146,3 @@ class OfflineTrainer:
             if self.checkpoint is not None and (self.step % self.checkpoint_every == 0 or self.step == end):
                 self.save()
             bar.update(1)
-        bar.close()
-        return self.history

@@ -24,12 +24,19 @@ from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.data import Bounded
 from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, SoftUpdate
 
 from torchrl_playbook.modules.playbook import Normalizer
 
 METHODS = ("bc", "cql", "iql")
 ACTION_EPS = 1e-3
+
+
+def action_spec(action_dim: int) -> Bounded:
+    """The action spec of ManiSkill's normalized controllers, [-1, 1] per dimension (what the demonstration
+    files' actions and the environments' ``action_spec`` use)."""
+    return Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
 
 
 @dataclass

@@ -111,6 +111,8 @@ class Demonstrations:
     episode_lengths: Optional[torch.Tensor] = None
     episode_sources: Optional[torch.Tensor] = None
     """[num_episodes, 2]: (index into ``files``, ``traj_<i>`` id in that file) of each stored episode"""
+    file_tasks: list[str] = field(default_factory=list)
+    """the task of each of ``files``"""
 
     def window_buffer(self, horizon: int, batch_size: int, *, prefetch: Optional[int] = None) -> TensorDictReplayBuffer:
         """A replay buffer of H-step windows inside one episode (``sample()`` returns [batch_size] windows)."""
@@ -143,10 +145,9 @@ class Demonstrations:
         """ManiSkill reset seeds of the stored episodes (of one task's files), from the files' JSON."""
         if task is not None:
             self.task_id(task)  # raises for an unknown task
-        file_tasks = [env_id_of(f, m) or f.stem for f, m in zip(self.files, self.metadata)]
         seeds = self.episode_field("episode_seed")
         return {s for (f, _), s in zip(self.episode_sources.tolist(), seeds)
-                if s is not None and (task is None or file_tasks[f] == task)}
+                if s is not None and (task is None or self.file_tasks[f] == task)}
 
     def success_rate(self, at_end: bool = False) -> float:
         """Share of episodes with a success at any step (ManiSkill's ``success_once``) or at their last step."""
@@ -279,4 +280,5 @@ def load_demonstrations(
         metadata=metas,
         episode_lengths=torch.tensor(lengths),
         episode_sources=torch.tensor(sources),
+        file_tasks=file_tasks,
     )
