@@ -6,6 +6,11 @@
 Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
 parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
 ``--warmup`` untimed ones. Prints ms per step, the ratio to BC's, and the hours 10,000 steps would take.
+
+    python benchmarks/loss_speed.py --methods cql --threads 1 --warmup 300 --steps 50 [--no-flush-denormal]
+
+shows why the trainer flushes subnormal floats: without it CQL's steps get several times slower once its
+networks produce subnormals (after a few hundred steps, so a short warm-up hides it).
 """
 from __future__ import annotations
 
@@ -27,6 +32,9 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--max-episodes", type=int, default=200)
+    p.add_argument("--no-flush-denormal", action="store_true",
+                   help="keep subnormal floats (the trainer flushes them; CQL slows down 4-5x after ~200 steps "
+                        "without it: compare with --warmup 300)")
     args = p.parse_args()
 
     import torch
@@ -61,7 +69,8 @@ def main() -> None:
         module, loss_fn, sample, hooks, params = build(method)
         opt = torch.optim.Adam([q for q in module.parameters() if q.requires_grad], 3e-4)
         trainer = OfflineTrainer(method, module, loss_fn, opt, sample, args.warmup + args.steps, hooks=hooks,
-                                 progress=False, log_every=10**9)
+                                 progress=False, log_every=10**9,
+                                 flush_denormal=not args.no_flush_denormal)
         trainer.run(stop_at=args.warmup)
         t = time.perf_counter()
         trainer.run()

@@ -97,6 +97,27 @@ def test_training_resumes_exactly(tmp_path):
         torch.testing.assert_close(resumed[k], straight[k], rtol=0, atol=0, msg=k)
 
 
+def test_trainer_flushes_subnormals_only_while_training():
+    """Subnormal floats are zero inside the training loop (they made CQL 4-5x slower on CPU) and are back after."""
+    from tensordict import TensorDict
+    from torchrl_playbook.training import OfflineTrainer
+
+    tiny = torch.tensor(1e-39)  # subnormal in float32
+    seen = []
+    w = torch.nn.Parameter(torch.ones(()))
+
+    def loss_fn(batch):
+        seen.append(float(tiny * 1.0))
+        return TensorDict({"loss_w": (w - 1) ** 2}, [])
+
+    for flush in (True, False):
+        seen.clear()
+        OfflineTrainer("t", torch.nn.ParameterList([w]), loss_fn, torch.optim.SGD([w], 0.1), lambda: None, 2,
+                       progress=False, flush_denormal=flush).run()
+        assert seen == ([0.0, 0.0] if flush else [float(tiny), float(tiny)])
+        assert float(tiny * 1.0) > 0
+
+
 def test_dead_plays_are_not_reseeded_after_reseed_until(tmp_path, monkeypatch):
     from torchrl_playbook.data import load_demonstrations
     from torchrl_playbook.experiment import PlaybookTrainConfig, train_playbook
