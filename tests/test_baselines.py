@@ -41,7 +41,34 @@ def test_baseline_loss_decreases(method, demos):
     if method == "bc":
         assert set(keys) == {"loss_bc"}
     if method == "cql":
-        assert "loss_actor_bc" not in keys  # TorchRL's warm-up loss is not optimized
+        assert "loss_actor_bc" not in keys and "loss_alpha_prime" in keys  # one actor loss; the Lagrange weight
+
+
+def test_cql_actor_clones_behaviour_first_then_follows_q(demos):
+    """TorchRL's recipe trains CQL's actor by BC for its first steps (policy_eval_start); the switch step is
+    checkpointed with the loss, so a resumed run switches at the same step."""
+    b = make_baseline("cql", BaselineConfig(hidden=32, depth=2, steps=10, cql_bc_fraction=0.3), demos, SPEC)
+    assert b.bc_steps == 3
+    batch, fn, hook = demos.step_buffer(64).sample(), b.loss_fn(), b.hook()
+
+    def actor_losses():
+        torch.manual_seed(1)
+        used = float(fn(batch.clone())["loss_actor"])
+        torch.manual_seed(1)
+        both = b.loss(b.prepare(batch.clone()))
+        return used, float(both["loss_actor_bc"]), float(both["loss_actor"])
+
+    for step in range(b.bc_steps):
+        used, bc, q = actor_losses()
+        assert used == bc != q, step
+        hook(step + 1, batch, None)
+    used, bc, q = actor_losses()
+    assert used == q != bc
+    state = b.loss.state_dict()
+    assert int(state["steps_done"]) == 3
+    resumed = make_baseline("cql", BaselineConfig(hidden=32, depth=2, steps=10, cql_bc_fraction=0.3), demos, SPEC)
+    resumed.loss.load_state_dict(state)
+    assert int(resumed.loss.steps_done) == 3
 
 
 def test_param_matching(demos):

@@ -7,8 +7,10 @@
   Rewards: ManiSkill's normalized dense reward, ``("next", "reward")`` of the demonstration files
   (``reward="sparse"`` uses ``("next", "success")``), episodes end at ``("next", "terminated")``.
 
-Hyperparameters follow TorchRL's offline CQL / IQL recipes (lr 3e-4, gamma 0.99, tau 0.005; CQL alpha 1,
-10 random actions, no Lagrange; IQL expectile 0.7) except IQL's temperature: 0.5, the IQL paper's value for
+Hyperparameters follow TorchRL's offline CQL / IQL recipes (``sota-implementations/{cql,iql}/offline_config.yaml``:
+lr 3e-4, gamma 0.99, tau 0.005; CQL: min_q_weight 1, 10 random actions, temperature 1, Lagrange with threshold 5,
+stochastic backup, L2 TD loss, and the actor trained by behaviour cloning for the first 40% of the steps, as the
+recipe's ``policy_eval_start`` 40k of 100k; IQL expectile 0.7) except IQL's temperature: 0.5, the IQL paper's value for
 manipulation data, instead of the recipe's 3 (a locomotion value), with which IQL's advantage weighting left
 7% success on PushCube-v1 where the same actor unweighted reaches 66% (measured, see the README). The MLP
 width is chosen so that each method's trainable parameters match a given count (the playbook's) within a few
@@ -66,6 +68,10 @@ class BaselineConfig:
     (Franka Kitchen, Adroit); TorchRL's locomotion recipe uses 3, which fails on our data (see the README)"""
     cql_alpha: float = 1.0
     """CQL conservative weight (min_q_weight)"""
+    cql_lagrange_thresh: float = 5.0
+    """CQL Lagrange threshold (tau of the CQL paper); <= 0: no Lagrange, the fixed weight cql_alpha"""
+    cql_bc_fraction: float = 0.4
+    """share of the steps in which CQL's actor is trained by behaviour cloning (TorchRL's policy_eval_start)"""
 
 
 class _Obs(nn.Module):
@@ -117,8 +123,13 @@ class Baseline:
             self.loss = BCLoss(self.actor)
         elif method == "cql":
             q = make_qvalue(obs_dim, action_dim, hidden, d, obs_loc, obs_scale)
-            self.loss = CQLLoss(self.actor, q, action_spec=spec, min_q_weight=cfg.cql_alpha, num_random=10,
-                                with_lagrange=False, temperature=1.0, alpha_init=1.0)
+            lagrange = cfg.cql_lagrange_thresh > 0
+            self.loss = CQLLoss(self.actor, q, action_spec=spec, loss_function="l2", min_q_weight=cfg.cql_alpha,
+                                num_random=10, temperature=1.0, alpha_init=1.0, deterministic_backup=False,
+                                with_lagrange=lagrange, lagrange_thresh=cfg.cql_lagrange_thresh if lagrange else 0.0)
+            # steps done, checkpointed with the loss, so a resumed run switches from BC at the same step
+            self.loss.register_buffer("steps_done", torch.zeros((), dtype=torch.long))
+            self.bc_steps = round(cfg.cql_bc_fraction * cfg.steps)
         else:
             q = make_qvalue(obs_dim, action_dim, hidden, d, obs_loc, obs_scale)
             v = make_value(obs_dim, hidden, d, obs_loc, obs_scale)
@@ -141,8 +152,12 @@ class Baseline:
     def loss_fn(self) -> Callable[[TensorDictBase], TensorDictBase]:
         def fn(batch):
             out = self.loss(self.prepare(batch))
-            # CQLLoss also reports the actor loss of its optional behaviour-cloning warm-up; it is not optimized here
-            return out.exclude("loss_actor_bc") if "loss_actor_bc" in out.keys() else out
+            if self.method != "cql":
+                return out
+            # CQLLoss reports both actor losses; one is optimized: behaviour cloning first, then CQL's
+            if int(self.loss.steps_done) < self.bc_steps:
+                out.set("loss_actor", out.get("loss_actor_bc"))
+            return out.exclude("loss_actor_bc")
 
         return fn
 
@@ -150,6 +165,8 @@ class Baseline:
         def update_targets(step, batch, loss_td):
             if self.updater is not None:
                 self.updater.step()
+            if self.method == "cql":
+                self.loss.steps_done += 1
 
         return update_targets
 
