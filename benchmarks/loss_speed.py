@@ -9,8 +9,8 @@ parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam,
 
     python benchmarks/loss_speed.py --methods cql --threads 1 --warmup 300 --steps 50 [--no-flush-denormal]
 
-shows why the trainer flushes subnormal floats: without it CQL's steps get several times slower once its
-networks produce subnormals (after a few hundred steps, so a short warm-up hides it).
+compares a step with and without the trainer's flush of subnormal floats (they slow x86 arithmetic down; a
+short warm-up cannot show it, since networks produce them only after some training).
 """
 from __future__ import annotations
 
@@ -33,8 +33,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--max-episodes", type=int, default=200)
     p.add_argument("--no-flush-denormal", action="store_true",
-                   help="keep subnormal floats (the trainer flushes them; CQL slows down 4-5x after ~200 steps "
-                        "without it: compare with --warmup 300)")
+                   help="keep subnormal floats (the trainer flushes them to zero); compare after a long --warmup")
     args = p.parse_args()
 
     import torch

@@ -128,7 +128,6 @@ def write_cell(path: Path, row: dict) -> None:
 
 
 def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, seed: int, match_params: int) -> None:
-
     from torchrl_playbook.training import OfflineTrainer, seed_everything
 
     path = cell_path(out, method, task, seed)

@@ -60,8 +60,8 @@ class OfflineTrainer:
         hooks: ``hook(step, batch, loss_td)`` called after every step (e.g. dead-play reseeding, target updates).
         logger: a TorchRL logger (``torchrl.record.loggers``) or None.
         flush_denormal: flush subnormal floats to zero while training (CPU): on x86 CPUs arithmetic on subnormals
-            is many times slower, and CQL's loss produces them after a few hundred steps (0.37 s per step
-            becomes 1.7 s on one thread; ``python benchmarks/loss_speed.py --methods cql --steps 400``).
+            is many times slower, and a CQL configuration produced them after a few hundred steps
+            (``benchmarks/loss_speed.py --no-flush-denormal`` compares).
     """
 
     def __init__(self, name: str, module: nn.Module, loss_fn: Callable[[TensorDictBase], TensorDictBase],

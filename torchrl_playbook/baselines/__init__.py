@@ -25,8 +25,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.modules import IndependentNormal, MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.data import Bounded
+from torchrl.modules import IndependentNormal, MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, SoftUpdate
 
 from torchrl_playbook.modules.playbook import Normalizer
