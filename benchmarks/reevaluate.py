@@ -7,6 +7,9 @@ loads the policies of the cells in ``OUT/runs`` (baselines: ``checkpoint.pt``; P
 ``checkpoints/playbook_bc.pt``), evaluates them with the same ``evaluate`` on ``--eval-seed``'s episodes and
 prints, per cell, both success rates and how many of each set of episodes start where a demonstration did
 (ManiSkill seed shared with the data: not held out). Results go to ``OUT/reevaluated/``.
+
+``--replan-every K`` makes Playbook+BC re-choose its play every K steps instead of every window H (a
+diagnostic: does a shorter window help through more frequent play choices alone?).
 """
 from __future__ import annotations
 
@@ -29,7 +32,8 @@ from torchrl_playbook.experiment import (  # noqa: E402
 )
 
 
-def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_dir: str, demos_cache: dict):
+def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_dir: str, demos_cache: dict,
+                replan_every: int | None = None):
     """``(make_policy, obs_dim, demos)`` of a finished cell: its trained policy, loaded from the run's checkpoint,
     and the demonstrations it was trained on (shared through ``demos_cache``: a playbook's data, all tasks'
     files, is loaded once for all its tasks)."""
@@ -44,7 +48,7 @@ def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_d
         pb, selectors, tasks, config = load_playbook_bc(out / "runs" / f"playbook_bc__{seed}" / "checkpoints"
                                                         / "playbook_bc.pt")
         bc, task_id = selectors[task], tasks.index(task)
-        return ((lambda env: playbook_bc_policy(pb, bc, task_id, env.action_spec)), pb.config.obs_dim,
+        return ((lambda env: playbook_bc_policy(pb, bc, task_id, env.action_spec, replan_every)), pb.config.obs_dim,
                 demonstrations(tuple(config["data"]["files"])))
     demos = demonstrations((str(Path(data_dir) / f"{task}.h5"),))
     baseline = make_baseline(method, BaselineConfig(hidden=cell["hidden"]), demos, action_spec(demos.action_dim))
@@ -63,6 +67,8 @@ def main(argv=None) -> None:
     p.add_argument("--eval-seed", type=int, default=3)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--data-dir", default="datasets")
+    p.add_argument("--replan-every", type=int, default=None,
+                   help="Playbook+BC: re-choose the play every K steps (default: the playbook's window H)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
@@ -74,11 +80,13 @@ def main(argv=None) -> None:
                 if not cp.exists():
                     continue
                 cell = json.loads(cp.read_text())
-                make_policy, obs_dim, demos = cell_policy(args.out, method, task, seed, cell, args.data_dir, cache)
+                make_policy, obs_dim, demos = cell_policy(args.out, method, task, seed, cell, args.data_dir, cache,
+                                                          args.replan_every)
                 eval_cfg = EvalConfig(episodes=args.episodes, seed=args.eval_seed, video=False)
                 data_seeds = demos.episode_seeds(task)
                 orig_seen = sum(s in data_seeds for s in cell["episode_seeds"])
-                out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}"
+                tag = f"__replan{args.replan_every}" if args.replan_every and method == "playbook_bc" else ""
+                out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}{tag}"
                 new = evaluate_policy(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
                 rows.append(dict(method=method, task=task, train_seed=seed, orig=cell["success_once"],
                                  orig_seen=orig_seen, orig_n=cell["episodes"], eval_seed=args.eval_seed,
@@ -90,7 +98,8 @@ def main(argv=None) -> None:
         print(f"| {r['method']} | {r['task']} | {r['train_seed']} | {r['orig']:.2f} | {r['orig_seen']}/{r['orig_n']} "
               f"| {r['new']:.2f} | {r['new_seen']}/{r['new_n']} |")
     if rows:
-        (args.out / "reevaluated" / f"summary_eval{args.eval_seed}.json").write_text(json.dumps(rows, indent=1))
+        tag = f"_replan{args.replan_every}" if args.replan_every else ""
+        (args.out / "reevaluated" / f"summary_eval{args.eval_seed}{tag}.json").write_text(json.dumps(rows, indent=1))
         diff = np.array([r["new"] - r["orig"] for r in rows])
         print(f"\nmean change {diff.mean():+.3f} over {len(rows)} cells")
 

@@ -178,3 +178,30 @@ def test_scheduler_holds_plays_for_h_steps():
     assert len(calls) == 3  # t = 0, 3, 6
     assert torch.equal(seen[0], seen[1]) and torch.equal(seen[1], seen[2])
     assert torch.equal(seen[3], seen[4]) and torch.equal(seen[4], seen[5])
+
+
+def test_policy_replans_every_k_steps_when_asked():
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_playbook.modules.policy import make_playbook_policy
+
+    pb = _playbook()
+    calls = []
+
+    def logits(obs):
+        calls.append(1)
+        return torch.randn(obs.shape[0], 6)
+
+    selector = TensorDictModule(logits, ["observation"], ["play_logits"])
+    with pytest.raises(ValueError, match="replan_every"):
+        make_playbook_policy(pb, selector, replan_every=0)
+    for replan_every, expected in ((None, 2), (2, 4)):  # H = 4: t = 0, 4 / t = 0, 2, 4, 6 over 7 steps
+        calls.clear()
+        policy = make_playbook_policy(pb, selector, replan_every=replan_every)
+        td = TensorDict(observation=torch.rand(2, D), batch_size=[2])
+        for _ in range(7):
+            td = policy(td)
+            assert td["action"].shape == (2, A)
+            td = TensorDict(observation=torch.rand(2, D), play_index=td["next", "play_index"],
+                            play_steps_left=td["next", "play_steps_left"], batch_size=[2])
+        assert len(calls) == expected, replan_every

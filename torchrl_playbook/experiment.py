@@ -326,12 +326,12 @@ def load_playbook_bc(path: str | Path):
     return pb, selectors, state["tasks"], state["config"]
 
 
-def playbook_bc_policy(pb, bc, task_id: int, spec):
+def playbook_bc_policy(pb, bc, task_id: int, spec, replan_every: int | None = None):
     """The Playbook+BC policy of one task: ``bc`` picks plays, ``pb`` acts (a task-conditioned ``bc`` is told
-    ``task_id``)."""
+    ``task_id``); ``replan_every`` as in :func:`~torchrl_playbook.modules.policy.make_playbook_policy`."""
     from torchrl_playbook.modules.policy import make_playbook_policy
 
-    policy = make_playbook_policy(pb, bc.td_module(), spec=spec)
+    policy = make_playbook_policy(pb, bc.td_module(), spec=spec, replan_every=replan_every)
     if bc.num_tasks:
         return lambda td: policy(td.set("task", torch.full(td.batch_size, task_id)))
     return policy

@@ -100,17 +100,23 @@ class PlayScheduler(TensorDictModuleBase):
         )
 
 
-def make_playbook_policy(playbook, selector: TensorDictModule, spec=None):
+def make_playbook_policy(playbook, selector: TensorDictModule, spec=None, replan_every: int | None = None):
     """The Playbook+BC policy: a ``ProbabilisticActor`` for TorchRL envs and collectors.
 
     Args:
         playbook: a trained :class:`~torchrl_playbook.modules.Playbook`.
         selector: a module writing ``play_logits`` (e.g. ``PlayBC.td_module()``).
         spec: the env's action spec (actions are projected into its bounds).
+        replan_every: steps a chosen play is held; default the playbook's window ``H``. Other values are for
+            diagnostics (a selector trained on state-play data has seen states every ``H`` steps only).
 
     Use ``env = TransformedEnv(env, policy.make_tensordict_primer())`` so the env carries the play state.
     """
-    scheduler = PlayScheduler(selector, playbook.plays, playbook.horizon)
+    if replan_every is None:
+        replan_every = playbook.horizon
+    if not isinstance(replan_every, int) or replan_every < 1:
+        raise ValueError(f"replan_every must be a positive int, got {replan_every!r}")
+    scheduler = PlayScheduler(selector, playbook.plays, replan_every)
     actor = playbook.composite_actor(spec=spec, module=scheduler)
     actor.make_tensordict_primer = scheduler.primer
     return actor
