@@ -156,18 +156,25 @@ def test_conversion_one_play_per_window(tmp_path):
         assert torch.equal(data["next", "observation"][k], full["next", "observation"][row + H - 1])
 
 
-def test_scheduler_holds_plays_for_h_steps():
-    from torchrl_playbook.modules.policy import PlayScheduler
+def _counting_selector():
+    """A selector writing random ``play_logits``, and the list it appends to on every call."""
     from tensordict.nn import TensorDictModule
 
-    pb = _playbook()
     calls = []
 
     def logits(obs):
         calls.append(1)
         return torch.randn(obs.shape[0], 6)
 
-    sched = PlayScheduler(TensorDictModule(logits, ["observation"], ["play_logits"]), pb.plays, horizon=3)
+    return TensorDictModule(logits, ["observation"], ["play_logits"]), calls
+
+
+def test_scheduler_holds_plays_for_h_steps():
+    from torchrl_playbook.modules.policy import PlayScheduler
+
+    pb = _playbook()
+    selector, calls = _counting_selector()
+    sched = PlayScheduler(selector, pb.plays, horizon=3)
     td = TensorDict(observation=torch.rand(2, D), batch_size=[2])
     seen = []
     for t in range(7):
@@ -181,18 +188,10 @@ def test_scheduler_holds_plays_for_h_steps():
 
 
 def test_policy_replans_every_k_steps_when_asked():
-    from tensordict.nn import TensorDictModule
-
     from torchrl_playbook.modules.policy import make_playbook_policy
 
     pb = _playbook()
-    calls = []
-
-    def logits(obs):
-        calls.append(1)
-        return torch.randn(obs.shape[0], 6)
-
-    selector = TensorDictModule(logits, ["observation"], ["play_logits"])
+    selector, calls = _counting_selector()
     with pytest.raises(ValueError, match="replan_every"):
         make_playbook_policy(pb, selector, replan_every=0)
     for replan_every, expected in ((None, 2), (2, 4)):  # H = 4: t = 0, 4 / t = 0, 2, 4, 6 over 7 steps
