@@ -130,7 +130,14 @@ def test_bimodal_playbook_keeps_both_modes_single_gaussian_averages():
     assert (((mean_action - 0.8).abs() < 0.25) | ((mean_action + 0.8).abs() < 0.25)).float().mean() < 0.1
 
 
-def test_conversion_one_play_per_window(tmp_path):
+@pytest.mark.parametrize("stride, episodes, steps, last", [
+    # windows at t = 0, 4 of the 9-step episode, 0, 4, 8 of the 12-step one; the 4-step one fits one
+    (None, [0, 0, 1, 1, 1, 2], [0, 4, 0, 4, 8, 0], [False, True, False, False, True, True]),
+    # overlapping: a window every 2 steps while a whole one still fits
+    (2, [0, 0, 0, 1, 1, 1, 1, 1, 2], [0, 2, 4, 0, 2, 4, 6, 8, 0],
+     [False, False, True, False, False, False, False, True, True]),
+])
+def test_conversion_one_play_per_window(tmp_path, stride, episodes, steps, last):
     from torchrl_playbook.data import load_demonstrations
     from torchrl_playbook.data.state_play import convert
     from test_data import _episode, _write
@@ -140,12 +147,11 @@ def test_conversion_one_play_per_window(tmp_path):
     demos = load_demonstrations(path, min_length=H, drop_short=True)
     pb = _playbook()
     pb.eval()
-    sp = convert(pb, demos, scratch_dir=tmp_path / "sp")
+    sp = convert(pb, demos, scratch_dir=tmp_path / "sp", stride=stride)
     data = sp.storage[: sp.num_windows]
-    # windows at t = 0, 4 of the 9-step episode, 0, 4, 8 of the 12-step one; the 4-step one fits one
-    assert data["episode"].tolist() == [0, 0, 1, 1, 1, 2]
-    assert data["step_count"].tolist() == [0, 4, 0, 4, 8, 0]
-    assert data["next", "done"].reshape(-1).tolist() == [False, True, False, False, True, True]
+    assert data["episode"].tolist() == episodes
+    assert data["step_count"].tolist() == steps
+    assert data["next", "done"].reshape(-1).tolist() == last
     full = demos.storage[: demos.num_steps]
     starts = [0, 9, 21]
     for k in range(sp.num_windows):
@@ -154,6 +160,23 @@ def test_conversion_one_play_per_window(tmp_path):
                         batch_size=[1])
         assert int(pb.embedding_module()(td)["play_index"]) == int(data["play_index"][k])
         assert torch.equal(data["next", "observation"][k], full["next", "observation"][row + H - 1])
+    if stride is None:
+        seq = sp.sequence_buffer(length=2, batch_size=1).sample()
+        assert (seq["step_count"][1] - seq["step_count"][0]).item() == H
+    else:
+        with pytest.raises(ValueError, match="non-overlapping"):
+            sp.sequence_buffer(length=2, batch_size=1)
+
+
+@pytest.mark.parametrize("stride", [0, H + 1])
+def test_conversion_rejects_stride_outside_window(tmp_path, stride):
+    from torchrl_playbook.data import load_demonstrations
+    from torchrl_playbook.data.state_play import convert
+    from test_data import _episode, _write
+
+    demos = load_demonstrations(_write(tmp_path / "d.h5", [_episode(9, obs_dim=D, act_dim=A, seed=0)]), min_length=H)
+    with pytest.raises(ValueError, match="stride must be in 1..horizon"):
+        convert(_playbook(), demos, scratch_dir=tmp_path / "sp", stride=stride)
 
 
 def _counting_selector():
@@ -204,3 +227,12 @@ def test_policy_replans_every_k_steps_when_asked():
             td = TensorDict(observation=torch.rand(2, D), play_index=td["next", "play_index"],
                             play_steps_left=td["next", "play_steps_left"], batch_size=[2])
         assert len(calls) == expected, replan_every
+
+
+def test_pipeline_rejects_bad_window_stride_before_training(tmp_path):
+    from torchrl_playbook.experiment import PlaybookBCConfig, PlayBCTrainConfig, run_playbook_bc
+
+    cfg = PlaybookBCConfig(play_bc=PlayBCTrainConfig(window_stride=11), run_dir=str(tmp_path / "run"))
+    with pytest.raises(ValueError, match="play_bc.window_stride must be in 1..playbook.horizon=10"):
+        run_playbook_bc(cfg)
+    assert not (tmp_path / "run").exists()  # nothing written, nothing trained

@@ -93,6 +93,8 @@ class PlayBCTrainConfig:
     """width"""
     task_conditioned: bool = False
     """one selector for all tasks with a task id input, instead of one per task"""
+    window_stride: Optional[int] = None
+    """start a state-play window every this many steps (1..H; default H: non-overlapping, as in the paper)"""
 
 
 @dataclass
@@ -352,6 +354,10 @@ def run_playbook_bc(cfg: PlaybookBCConfig) -> dict:
     from torchrl_playbook.data.state_play import convert
     from torchrl_playbook.training import atomic_save, seed_everything
 
+    stride = cfg.play_bc.window_stride
+    if stride is not None and not 1 <= stride <= cfg.playbook.horizon:
+        # checked before hours of playbook training, not at the conversion after them
+        raise ValueError(f"play_bc.window_stride must be in 1..playbook.horizon={cfg.playbook.horizon}, got {stride}")
     t_start = time.time()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -373,7 +379,7 @@ def run_playbook_bc(cfg: PlaybookBCConfig) -> dict:
     timings["playbook_s"] = time.time() - t
 
     t = time.time()
-    state_play = convert(pb, demos, scratch_dir=run_dir / "buffers" / "state_play")
+    state_play = convert(pb, demos, scratch_dir=run_dir / "buffers" / "state_play", stride=cfg.play_bc.window_stride)
     usage = {task: state_play.play_histogram(i).tolist() for i, task in enumerate(demos.tasks)}
     (run_dir / "play_usage.json").write_text(json.dumps(usage))
     timings["convert_s"] = time.time() - t

@@ -1,10 +1,10 @@
 """State-play data (Appendix C): demonstrations converted by a trained playbook.
 
-Every H steps of every episode, the playbook's embedding model picks the play of the window
-(s_t, a_{t:t+H}); one entry per window is written to its own on-disk storage with keys
+Every H steps of every episode (every ``stride`` steps if asked: overlapping windows, more pairs for play BC), the
+playbook's embedding model picks the play of the window (s_t, a_{t:t+H}); one entry per window is written to its own on-disk storage with keys
 ``observation`` (s_t), ``play_index``, ``("next", "observation")`` (s_{t+H}), ``("next", "done")`` (last window
 of its episode), ``episode``, ``task`` and ``step_count`` (t). Windows are in episode order, so planners can read
-state-play sequences from it with a ``SliceSampler`` on ``episode``.
+state-play sequences from it with a ``SliceSampler`` on ``episode`` (non-overlapping windows only).
 """
 from __future__ import annotations
 
@@ -30,6 +30,8 @@ class StatePlayData:
     num_plays: int
     horizon: int
     tasks: list[str]
+    stride: Optional[int] = None
+    """steps between window starts (None: the horizon)"""
 
     def buffer(self, batch_size: int, task: Optional[int] = None) -> TensorDictReplayBuffer:
         """Uniformly sampled (state, play) pairs; with ``task``, only that task's (copied to memory: it is small)."""
@@ -46,6 +48,10 @@ class StatePlayData:
 
     def sequence_buffer(self, length: int, batch_size: int) -> TensorDictReplayBuffer:
         """Sequences of ``length`` consecutive plays inside one episode (for trajectory models and planners)."""
+        if self.stride not in (None, self.horizon):
+            # with overlapping windows, neighbouring entries are not one play after the other
+            raise ValueError(f"sequence_buffer needs non-overlapping windows; this data was converted with "
+                             f"stride={self.stride} < horizon={self.horizon}")
         sampler = SliceSampler(slice_len=length, traj_key="episode", strict_length=True, cache_values=True)
         return TensorDictReplayBuffer(storage=self.storage, sampler=sampler, batch_size=batch_size * length)
 
@@ -57,14 +63,21 @@ class StatePlayData:
 
 @torch.no_grad()
 def convert(playbook, demos: Demonstrations, *, scratch_dir: Optional[str | os.PathLike] = None,
-            batch_size: int = 4096) -> StatePlayData:
-    """Run ``playbook`` (in eval mode: the mean action latent) over every demonstration, one play per H steps."""
+            batch_size: int = 4096, stride: Optional[int] = None) -> StatePlayData:
+    """Run ``playbook`` (in eval mode: the mean action latent) over every demonstration, one play per H steps.
+
+    ``stride`` (1..H, default H) starts a window every ``stride`` steps instead: each entry is still a whole H-step
+    window, (s_t, play, s_{t+H}), but neighbouring windows overlap.
+    """
     H = playbook.horizon
+    step_size = H if stride is None else int(stride)
+    if not 1 <= step_size <= H:
+        raise ValueError(f"stride must be in 1..horizon={H}, got {stride}")
     lengths = demos.episode_lengths
     starts = torch.cumsum(lengths, 0) - lengths
     rows, episode, step = [], [], []
     for e, (s, T) in enumerate(zip(starts.tolist(), lengths.tolist())):
-        t = torch.arange(0, T - H + 1, H)
+        t = torch.arange(0, T - H + 1, step_size)
         rows.append(s + t)
         episode.append(torch.full_like(t, e))
         step.append(t)
@@ -97,4 +110,4 @@ def convert(playbook, demos: Demonstrations, *, scratch_dir: Optional[str | os.P
         storage.set(torch.arange(i, i + len(r)), out)
     playbook.train(was_training)
     return StatePlayData(storage=storage, num_windows=len(rows), num_plays=playbook.plays.num_plays, horizon=H,
-                         tasks=list(demos.tasks))
+                         tasks=list(demos.tasks), stride=None if step_size == H else step_size)
