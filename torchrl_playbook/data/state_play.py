@@ -1,7 +1,8 @@
 """State-play data (Appendix C): demonstrations converted by a trained playbook.
 
 Every H steps of every episode (every ``stride`` steps if asked: overlapping windows, more pairs for play BC), the
-playbook's embedding model picks the play of the window (s_t, a_{t:t+H}); one entry per window is written to its own on-disk storage with keys
+playbook's embedding model picks the play of the window (s_t, a_{t:t+H}); one entry per window is written to its
+own on-disk storage with keys
 ``observation`` (s_t), ``play_index``, ``("next", "observation")`` (s_{t+H}), ``("next", "done")`` (last window
 of its episode), ``episode``, ``task`` and ``step_count`` (t). Windows are in episode order, so planners can read
 state-play sequences from it with a ``SliceSampler`` on ``episode`` (non-overlapping windows only).
