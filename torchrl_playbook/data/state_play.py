@@ -57,6 +57,7 @@ class StatePlayData:
         return TensorDictReplayBuffer(storage=self.storage, sampler=sampler, batch_size=batch_size * length)
 
     def play_histogram(self, task: Optional[int] = None) -> torch.Tensor:
+        """Windows per play, of one task or all (with a stride below H, overlapping windows each count)."""
         data = self.storage[: self.num_windows]
         idx = data["play_index"] if task is None else data["play_index"][data["task"] == task]
         return torch.bincount(idx, minlength=self.num_plays)
