@@ -207,6 +207,46 @@ def test_generator_resumes_after_kill(tmp_path):
     assert not parts.exists()
 
 
+def test_exact_attempt_does_not_depend_on_earlier_episodes():
+    """With the scene rebuilt, an attempt after another equals the same attempt in a fresh env.
+
+    Without the rebuild this pair differs with mani-skill 3.0.1 on the CPU (seed 1000005 run after 1000000 takes
+    another trajectory than in a fresh env), which is why ``collect(exact=True)`` exists.
+    """
+    from torchrl_playbook.data.collect import _make_env, run_episode
+
+    fresh = _make_env("PushCube-v1")
+    try:
+        alone = run_episode(fresh, "PushCube-v1", 1000005, 50, 5, reconfigure=True)
+    finally:
+        fresh.close()
+    env = _make_env("PushCube-v1")
+    try:
+        run_episode(env, "PushCube-v1", 1000000, 50, 5, reconfigure=True)
+        after = run_episode(env, "PushCube-v1", 1000005, 50, 5, reconfigure=True)
+    finally:
+        env.close()
+    for key in ("obs", "actions", "rewards", "success"):
+        np.testing.assert_array_equal(after[key], alone[key], err_msg=key)
+
+
+def test_exact_file_does_not_depend_on_worker_count(tmp_path):
+    """Seeds 1,000,006+: without ``exact`` the 5th episode differs between 1 and 2 workers (mani-skill 3.0.1)."""
+    from torchrl_playbook.data.collect import collect
+
+    outs = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.h5"
+        stats = collect("PushCube-v1", 6, out, workers=workers, seed=1000006, exact=True)
+        assert stats["workers"] == workers
+        assert json.loads(out.with_suffix(".json").read_text())["generator"]["exact"] is True
+        outs.append(list(iter_episodes(out)))
+    assert len(outs[0]) == len(outs[1]) == 6
+    for a, b in zip(*outs):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+
+
 SHIPPED = ["PushCube-v1", "LiftPegUpright-v1"]
 
 

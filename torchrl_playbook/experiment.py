@@ -379,7 +379,7 @@ def run_playbook_bc(cfg: PlaybookBCConfig) -> dict:
     timings["playbook_s"] = time.time() - t
 
     t = time.time()
-    state_play = convert(pb, demos, scratch_dir=run_dir / "buffers" / "state_play", stride=cfg.play_bc.window_stride)
+    state_play = convert(pb, demos, scratch_dir=run_dir / "buffers" / "state_play", stride=stride)
     usage = {task: state_play.play_histogram(i).tolist() for i, task in enumerate(demos.tasks)}
     (run_dir / "play_usage.json").write_text(json.dumps(usage))
     timings["convert_s"] = time.time() - t

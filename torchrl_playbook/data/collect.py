@@ -4,11 +4,15 @@
 
 Attempts run in parallel worker processes; each finished attempt is written at once (atomically) to
 ``OUT.parts/``, so a killed run keeps what it wrote and the same command resumes it. When enough successful
-episodes exist, the first ``--episodes`` of them (in attempt order, so the result does not depend on the
-number of workers) are merged into ``OUT`` (``.h5``) and ``OUT.json``, and the parts are removed.
+episodes exist, the first ``--episodes`` of them (in attempt order, whatever order the workers finished them
+in) are merged into ``OUT`` (``.h5``) and ``OUT.json``, and the parts are removed.
 
-Episode ``i`` of attempt ``j`` uses ManiSkill seed ``seed + j``; the expert's strategy, speed and noise are
-drawn from the same seed, so a file can be regenerated exactly. Keep seeds below 10**9: evaluation episodes
+Attempt ``j`` uses ManiSkill seed ``seed + j``; the expert's strategy, speed and noise are drawn from the same
+seed. ManiSkill's CPU scene keeps some simulator state from one episode into the next (a seeded reset restores
+every observed quantity, yet an attempt's trajectory can still depend on the attempts its worker ran before), so
+by default a file is regenerated in distribution, not bit for bit. ``--exact`` rebuilds the scene before every
+attempt: each attempt is then what a fresh environment gives, independent of order and number of workers, and
+the file is regenerated exactly, at about 5x the time. Keep seeds below 10**9: evaluation episodes
 (``torchrl_playbook.evaluation``) start from seeds 10**9 and up, which keeps them held out from the data.
 """
 from __future__ import annotations
@@ -53,14 +57,16 @@ def _make_env(task: str):
     )
 
 
-def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None) -> dict:
+def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None,
+                reconfigure: bool = False) -> dict:
     """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``.
 
-    ``strategy`` forces one of the expert's strategies (default: drawn from the seed).
+    ``strategy`` forces one of the expert's strategies (default: drawn from the seed). ``reconfigure`` rebuilds
+    the scene first, so that nothing of the env's earlier episodes carries into this one.
     """
     import torch
 
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed, options=dict(reconfigure=True) if reconfigure else None)
     expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed), strategy=strategy)
     obs_l, act_l, rew_l, term_l, succ_l = [obs[0].numpy()], [], [], [], []
     first = None
@@ -104,9 +110,9 @@ def _worker_init(task: str) -> None:
     _WORKER["task"] = task
 
 
-def _worker_attempt(job: tuple[int, int, str, int, int]) -> tuple[int, dict]:
-    attempt, seed, parts, max_steps, hold_steps = job
-    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps)
+def _worker_attempt(job: tuple[int, int, str, int, int, bool]) -> tuple[int, dict]:
+    attempt, seed, parts, max_steps, hold_steps, exact = job
+    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps, reconfigure=exact)
     final = Path(parts) / f"attempt_{attempt:07d}.npz"
     tmp = final.with_suffix(".tmp.npz")
     meta = ep.pop("meta")
@@ -138,8 +144,13 @@ def collect(
     max_steps: int | None = None,
     hold_steps: int = 5,
     keep_failed: bool = False,
+    exact: bool = False,
 ) -> dict:
-    """Generate ``episodes`` demonstrations of ``task`` into ``out`` (.h5 + .json); returns the statistics."""
+    """Generate ``episodes`` demonstrations of ``task`` into ``out`` (.h5 + .json); returns the statistics.
+
+    ``exact`` rebuilds the scene before every attempt, which makes the file independent of the number of workers
+    and of resumes (see the module docstring).
+    """
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for {task!r}; experts exist for: {', '.join(EXPERTS)}")
     from torchrl_playbook.envs.maniskill import max_episode_steps
@@ -154,6 +165,8 @@ def collect(
     parts = Path(str(out) + ".parts")
     parts.mkdir(exist_ok=True)
     config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE)
+    if exact:  # absent otherwise, so that parts written before the option existed still resume
+        config["exact"] = True
     cfg_path = parts / "config.json"
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())
@@ -181,7 +194,8 @@ def collect(
         while kept() < episodes:
             rate = max(0.2, kept() / max(1, len(done))) if done else 0.9
             n = int((episodes - kept()) / rate * 1.05) + workers
-            jobs = [(a, seed + a, str(parts), max_steps, hold_steps) for a in range(next_attempt, next_attempt + n)]
+            jobs = [(a, seed + a, str(parts), max_steps, hold_steps, exact)
+                    for a in range(next_attempt, next_attempt + n)]
             next_attempt += n
             for attempt, meta in pool.imap_unordered(_worker_attempt, jobs, chunksize=4):
                 done[attempt] = meta
@@ -265,11 +279,13 @@ def main(argv=None) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's, 50)")
     p.add_argument("--hold-steps", type=int, default=5, help="steps recorded after the first success")
     p.add_argument("--keep-failed", action="store_true", help="keep failed attempts too")
+    p.add_argument("--exact", action="store_true",
+                   help="rebuild the scene before every attempt: bit-exact regeneration, about 5x slower")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     stats = collect(
         args.task, args.episodes, args.out, workers=args.workers, seed=args.seed, max_steps=args.max_steps,
-        hold_steps=args.hold_steps, keep_failed=args.keep_failed,
+        hold_steps=args.hold_steps, keep_failed=args.keep_failed, exact=args.exact,
     )
     json.dump(stats, sys.stdout, indent=1)
     print()
