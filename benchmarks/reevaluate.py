@@ -9,7 +9,9 @@ prints, per cell, both success rates and how many of each set of episodes start 
 (ManiSkill seed shared with the data: not held out). Results go to ``OUT/reevaluated/``.
 
 ``--replan-every K`` makes Playbook+BC re-choose its play every K steps instead of every window H (a
-diagnostic: does a shorter window help through more frequent play choices alone?).
+diagnostic: does a shorter window help through more frequent play choices alone?). ``--fresh-scene`` rebuilds
+the scene before every episode; with ``--eval-seed`` equal to the training seed it measures how much a cell's
+result owes to the simulator state its episodes pass on to each other.
 """
 from __future__ import annotations
 
@@ -69,6 +71,8 @@ def main(argv=None) -> None:
     p.add_argument("--data-dir", default="datasets")
     p.add_argument("--replan-every", type=int, default=None,
                    help="Playbook+BC: re-choose the play every K steps (default: the playbook's window H)")
+    p.add_argument("--fresh-scene", action="store_true",
+                   help="rebuild the scene before every episode (table18 runs a cell's episodes in one scene)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
@@ -82,10 +86,12 @@ def main(argv=None) -> None:
                 cell = json.loads(cp.read_text())
                 make_policy, obs_dim, demos = cell_policy(args.out, method, task, seed, cell, args.data_dir, cache,
                                                           args.replan_every)
-                eval_cfg = EvalConfig(episodes=args.episodes, seed=args.eval_seed, video=False)
+                eval_cfg = EvalConfig(episodes=args.episodes, seed=args.eval_seed, video=False,
+                                      fresh_scene=args.fresh_scene)
                 data_seeds = demos.episode_seeds(task)
                 orig_seen = sum(s in data_seeds for s in cell["episode_seeds"])
                 tag = f"__replan{args.replan_every}" if args.replan_every and method == "playbook_bc" else ""
+                tag += "__fresh" if args.fresh_scene else ""
                 out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}{tag}"
                 new = evaluate_policy(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
                 rows.append(dict(method=method, task=task, train_seed=seed, orig=cell["success_once"],
@@ -98,7 +104,7 @@ def main(argv=None) -> None:
         print(f"| {r['method']} | {r['task']} | {r['train_seed']} | {r['orig']:.2f} | {r['orig_seen']}/{r['orig_n']} "
               f"| {r['new']:.2f} | {r['new_seen']}/{r['new_n']} |")
     if rows:
-        tag = f"_replan{args.replan_every}" if args.replan_every else ""
+        tag = (f"_replan{args.replan_every}" if args.replan_every else "") + ("_fresh" if args.fresh_scene else "")
         (args.out / "reevaluated" / f"summary_eval{args.eval_seed}{tag}.json").write_text(json.dumps(rows, indent=1))
         diff = np.array([r["new"] - r["orig"] for r in rows])
         print(f"\nmean change {diff.mean():+.3f} over {len(rows)} cells")

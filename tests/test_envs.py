@@ -101,3 +101,36 @@ def test_video_recording(tmp_path):
         assert frames.std() > 0  # a rendered scene, not a blank image
     finally:
         env.close()
+
+
+def _expert_rollout(env, seed, steps=30):
+    import numpy as np
+
+    from torchrl_playbook.data.experts import EXPERTS
+
+    env.set_seed(seed)
+    td = env.reset()
+    expert = EXPERTS[env.task](env.unwrapped, np.random.default_rng(seed))
+    obs = [td["observation"]]
+    for _ in range(steps):
+        td["action"] = torch.from_numpy(expert.act())[None]
+        td = env.step(td)["next"].clone()
+        obs.append(td["observation"])
+    return torch.cat(obs)
+
+
+def test_fresh_scene_episode_does_not_depend_on_earlier_ones():
+    """ManiSkill's reconfiguration_freq=1 (EvalConfig.fresh_scene) makes an episode after another equal to the same
+    episode in a new env; without it this pair differs (mani-skill 3.0.1, CPU), see the generator's ``exact``."""
+    new = ManiSkillEnv("PushCube-v1", reconfiguration_freq=1)
+    try:
+        alone = _expert_rollout(new, 1000005)
+    finally:
+        new.close()
+    env = ManiSkillEnv("PushCube-v1", reconfiguration_freq=1)
+    try:
+        _expert_rollout(env, 1000000)
+        after = _expert_rollout(env, 1000005)
+    finally:
+        env.close()
+    assert torch.equal(after, alone)

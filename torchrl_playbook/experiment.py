@@ -111,6 +111,9 @@ class EvalConfig:
     """frame side in pixels (CPU rendering is slow)"""
     max_episode_steps: Optional[int] = None
     """override the tasks' registered episode length"""
+    fresh_scene: bool = False
+    """rebuild the scene before every episode (ManiSkill's reconfiguration_freq=1), so that no simulator state
+    carries from one episode into the next; about 0.4 s more per episode on the CPU"""
 
 
 @dataclass
@@ -285,7 +288,9 @@ def evaluate_policy(make_policy, task: str, obs_dim: int, cfg: EvalConfig, out_d
     if cached.exists():
         return json.loads(cached.read_text())
     seen = seen_initial_states(demos, task, cfg) if demos is not None else None
-    env = ManiSkillEnv(task, obs_pad_to=obs_dim, render_size=cfg.video_size, max_episode_steps=cfg.max_episode_steps)
+    extra = dict(reconfiguration_freq=1) if cfg.fresh_scene else {}
+    env = ManiSkillEnv(task, obs_pad_to=obs_dim, render_size=cfg.video_size, max_episode_steps=cfg.max_episode_steps,
+                       **extra)
     try:
         result = evaluate(make_policy(env), env, cfg.episodes, cfg.seed, video_dir=out_dir if cfg.video else None,
                           progress=progress)
