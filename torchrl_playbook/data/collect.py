@@ -12,7 +12,7 @@ seed. ManiSkill's CPU scene keeps some simulator state from one episode into the
 every observed quantity, yet an attempt's trajectory can still depend on the attempts its worker ran before), so
 by default a file is regenerated in distribution, not bit for bit. ``--exact`` rebuilds the scene before every
 attempt: each attempt is then what a fresh environment gives, independent of order and number of workers, and
-the file is regenerated exactly, at about 5x the time. Keep seeds below 10**9: evaluation episodes
+the file is regenerated exactly, at about 4.5x the time. Keep seeds below 10**9: evaluation episodes
 (``torchrl_playbook.evaluation``) start from seeds 10**9 and up, which keeps them held out from the data.
 """
 from __future__ import annotations
@@ -280,7 +280,7 @@ def main(argv=None) -> None:
     p.add_argument("--hold-steps", type=int, default=5, help="steps recorded after the first success")
     p.add_argument("--keep-failed", action="store_true", help="keep failed attempts too")
     p.add_argument("--exact", action="store_true",
-                   help="rebuild the scene before every attempt: bit-exact regeneration, about 5x slower")
+                   help="rebuild the scene before every attempt: bit-exact regeneration, about 4.5x slower")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     stats = collect(

@@ -1,0 +1,47 @@
+"""How much of an episode depends on the episodes run before it in the same ManiSkill CPU scene.
+
+    python benchmarks/scene_carryover.py --task PushCube-v1 --episodes 30
+
+Runs the scripted expert on seeds ``--seed .. --seed + episodes - 1`` in one env three times (forward,
+reversed, shuffled), once as the generator does by default and once with the scene rebuilt before every attempt
+(``collect --exact``), and prints how many seeds took another trajectory in some order, and the time per attempt.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="PushCube-v1")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=1_000_000)
+    args = p.parse_args()
+    from torchrl_playbook.data.collect import _make_env, run_episode
+
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    orders = [seeds, seeds[::-1], np.random.default_rng(0).permutation(seeds).tolist()]
+    for exact in (False, True):
+        env = _make_env(args.task)
+        runs, t = [], time.perf_counter()
+        for order in orders:
+            runs.append({s: run_episode(env, args.task, s, 50, 5, reconfigure=exact)["obs"] for s in order})
+        per_attempt = (time.perf_counter() - t) / (len(orders) * len(seeds))
+        env.close()
+        differ = sum(any(r[s].shape != runs[0][s].shape or not np.array_equal(r[s], runs[0][s]) for r in runs[1:])
+                     for s in seeds)
+        print(f"{'exact' if exact else 'default'}: {differ} of {len(seeds)} seeds differ with the order; "
+              f"{per_attempt:.3f} s per attempt")
+
+
+if __name__ == "__main__":
+    main()
