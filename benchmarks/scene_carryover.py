@@ -31,10 +31,10 @@ def main() -> None:
     seeds = list(range(args.seed, args.seed + args.episodes))
     orders = [seeds, seeds[::-1], np.random.default_rng(0).permutation(seeds).tolist()]
     for exact in (False, True):
-        env = _make_env(args.task)
+        env = _make_env(args.task, exact)
         runs, t = [], time.perf_counter()
         for order in orders:
-            runs.append({s: run_episode(env, args.task, s, 50, 5, reconfigure=exact)["obs"] for s in order})
+            runs.append({s: run_episode(env, args.task, s, 50, 5)["obs"] for s in order})
         per_attempt = (time.perf_counter() - t) / (len(orders) * len(seeds))
         env.close()
         differ = sum(any(r[s].shape != runs[0][s].shape or not np.array_equal(r[s], runs[0][s]) for r in runs[1:])

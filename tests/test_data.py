@@ -215,15 +215,15 @@ def test_exact_attempt_does_not_depend_on_earlier_episodes():
     """
     from torchrl_playbook.data.collect import _make_env, run_episode
 
-    fresh = _make_env("PushCube-v1")
+    fresh = _make_env("PushCube-v1", exact=True)
     try:
-        alone = run_episode(fresh, "PushCube-v1", 1000005, 50, 5, reconfigure=True)
+        alone = run_episode(fresh, "PushCube-v1", 1000005, 50, 5)
     finally:
         fresh.close()
-    env = _make_env("PushCube-v1")
+    env = _make_env("PushCube-v1", exact=True)
     try:
-        run_episode(env, "PushCube-v1", 1000000, 50, 5, reconfigure=True)
-        after = run_episode(env, "PushCube-v1", 1000005, 50, 5, reconfigure=True)
+        run_episode(env, "PushCube-v1", 1000000, 50, 5)
+        after = run_episode(env, "PushCube-v1", 1000005, 50, 5)
     finally:
         env.close()
     for key in ("obs", "actions", "rewards", "success"):

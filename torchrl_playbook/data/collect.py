@@ -40,7 +40,9 @@ REWARD_MODE = "normalized_dense"
 _WORKER: dict = {}
 
 
-def _make_env(task: str):
+def _make_env(task: str, exact: bool = False):
+    """The generator's env; ``exact`` rebuilds the scene at every reset (ManiSkill's ``reconfiguration_freq=1``),
+    so that nothing of earlier episodes carries into the next one."""
     import gymnasium as gym
     import mani_skill.envs  # noqa: F401
 
@@ -54,19 +56,18 @@ def _make_env(task: str):
         reward_mode=REWARD_MODE,
         sim_backend="physx_cpu",
         render_backend="cpu",
+        reconfiguration_freq=1 if exact else None,
     )
 
 
-def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None,
-                reconfigure: bool = False) -> dict:
+def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None) -> dict:
     """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``.
 
-    ``strategy`` forces one of the expert's strategies (default: drawn from the seed). ``reconfigure`` rebuilds
-    the scene first, so that nothing of the env's earlier episodes carries into this one.
+    ``strategy`` forces one of the expert's strategies (default: drawn from the seed).
     """
     import torch
 
-    obs, _ = env.reset(seed=seed, options=dict(reconfigure=True) if reconfigure else None)
+    obs, _ = env.reset(seed=seed)
     expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed), strategy=strategy)
     obs_l, act_l, rew_l, term_l, succ_l = [obs[0].numpy()], [], [], [], []
     first = None
@@ -104,15 +105,15 @@ def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, stra
     )
 
 
-def _worker_init(task: str) -> None:
+def _worker_init(task: str, exact: bool) -> None:
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    _WORKER["env"] = _make_env(task)
+    _WORKER["env"] = _make_env(task, exact)
     _WORKER["task"] = task
 
 
-def _worker_attempt(job: tuple[int, int, str, int, int, bool]) -> tuple[int, dict]:
-    attempt, seed, parts, max_steps, hold_steps, exact = job
-    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps, reconfigure=exact)
+def _worker_attempt(job: tuple[int, int, str, int, int]) -> tuple[int, dict]:
+    attempt, seed, parts, max_steps, hold_steps = job
+    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps)
     final = Path(parts) / f"attempt_{attempt:07d}.npz"
     tmp = final.with_suffix(".tmp.npz")
     meta = ep.pop("meta")
@@ -189,12 +190,12 @@ def collect(
     start, t0, resumed = time.time(), time.time(), len(done)
     bar = _progress(episodes, min(kept(), episodes), f"{task} demos")
     ctx = mp.get_context("spawn")  # SAPIEN's renderer is not fork-safe
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(task,)) as pool:
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(task, exact)) as pool:
         next_attempt = max(done) + 1 if done else 0
         while kept() < episodes:
             rate = max(0.2, kept() / max(1, len(done))) if done else 0.9
             n = int((episodes - kept()) / rate * 1.05) + workers
-            jobs = [(a, seed + a, str(parts), max_steps, hold_steps, exact)
+            jobs = [(a, seed + a, str(parts), max_steps, hold_steps)
                     for a in range(next_attempt, next_attempt + n)]
             next_attempt += n
             for attempt, meta in pool.imap_unordered(_worker_attempt, jobs, chunksize=4):
