@@ -78,9 +78,23 @@ def test_quantization_nearest_and_straight_through():
     torch.testing.assert_close(w.grad, c)  # backward: identity to w
     assert plays.free.grad is None  # the plays learn from the codebook term, not through the straight-through path
     assert ((plays.plays > 0) & (plays.plays < 1)).all()
-    plays.eval()
-    q_eval, idx_eval, _ = plays(w.detach())
-    torch.testing.assert_close(q_eval, plays.weights_from_index(idx_eval))
+
+
+def test_quantizer_in_eval_mode_neither_initializes_nor_counts():
+    """Conversion and acting run the play set in eval mode: a batch must not move the plays or their usage."""
+    torch.manual_seed(3)
+    plays = PlaySet(5, 4).eval()
+    before, usage = plays.plays.detach().clone(), plays.usage.clone()
+    w = torch.rand(40, 4)
+    q, index, _ = plays(w)
+    assert not bool(plays.initialized)  # an eval-mode batch does not place the plays
+    torch.testing.assert_close(plays.plays, before)
+    torch.testing.assert_close(plays.usage, usage)
+    assert torch.equal(index, torch.cdist(w, before).argmin(-1))
+    torch.testing.assert_close(q, before[index])
+    plays.train()
+    plays(w)
+    assert bool(plays.initialized) and not torch.equal(plays.usage, usage)  # while training, both happen
 
 
 def test_dead_plays_are_reseeded_onto_the_batch():

@@ -46,7 +46,8 @@ def test_each_term_decreases_alone(term):
     loss = PlaybookLoss(pb)
     batch = _batch()
     loss(batch)  # initializes the plays from the batch
-    pb.plays.reseed_dead(torch.rand(8, 4))  # move plays off the batch so codebook/commitment start > 0
+    with torch.no_grad():  # move the plays off the batch so codebook/commitment start > 0
+        pb.plays.free.add_(0.5 * torch.randn_like(pb.plays.free))
     opt = torch.optim.Adam(pb.parameters(), 3e-3)
     torch.manual_seed(1)
     first = float(loss(batch)[term].detach())

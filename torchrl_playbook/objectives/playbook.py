@@ -15,7 +15,6 @@ Ablations (sec 6.5): ``alpha`` is ``ib_beta=0`` (no KL penalty), ``beta`` is ``c
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -103,21 +102,38 @@ class PlaybookLoss(LossModule):
         commitment = (enc["w"] - enc["play"].detach()).pow(2).sum(-1).mean()
         return codebook, commitment
 
-    def ib_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
+    def ib_others(self, batch_size: int, device=None) -> torch.Tensor:
+        """Indices of the K - 1 windows whose latents estimate the marginal (shared by every row)."""
+        K = min(batch_size, self.ib_negatives)
+        return torch.randperm(batch_size, device=device)[: K - 1]
+
+    def ib_mutual_information(self, z_s: torch.Tensor, observation: torch.Tensor, z: torch.Tensor,
+                              others: torch.Tensor) -> torch.Tensor:
+        """Per-window estimate of log p_xi(z^s_i | s_i, z^a_i) - log E_{z^a}[p_xi(z^s_i | s_i, z^a)], [B].
+
+        The expectation averages p_xi over the window's own latent and those of ``others``; where a window's own
+        index is among ``others`` that pair is counted once, so each row averages over the latents it really has.
+        """
+        B = observation.shape[0]
+        joint = gaussian_log_prob(z_s, *self.playbook.latent_mapping(observation, z))  # [B]
+        log_p = gaussian_log_prob(z_s.unsqueeze(1), *self.playbook.latent_mapping.pairwise(observation, z[others]))
+        own = others.unsqueeze(0) == torch.arange(B, device=z.device).unsqueeze(1)  # [B, K-1]
+        log_p = log_p.masked_fill(own, -torch.inf)
+        terms = 1 + (~own).sum(1)  # latents in each row's average
+        marginal = torch.logsumexp(torch.cat([joint.unsqueeze(1), log_p], 1), dim=1) - terms.to(joint.dtype).log()
+        return joint - marginal
+
+    def ib_loss(self, tensordict: TensorDictBase, enc: dict, others: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, dict]:
+        """-(MI estimate - ib_beta * KL(p_psi || N(0, I))) (eq. 5); ``others`` defaults to :meth:`ib_others`."""
         pb = self.playbook
         next_obs = pb.normalizer(tensordict.get(self.tensor_keys.next_observation))
         with torch.no_grad():
             z_s = pb.state_vae.encode(next_obs)  # [B, Zs]
         obs, z = enc["obs"], enc["z"]
-        B = obs.shape[0]
-        joint = gaussian_log_prob(z_s, *pb.latent_mapping(obs, z))  # log p_xi(z^s_i | s_i, z^a_i), [B]
-        # log E_{z^a} p_xi(z^s_i | s_i, z^a): the joint and K - 1 latents of other windows of the batch
-        K = min(B, self.ib_negatives)
-        others = torch.randperm(B, device=z.device)[: K - 1]
-        log_p = gaussian_log_prob(z_s.unsqueeze(1), *pb.latent_mapping.pairwise(obs, z[others]))  # [B, K-1]
-        log_p = log_p.masked_fill(others.unsqueeze(0) == torch.arange(B, device=z.device).unsqueeze(1), -torch.inf)
-        marginal = torch.logsumexp(torch.cat([joint.unsqueeze(1), log_p], 1), dim=1) - math.log(K)
-        mi = (joint - marginal).mean()
+        if others is None:
+            others = self.ib_others(obs.shape[0], z.device)
+        mi = self.ib_mutual_information(z_s, obs, z, others).mean()
         kl = kl_to_standard_normal(enc["z_loc"], enc["z_scale"]).mean()
         return -(mi - self.ib_beta * kl), {"ib_mi": mi.detach(), "ib_kl": kl.detach()}
 
