@@ -39,7 +39,8 @@ def main() -> None:
     import torch
 
     from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
-    from torchrl_playbook.experiment import DataConfig, PlaybookTrainConfig, make_demonstrations, make_playbook
+    from torchrl_playbook.config import DataConfig, PlaybookTrainConfig
+    from torchrl_playbook.pipeline import Run, build_playbook, load_data
     from torchrl_playbook.objectives import PlaybookLoss
     from torchrl_playbook.training import OfflineTrainer
 
@@ -47,16 +48,16 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="loss_speed_"))
     pcfg = PlaybookTrainConfig()
-    demos = make_demonstrations(DataConfig(files=(args.data,), max_episodes_per_file=args.max_episodes), tmp,
-                                horizon=pcfg.horizon)
+    demos = load_data(DataConfig(files=(args.data,), max_episodes_per_file=args.max_episodes), Run(tmp),
+                      horizon=pcfg.horizon)
     spec = action_spec(demos.action_dim)
-    match = sum(p.numel() for p in make_playbook(pcfg, demos).parameters())
+    match = sum(p.numel() for p in build_playbook(pcfg, demos).parameters())
     bcfg = BaselineConfig()
 
     def build(method):
         if method == "playbook":
-            pb = make_playbook(pcfg, demos)
-            loss = PlaybookLoss(pb, c1=pcfg.c1, c2=pcfg.c2, c3=pcfg.c3, c4=pcfg.c4, ib_beta=pcfg.ib_beta)
+            pb = build_playbook(pcfg, demos)
+            loss = PlaybookLoss(pb, pcfg.loss)
             return pb, loss, demos.window_buffer(pcfg.horizon, pcfg.batch_size).sample, (), match
         b = make_baseline(method, bcfg, demos, spec, match_params=match)
         return (b.loss, b.loss_fn(), demos.step_buffer(bcfg.batch_size).sample, (b.hook(),), b.num_params())

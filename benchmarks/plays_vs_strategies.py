@@ -26,8 +26,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from torchrl_playbook.config import DataConfig  # noqa: E402
 from torchrl_playbook.data.state_play import convert  # noqa: E402
-from torchrl_playbook.experiment import DataConfig, load_playbook_bc, make_demonstrations  # noqa: E402
+from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc  # noqa: E402
 
 
 def nmi(x: np.ndarray, y: np.ndarray) -> float:
@@ -48,9 +49,9 @@ def analyse(run_dir: Path) -> list[dict]:
     pb, _, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
     data = config["data"]
     with tempfile.TemporaryDirectory() as tmp:
-        demos = make_demonstrations(DataConfig(files=tuple(data["files"]), obs_pad_to=data.get("obs_pad_to"),
-                                               max_episodes_per_file=data.get("max_episodes_per_file")),
-                                    Path(tmp), pb.horizon)
+        demos = load_data(DataConfig(files=tuple(data["files"]), obs_pad_to=data.get("obs_pad_to"),
+                                     max_episodes_per_file=data.get("max_episodes_per_file")), Run(Path(tmp)),
+                          pb.horizon)
         sp = convert(pb, demos, scratch_dir=Path(tmp) / "state_play")
         windows = sp.storage[: sp.num_windows]
         play, episode, task, step = (windows[k].numpy() for k in ("play_index", "episode", "task", "step_count"))

@@ -27,11 +27,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.table18 import cell_path  # noqa: E402
 from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline  # noqa: E402
-from torchrl_playbook.experiment import (  # noqa: E402
-    DataConfig, EvalConfig, evaluate_policy, load_playbook_bc, make_demonstrations, playbook_bc_policy,
-)
+from torchrl_playbook.benchmarking.table18 import cell_path  # noqa: E402
+from torchrl_playbook.config import DataConfig, EvalConfig  # noqa: E402
+from torchrl_playbook.evaluation import evaluate_task  # noqa: E402
+from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc, playbook_bc_policy  # noqa: E402
 
 
 def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_dir: str, demos_cache: dict,
@@ -43,7 +43,7 @@ def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_d
     def demonstrations(files: tuple[str, ...]):
         if files not in demos_cache:
             scratch = out / "reevaluated" / "buffers" / str(len(demos_cache))
-            demos_cache[files] = make_demonstrations(DataConfig(files=files), scratch, horizon=1)
+            demos_cache[files] = load_data(DataConfig(files=files), Run(scratch), horizon=1)
         return demos_cache[files]
 
     if method == "playbook_bc":
@@ -93,7 +93,7 @@ def main(argv=None) -> None:
                 tag = f"__replan{args.replan_every}" if args.replan_every and method == "playbook_bc" else ""
                 tag += "__fresh" if args.fresh_scene else ""
                 out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}{tag}"
-                new = evaluate_policy(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
+                new = evaluate_task(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
                 rows.append(dict(method=method, task=task, train_seed=seed, orig=cell["success_once"],
                                  orig_seen=orig_seen, orig_n=cell["episodes"], eval_seed=args.eval_seed,
                                  new=new["success_once"], new_seen=new.get("seen_initial_states"),

@@ -4,31 +4,62 @@ data, train play BC per task and evaluate in ManiSkill on the CPU.
     python recipes/maniskill_bc.py                      # shipped PushCube-v1 + LiftPegUpright-v1 data
     python recipes/maniskill_bc.py --preset paper       # Table 18 settings (3e5 steps; long)
     python recipes/maniskill_bc.py --playbook.steps 2000 --eval.episodes 20 --logger.backend wandb
+    python recipes/maniskill_bc.py --data.files my_task.h5 --run-dir runs/mine   # your own demonstrations
+
+Everything lands in the run folder (see ``torchrl_playbook.pipeline.run``); started again with the same
+``--run-dir`` it resumes every stage, and refuses a changed config unless ``--force``.
 """
-import argparse
+from __future__ import annotations
+
 import logging
 import sys
+import time
 
-import tyro
+from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig, cli
+from torchrl_playbook.evaluation import evaluate_task, results_table
+from torchrl_playbook.io import ConfigMismatchError
+from torchrl_playbook.pipeline import (
+    convert, load_data, open_run, playbook_bc_policy, save_playbook_bc, train_play_bc, train_playbook,
+)
 
-from torchrl_playbook.experiment import PRESETS, PlaybookBCConfig, apply_preset, run_playbook_bc
 
+def main(cfg: PlaybookBCConfig) -> dict:
+    start = time.time()
+    run = open_run(cfg, "playbook_bc", cfg.seed, cfg.run, cfg.logger)
+    with run.stage("load"):
+        demos = load_data(cfg.data, run, cfg.playbook.horizon)
+    with run.stage("playbook"):
+        playbook = train_playbook(cfg.playbook, demos, run)
+    with run.stage("convert"):
+        state_play = convert(playbook, demos, run, cfg.play_bc.window_stride)
+    with run.stage("play_bc"):
+        selectors = train_play_bc(cfg.play_bc, state_play, playbook, run)
+    save_playbook_bc(run.dir / "checkpoints" / "playbook_bc.pt", cfg, playbook, selectors, demos.tasks)
 
-def main(argv=None):
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default="default", choices=sorted(PRESETS))
-    known, rest = pre.parse_known_args(argv)
-    cfg = tyro.cli(PlaybookBCConfig, default=apply_preset(PlaybookBCConfig(), known.preset), args=rest,
-                   description=__doc__)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    out = run_playbook_bc(cfg)
-    print(f"\nPlaybook+BC, run folder {out['run_dir']}\n")
-    print(out["table"])
-    t = out["timings"]
-    print(f"\nwall time: total {t['total_s']:.0f} s (playbook {t['playbook_s']:.0f} s, play BC {t['play_bc_s']:.0f} s, "
-          f"evaluation {t['eval_s']:.0f} s)")
+    rows = []
+    with run.stage("eval"):
+        for task_id, task in enumerate(demos.tasks):
+            def policy(env, bc=selectors[task], task_id=task_id):
+                return playbook_bc_policy(playbook, bc, task_id, env.action_spec)
+
+            rows.append(evaluate_task(policy, task, demos.obs_dim, cfg.eval, run.dir / "eval", run.progress,
+                                      demos=demos))
+            run.log(f"eval/{task}/success_once", rows[-1]["success_once"])
+            run.log(f"eval/{task}/success_at_end", rows[-1]["success_at_end"])
+    table = results_table(rows)
+    (run.dir / "results.md").write_text(table + "\n")
+    run.write_timings(time.time() - start)
+    return dict(rows=rows, table=table, timings=run.timings, run_dir=str(run.dir))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    config = cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, description=__doc__)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    try:
+        out = main(config)
+    except ConfigMismatchError as e:
+        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
+    t = out["timings"]
+    print(f"\nPlaybook+BC, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total {t['total_s']:.0f} s "
+          f"(playbook {t['playbook_s']:.0f} s, play BC {t['play_bc_s']:.0f} s, evaluation {t['eval_s']:.0f} s)")

@@ -3,13 +3,14 @@ import json
 import subprocess
 import sys
 
-import pytest
 import torch
 from torchrl.envs import TransformedEnv
 
 from torchrl_playbook.envs import ManiSkillEnv
 from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
+from torchrl_playbook.config import PlaybookTrainConfig
+from torchrl_playbook.pipeline import Run, load_playbook_bc, train_playbook
 
 from conftest import ROOT
 
@@ -70,29 +71,34 @@ def test_policy_in_multisync_collector():
         _check_play_schedule(batch[worker].reshape(-1))
 
 
+def _tiny_playbook_config(**train):
+    model = PlaybookConfig(horizon=5, num_plays=4, num_primitives=3, hidden=16, primitive_hidden=8,
+                           action_latent_dim=3, state_latent_dim=3)
+    return PlaybookTrainConfig(model=model, **train)
+
+
 def test_training_resumes_exactly(tmp_path):
     from torchrl_playbook.data import load_demonstrations
-    from torchrl_playbook.experiment import PlaybookTrainConfig, train_playbook
     from torchrl_playbook.training import seed_everything
     from test_data import _episode, _write
 
     path = _write(tmp_path / "d.h5", [_episode(30, obs_dim=6, seed=i) for i in range(6)])
-    cfg = PlaybookTrainConfig(steps=20, batch_size=16, horizon=5, num_plays=4, num_primitives=3, hidden=16,
-                              primitive_hidden=8, action_latent_dim=3, state_latent_dim=3, reseed_every=7)
+    cfg = _tiny_playbook_config(steps=20, batch_size=16, reseed_every=7)
 
     def run(run_dir, stop_at=None):
         seed_everything(0)
         demos = load_demonstrations(path, min_length=5, scratch_dir=run_dir / "demos")
         if stop_at is not None:  # the interrupted run: stops after stop_at steps, its checkpoint on disk
-            train_playbook(cfg, demos, run_dir, progress=False, stop_at=stop_at)
+            train_playbook(cfg, demos, Run(run_dir, progress=False), stop_at=stop_at)
+            assert torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)["step"] == stop_at
             seed_everything(123)  # a new process: whatever RNG state it starts with
             demos = load_demonstrations(path, min_length=5, scratch_dir=run_dir / "demos2")
-        pb, trainer = train_playbook(cfg, demos, run_dir, progress=False)
-        return pb.state_dict(), trainer
+        pb = train_playbook(cfg, demos, Run(run_dir, progress=False))
+        return pb.state_dict(), torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)
 
     straight, _ = run(tmp_path / "a")
-    resumed, trainer = run(tmp_path / "b", stop_at=9)
-    assert trainer.step == 20 and trainer.history  # it went on from step 9 to the end
+    resumed, checkpoint = run(tmp_path / "b", stop_at=9)
+    assert checkpoint["step"] == 20 and checkpoint["history"]  # it went on from step 9 to the end
     for k in straight:
         torch.testing.assert_close(resumed[k], straight[k], rtol=0, atol=0, msg=k)
 
@@ -120,22 +126,21 @@ def test_trainer_flushes_subnormals_only_while_training():
 
 def test_dead_plays_are_not_reseeded_after_reseed_until(tmp_path, monkeypatch):
     from torchrl_playbook.data import load_demonstrations
-    from torchrl_playbook.experiment import PlaybookTrainConfig, train_playbook
     from torchrl_playbook.modules.plays import PlaySet
     from test_data import _episode, _write
 
     calls = []
     monkeypatch.setattr(PlaySet, "reseed_dead", lambda self, w, *a, **k: calls.append(len(calls)) or 0)
     path = _write(tmp_path / "d.h5", [_episode(30, obs_dim=6, seed=i) for i in range(4)])
-    cfg = PlaybookTrainConfig(steps=40, batch_size=8, horizon=5, num_plays=4, num_primitives=3, hidden=16,
-                              primitive_hidden=8, action_latent_dim=3, state_latent_dim=3, reseed_every=10,
-                              reseed_until=0.5)
-    train_playbook(cfg, load_demonstrations(path, min_length=5, scratch_dir=tmp_path / "rb"), tmp_path, progress=False)
+    cfg = _tiny_playbook_config(steps=40, batch_size=8, reseed_every=10, reseed_until=0.5)
+    train_playbook(cfg, load_demonstrations(path, min_length=5, scratch_dir=tmp_path / "rb"),
+                   Run(tmp_path, progress=False))
     assert len(calls) == 2  # steps 10 and 20; not 30 and 40
 
 
-@pytest.mark.slow
 def test_main_recipe_smoke(tmp_path):
+    """The one end-to-end run of the default test set: the main recipe on the shipped data, resumed, refused
+    under a changed config."""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "recipes" / "maniskill_bc.py"), "--preset", "smoke", "--run-dir", str(run_dir),
            "--no-progress"]
@@ -149,8 +154,6 @@ def test_main_recipe_smoke(tmp_path):
         assert (run_dir / "checkpoints" / f"play_bc_{task}.pt").exists()
     assert (run_dir / "metrics").exists()
     # the saved playbook + play BC + config load back into a policy that acts in the env
-    from torchrl_playbook.experiment import load_playbook_bc
-
     pb, selectors, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
     trained = torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)["module"]
     assert all(torch.equal(v, trained[k]) for k, v in pb.state_dict().items())
@@ -164,3 +167,6 @@ def test_main_recipe_smoke(tmp_path):
     assert again.returncode == 0
     table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
     assert table(again.stdout) == table(out.stdout)
+    # the same folder under another config: refused before any work, naming the field, exit status 2
+    changed = subprocess.run(cmd + ["--playbook.steps", "61"], capture_output=True, text=True, timeout=600)
+    assert changed.returncode == 2 and "playbook.steps: 60 -> 61" in changed.stderr, changed.stderr[-2000:]

@@ -1,7 +1,6 @@
 """BC, CQL and IQL from TorchRL on our buffers; the shared evaluation; the Table-18 writer and its resume."""
 import csv
 import json
-import sys
 
 import pytest
 import torch
@@ -11,10 +10,10 @@ from torchrl_playbook.baselines import BaselineConfig, make_baseline
 from torchrl_playbook.data import load_demonstrations
 from torchrl_playbook.training import OfflineTrainer, seed_everything
 
-from conftest import ROOT
+from torchrl_playbook.benchmarking import table18
+from torchrl_playbook.io import ConfigMismatchError
 
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import table18  # noqa: E402
+from conftest import ROOT
 
 SPEC = Bounded(-torch.ones(7), torch.ones(7), (7,))
 
@@ -121,7 +120,7 @@ def test_resume_skips_finished_cells(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("a finished cell was recomputed")
 
-    monkeypatch.setattr(table18, "make_demonstrations", boom)
+    monkeypatch.setattr(table18, "load_data", boom)
     table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
     assert "1.00 ± 0.00" in table18.write_outputs(cfg, tmp_path)
     assert json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text()) == done
@@ -147,11 +146,24 @@ def test_outputs_keep_the_cells_of_other_runs(tmp_path):
         assert len(list(csv.DictReader(f))) == 8
 
 
-def test_cell_refuses_a_checkpoint_of_another_config(tmp_path):
-    table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))
-    table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=0.5)))  # same: ok
-    with pytest.raises(SystemExit, match="differs in baseline"):
-        table18.check_run_config(tmp_path / "run", dict(method="iql", baseline=dict(iql_temperature=3.0)))
+def test_run_folder_refuses_another_config(tmp_path):
+    """Every resumable folder (recipe runs, Table-18 cells, generator parts) records its config and refuses to
+    resume under another one, naming the fields that differ; --force records the new one instead."""
+    from torchrl_playbook.config import RunConfig
+    from torchrl_playbook.pipeline import open_run
+
+    def run(temperature, force=False, progress=True):
+        cfg = dict(method="iql", baseline=dict(iql_temperature=temperature), run=dict(progress=progress))
+        return open_run(cfg, "iql", 0, RunConfig(run_dir=str(tmp_path / "run"), force=force))
+
+    run(0.5)
+    run(0.5, progress=False)  # the same config: resumed (fields under "run" do not change results)
+    with pytest.raises(ConfigMismatchError, match=r"baseline.iql_temperature: 0.5 -> 3.0"):
+        run(3.0)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["baseline"]["iql_temperature"] == 0.5
+    run(3.0, force=True)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["baseline"]["iql_temperature"] == 3.0
+    run(3.0)
 
 
 def test_quick_table18_end_to_end(tmp_path, monkeypatch):
@@ -177,8 +189,8 @@ def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("a finished cell was recomputed")
 
-    monkeypatch.setattr(table18, "run_playbook_bc", boom)
-    monkeypatch.setattr(table18, "make_baseline", boom)
+    monkeypatch.setattr(table18, "train_playbook", boom)
+    monkeypatch.setattr(table18, "train_baseline", boom)
     table18.main(argv)
     table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).unlink()
     table18.main(argv + ["--report-only"])  # the missing cell is left out, not recomputed

@@ -288,7 +288,8 @@ def test_episode_fields_and_held_out_evaluation(tmp_path):
     """Per-episode JSON fields follow the stored episodes across files; evaluation episodes that start where the
     data started are counted (none for the shipped data, whose ManiSkill seeds start at 0)."""
     from torchrl_playbook.evaluation import episode_seeds
-    from torchrl_playbook.experiment import EvalConfig, seen_initial_states
+    from torchrl_playbook.config import EvalConfig
+    from torchrl_playbook.evaluation import seen_initial_states
 
     files = [ROOT / "datasets" / f"{t}.h5" for t in SHIPPED]
     data = load_demonstrations(files, scratch_dir=tmp_path, max_episodes_per_file=40)

@@ -126,7 +126,8 @@ def _cycling_selector():
 @pytest.mark.parametrize("deterministic", [True, False])
 def test_playbook_policy_in_evaluate_replans_every_h_and_per_episode(primer, deterministic):
     """T=7, H=3: a play is chosen at t = 0, 3, 6 of every episode, held in between, and chosen afresh at the
-    first step of episode 2 although episode 1 ended with 2 steps of its play left (with or without primer)."""
+    first step of episode 2 although episode 1 ended with 2 steps of its play left (with the primer given, or
+    without it: evaluate then adds the policy's own)."""
     env = ScriptedEnv(2)
     selector, calls = _cycling_selector()
     policy = make_playbook_policy(_playbook(), selector, spec=env.action_spec)
@@ -197,3 +198,17 @@ def test_scheduler_mixed_batch_random_samples():
                 chosen[mode] |= set(out["play_index"][[0, 2]].tolist())
     assert chosen[ExplorationType.DETERMINISTIC] == {1}
     assert len(chosen[ExplorationType.RANDOM]) >= 4
+
+
+def test_a_selector_that_writes_play_index_drives_the_scheduler():
+    """The selector contract: a module writing ``play_index`` (a planner's choice) instead of ``play_logits`` is
+    asked every H steps and its play is held; a module writing neither is refused when the policy is built."""
+    env = ScriptedEnv(2)
+    choose = TensorDictModule(lambda obs: (1 + obs[..., 0].long() % 5), ["observation"], ["play_index"])
+    pb = _playbook()
+    policy = make_playbook_policy(pb, choose, spec=env.action_spec)
+    evaluate(policy, env, 2, seed=0, progress=False)
+    plays = [p.tolist() for p in env.plays_seen]
+    assert plays == [[p, p] for p in [1, 1, 1, 4, 4, 4, 2]]  # chosen at t = 0, 3, 6 as 1 + t % 5
+    with pytest.raises(ValueError, match="must write 'play_logits' or 'play_index'"):
+        make_playbook_policy(pb, TensorDictModule(lambda obs: obs, ["observation"], ["scores"]))

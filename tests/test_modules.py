@@ -116,11 +116,14 @@ def test_dead_plays_are_reseeded_onto_the_batch():
 
 def test_playset_grow_keeps_old_plays():
     plays = PlaySet(4, 3)
-    old = plays.plays.detach().clone()
-    plays.grow(2, 1)
-    assert plays.plays.shape == (6, 4)
-    torch.testing.assert_close(plays.plays[:4, :3], old, atol=1e-4, rtol=0)
-    assert (plays.plays[:4, 3] < 1e-3).all()
+    free, old = plays.free, plays.plays.detach().clone()
+    new = plays.grow(2, 1)
+    assert plays.plays.shape == (6, 4) and plays.num_plays == 6 and plays.num_primitives == 4
+    assert plays.free is free and [p.shape for p in new] == [(2, 4)]  # old plays keep their parameter
+    assert torch.equal(plays.plays[:4, :3], old)
+    assert torch.equal(plays.plays[:4, 3], torch.zeros(4))  # exactly 0 on the new primitive
+    (plays.plays[4:].sum() + plays.plays[:4].sum()).backward()
+    assert new[0].grad.abs().sum() > 0 and plays.free.grad.abs().sum() > 0
 
 
 def test_fixed_one_hot_plays():

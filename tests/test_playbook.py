@@ -230,10 +230,30 @@ def test_policy_replans_every_k_steps_when_asked():
         assert len(calls) == expected, replan_every
 
 
-def test_pipeline_rejects_bad_window_stride_before_training(tmp_path):
-    from torchrl_playbook.experiment import PlaybookBCConfig, PlayBCTrainConfig, run_playbook_bc
+def test_config_rejects_bad_window_stride_before_training(capsys):
+    from torchrl_playbook.config import PlaybookBCConfig, PlayBCTrainConfig, cli
 
-    cfg = PlaybookBCConfig(play_bc=PlayBCTrainConfig(window_stride=11), run_dir=str(tmp_path / "run"))
-    with pytest.raises(ValueError, match="play_bc.window_stride must be in 1..playbook.horizon=10"):
-        run_playbook_bc(cfg)
-    assert not (tmp_path / "run").exists()  # nothing written, nothing trained
+    with pytest.raises(ValueError, match="window-stride must be in 1..--playbook.horizon=10, got 11"):
+        PlaybookBCConfig(play_bc=PlayBCTrainConfig(window_stride=11))
+    with pytest.raises(SystemExit) as exit_:  # the same check on the command line: a usage error, status 2
+        cli(PlaybookBCConfig, argv=["--playbook.horizon", "4", "--play-bc.window-stride", "5"])
+    assert exit_.value.code == 2 and "horizon=4, got 5" in capsys.readouterr().err
+
+
+def test_play_bc_takes_task_and_goal_by_name():
+    from torchrl_playbook.modules.policy import PlayBC
+
+    torch.manual_seed(0)
+    bc = PlayBC(D, 6, num_tasks=2, goal_dim=D, hidden=16)
+    obs, goal = torch.rand(5, D), torch.rand(5, D)
+    task = torch.tensor([1, 1, 1, 1, 1])
+    logits = bc(obs, task=task, goal=goal)
+    assert not torch.equal(logits, bc(obs, task=1 - task, goal=goal))  # the task input is used
+    assert not torch.equal(logits, bc(obs, task=task, goal=goal.flip(0)))  # and the goal
+    with pytest.raises(ValueError, match="task-conditioned"):
+        bc(obs, goal=goal)
+    out = bc.td_module()(TensorDict(observation=obs, task=task, goal=goal, batch_size=[5]))
+    torch.testing.assert_close(out["play_logits"], logits)
+    plain = PlayBC(D, 6, num_tasks=2, hidden=16)
+    fixed = plain.td_module(task=1)(TensorDict(observation=obs, batch_size=[5]))  # a selector for one task
+    torch.testing.assert_close(fixed["play_logits"], plain(obs, task=task))

@@ -9,6 +9,7 @@ starts at 0): an episode reset with a seed a demonstration used would start from
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -19,7 +20,11 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.envs import Compose, TensorDictPrimer, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_playbook.io import write_json
+from torchrl_playbook.progress import Progress
 
 logger = logging.getLogger(__name__)
 
@@ -92,7 +97,10 @@ def evaluate(
     """Roll ``policy`` out for ``episodes`` full-length episodes of ``env`` and record success.
 
     Args:
-        policy: a TorchRL policy (reads ``observation``, writes ``action``; may keep state keys).
+        policy: a TorchRL policy (reads ``observation``, writes ``action``); a policy that keeps state across steps
+            gives its ``TensorDictPrimer`` through ``make_tensordict_primer()`` (as TorchRL's recurrent modules
+            and :func:`~torchrl_playbook.modules.policy.make_playbook_policy` do) and ``env`` is wrapped with it
+            unless it has a primer already.
         env: a :class:`~torchrl_playbook.envs.ManiSkillEnv` (or any env with ``("next", "success")``, a
             ``max_episode_steps`` attribute and batch size [num_envs]); with num_envs > 1 episodes run in
             parallel and truncate together.
@@ -101,31 +109,29 @@ def evaluate(
         deterministic: act with the policy's mode (``ExplorationType.DETERMINISTIC``) rather than sampling.
         video_dir: when given, the first ``video_episodes`` episodes are rendered to mp4 files there.
     """
-    from tqdm.auto import tqdm
-
     num_envs = int(env.batch_size.numel()) if len(env.batch_size) else 1
     rounds = math.ceil(episodes / num_envs)
     result = EvalResult(task=getattr(env, "task", type(env).__name__), seed=seed)
+    primer = getattr(policy, "make_tensordict_primer", None)
+    if primer is not None and not _has_primer(env):
+        env = TransformedEnv(env, primer())  # the env carries the policy's state (e.g. the play in use) step to step
     steps = int(env.max_episode_steps)
     start = time.time()
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    bar = tqdm(total=rounds * num_envs, desc=f"eval {result.task}", unit="ep", disable=not progress, leave=False)
+    bar = Progress(rounds * num_envs, f"eval {result.task}", unit="ep", enabled=progress)
     with set_exploration_type(mode):
         for r, episode_seed in enumerate(episode_seeds(episodes, seed, num_envs)[::num_envs]):
             env.set_seed(episode_seed)
             td = env.reset()
             record = video_dir is not None and r * num_envs < video_episodes
             frames = [env.render()[0].numpy()] if record else []
-            success = torch.zeros(num_envs, steps, dtype=torch.bool)
-            ret = torch.zeros(num_envs)
-            for t in range(steps):
-                td = policy(td)
-                td = env.step(td)
-                success[:, t] = td["next", "success"].reshape(num_envs).cpu()
-                ret += td["next", "reward"].reshape(num_envs).cpu()
-                if record:
-                    frames.append(env.render()[0].numpy())
-                td = step_mdp(td, keep_other=True)
+            # a fresh reset: the policy's acting state (e.g. the play in use) starts over with every episode
+            rollout = env.rollout(steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False,
+                                  callback=(lambda e, _: frames.append(e.render()[0].numpy())) if record else None)
+            if record and len(frames) < steps + 1:  # rollout's callback does not run after the last step
+                frames.append(env.render()[0].numpy())
+            success = rollout["next", "success"].reshape(num_envs, steps).cpu()
+            ret = rollout["next", "reward"].reshape(num_envs, steps).cpu().sum(1)
             result.success_once += success.any(1).tolist()
             result.success_at_end += success[:, -1].tolist()
             result.returns += ret.tolist()
@@ -137,3 +143,63 @@ def evaluate(
     bar.close()
     result.wall_time_s = time.time() - start
     return result
+
+
+def _has_primer(env) -> bool:
+    if not isinstance(env, TransformedEnv):
+        return False
+    transforms = env.transform if isinstance(env.transform, Compose) else [env.transform]
+    return any(isinstance(t, TensorDictPrimer) for t in transforms)
+
+
+def seen_initial_states(demos, task: str, cfg) -> int:
+    """How many of the evaluation episodes of ``cfg`` (an ``EvalConfig``) start from a state (ManiSkill seed) a
+    demonstration of ``task`` started from; warns when there are any, since those episodes are not held out."""
+    seen = demos.episode_seeds(task)
+    n = sum(s in seen for s in episode_seeds(cfg.episodes, cfg.seed))
+    if n:
+        logger.warning("%s: %d of the %d evaluation episodes (eval seed %d) start where a demonstration in %s "
+                       "started; they are not held out (generate data with another --seed, or evaluate with "
+                       "another seed)", task, n, cfg.episodes, cfg.seed, ", ".join(map(str, demos.files)))
+    return n
+
+
+def evaluate_task(make_policy: Callable, task: str, obs_dim: int, cfg, out_dir: Path, progress: bool = True,
+                  demos=None) -> dict:
+    """Evaluate ``make_policy(env)`` on the ManiSkill ``task`` under ``cfg`` (an ``EvalConfig``); the summary
+    with per-episode outcomes is cached as ``out_dir/{task}.json`` and returned from there when it exists.
+
+    With ``demos`` the summary also counts ``seen_initial_states``: episodes that start where a demonstration did.
+    """
+    from torchrl_playbook.envs import ManiSkillEnv  # SAPIEN loads only when an evaluation runs
+
+    cached = out_dir / f"{task}.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    seen = seen_initial_states(demos, task, cfg) if demos is not None else None
+    extra = dict(reconfiguration_freq=1) if cfg.fresh_scene else {}
+    env = ManiSkillEnv(task, obs_pad_to=obs_dim, render_size=cfg.video_size, max_episode_steps=cfg.max_episode_steps,
+                       **extra)
+    try:
+        result = evaluate(make_policy(env), env, cfg.episodes, cfg.seed, video_dir=out_dir if cfg.video else None,
+                          progress=progress)
+    finally:
+        env.close()
+    summary = result.summary()
+    summary.update(success_once_per_episode=result.success_once, success_at_end_per_episode=result.success_at_end,
+                   episode_seeds=result.episode_seeds, videos=result.videos)
+    if seen is not None:
+        summary["seen_initial_states"] = seen
+    write_json(summary, cached)
+    return summary
+
+
+def results_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`evaluate_task` summaries (± is the std over episodes' 0/1 outcomes)."""
+    lines = ["| task | success_once (mean ± std) | success_at_end (mean ± std) | episodes | wall time (s) |",
+             "| --- | --- | --- | --- | --- |"]
+    for r in rows:
+        once, end = np.asarray(r["success_once_per_episode"], float), np.asarray(r["success_at_end_per_episode"], float)
+        lines.append(f"| {r['task']} | {once.mean():.2f} ± {once.std():.2f} | {end.mean():.2f} ± {end.std():.2f} | "
+                     f"{r['episodes']} | {r['wall_time_s']:.0f} |")
+    return "\n".join(lines)

@@ -119,7 +119,8 @@ class Demonstrations:
         if self.episode_lengths is not None and int(self.episode_lengths.max()) < horizon:
             raise ValueError(f"no episode has {horizon} steps (the longest has {int(self.episode_lengths.max())})")
         sampler = SliceSampler(slice_len=horizon, traj_key="episode", strict_length=True, cache_values=True)
-        return WindowReplayBuffer(horizon=horizon, storage=self.storage, sampler=sampler, batch_size=batch_size)
+        return WindowReplayBuffer(horizon=horizon, storage=self.storage, sampler=sampler, batch_size=batch_size,
+                                  prefetch=prefetch)
 
     def step_buffer(self, batch_size: int, *, prefetch: Optional[int] = None) -> TensorDictReplayBuffer:
         """A replay buffer of single transitions, sampled uniformly."""
@@ -261,8 +262,9 @@ def load_demonstrations(
     flush()
     if episode == 0:
         raise TrajectoryFileError(f"no usable episodes in {', '.join(map(str, files))}")
-    # the storage's length is what samplers see: only the rows written
-    storage._len = cursor
+    # samplers see the storage's length: the rows written, not the capacity (an upper bound)
+    if len(storage) != cursor:
+        raise RuntimeError(f"the demonstration storage reports {len(storage)} rows after {cursor} were written")
     obs_loc, obs_scale = obs_m.result()
     action_loc, action_scale = act_m.result()
     return Demonstrations(

@@ -32,6 +32,8 @@ import numpy as np
 
 from torchrl_playbook.data.experts import EXPERTS
 from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
+from torchrl_playbook.io import atomic_path, check_config, write_json
+from torchrl_playbook.progress import Progress
 
 logger = logging.getLogger(__name__)
 
@@ -114,11 +116,9 @@ def _worker_init(task: str, exact: bool) -> None:
 def _worker_attempt(job: tuple[int, int, str, int, int]) -> tuple[int, dict]:
     attempt, seed, parts, max_steps, hold_steps = job
     ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps)
-    final = Path(parts) / f"attempt_{attempt:07d}.npz"
-    tmp = final.with_suffix(".tmp.npz")
     meta = ep.pop("meta")
-    np.savez(tmp, meta=json.dumps(meta), **ep)
-    os.replace(tmp, final)  # atomic: a part is either whole or absent
+    with atomic_path(Path(parts) / f"attempt_{attempt:07d}.npz") as tmp:  # a part is either whole or absent
+        np.savez(tmp, meta=json.dumps(meta), **ep)
     return attempt, meta
 
 
@@ -127,12 +127,6 @@ def _read_part(path: Path) -> tuple[dict, dict]:
         meta = json.loads(str(z["meta"]))
         ep = {k: z[k] for k in z.files if k != "meta"}
     return ep, meta
-
-
-def _progress(total, initial, desc):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, initial=initial, desc=desc, unit="ep", dynamic_ncols=True)
 
 
 def collect(
@@ -168,13 +162,7 @@ def collect(
     config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE)
     if exact:  # absent otherwise, so that parts written before the option existed still resume
         config["exact"] = True
-    cfg_path = parts / "config.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if old != config:
-            raise ValueError(f"{parts} holds a run with other settings {old}; remove it or use those settings")
-    else:
-        cfg_path.write_text(json.dumps(config))
+    check_config(parts / "config.json", config, hint="remove it or use those settings")
 
     done: dict[int, dict] = {}
     for path in sorted(parts.glob("attempt_*.npz")):
@@ -188,7 +176,7 @@ def collect(
     kept = lambda: sum(1 for m in done.values() if m["success"] or keep_failed)  # noqa: E731
     workers = workers or max(1, (os.cpu_count() or 1))
     start, t0, resumed = time.time(), time.time(), len(done)
-    bar = _progress(episodes, min(kept(), episodes), f"{task} demos")
+    bar = Progress(episodes, f"{task} demos", initial=min(kept(), episodes), unit="ep")
     ctx = mp.get_context("spawn")  # SAPIEN's renderer is not fork-safe
     with ctx.Pool(workers, initializer=_worker_init, initargs=(task, exact)) as pool:
         next_attempt = max(done) + 1 if done else 0
@@ -200,9 +188,8 @@ def collect(
             next_attempt += n
             for attempt, meta in pool.imap_unordered(_worker_attempt, jobs, chunksize=4):
                 done[attempt] = meta
-                bar.n = min(kept(), episodes)
                 bar.set_postfix(attempt_success=f"{np.mean([m['success'] for m in done.values()]):.2f}")
-                bar.refresh()
+                bar.set(min(kept(), episodes))
     bar.close()
     elapsed = time.time() - t0
 
@@ -210,9 +197,8 @@ def collect(
     chosen = [a for a in sorted(done) if done[a]["success"] or keep_failed][:episodes]
     last = chosen[-1]
     attempted = [a for a in sorted(done) if a <= last]
-    tmp = out.with_suffix(".tmp.h5")
     episodes_meta = []
-    with create_file(tmp) as h5:
+    with atomic_path(out) as tmp, create_file(tmp) as h5:
         for i, a in enumerate(chosen):
             ep, meta = _read_part(parts / f"attempt_{a:07d}.npz")
             write_episode(h5, i, ep)
@@ -261,10 +247,7 @@ def collect(
         generator=dict(config, keep_failed=keep_failed, **stats),
         episodes=episodes_meta,
     )
-    json_tmp = json_path(out).with_suffix(".tmp.json")
-    json_tmp.write_text(json.dumps(metadata, indent=1))
-    os.replace(tmp, out)
-    os.replace(json_tmp, json_path(out))
+    write_json(metadata, json_path(out), indent=1)
     shutil.rmtree(parts)
     logger.info("wrote %s: %s", out, stats)
     return stats

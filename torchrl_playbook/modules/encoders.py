@@ -2,7 +2,8 @@
 
 * :class:`StateActionEmbedding` (theta, with the action encoder psi): s_t and a_{t:t+H} are encoded separately,
   the action sequence into a Gaussian action latent z^a (p_psi(z^a | a_{t:t+H})), and both are projected to the
-  raw play weights w in R^M.
+  raw play weights w in R^M. Continual play learning (sec 4.1) adds :class:`EmbeddingBranch` es whose outputs
+  are added to the original one's (:meth:`StateActionEmbedding.grow`).
 * :class:`LatentMapping` (xi): p_xi(z^{s_{t+H}} | s_t, z^a), a diagonal Gaussian.
 * :class:`StateVAE`: a beta-VAE on states whose encoder gives the state latent z^s.
 """
@@ -11,15 +12,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torchrl.modules import MLP
 
 
-def mlp(in_features: int, out_features: int, hidden: int, depth: int = 2) -> nn.Sequential:
-    layers, d = [], in_features
-    for _ in range(depth):
-        layers += [nn.Linear(d, hidden), nn.SiLU()]
-        d = hidden
-    layers.append(nn.Linear(d, out_features))
-    return nn.Sequential(*layers)
+def mlp(in_features: int, out_features: int, hidden: int, depth: int = 2) -> MLP:
+    """TorchRL's ``MLP``: ``depth`` hidden layers of width ``hidden``, SiLU between them."""
+    return MLP(in_features=in_features, out_features=out_features, num_cells=[hidden] * depth, activation_class=nn.SiLU)
 
 
 class GaussianMLP(nn.Module):
@@ -45,8 +43,38 @@ def kl_to_standard_normal(loc: torch.Tensor, scale: torch.Tensor) -> torch.Tenso
     return 0.5 * (loc.pow(2) + scale.pow(2) - 1.0 - 2.0 * scale.log()).sum(-1)
 
 
+class EmbeddingBranch(nn.Module):
+    """A new embedding model of continual play learning: (s_t, a_{t:t+H}) -> raw play logits [..., M'].
+
+    Shaped like :class:`StateActionEmbedding` (state encoder, action encoder, projection) but deterministic: its
+    action encoder is a plain MLP, as the IB terms and the action latent z^a stay those of the original model.
+    The projection's last layer starts at zero, so a new branch adds exactly 0 to the logits it extends.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, horizon: int, num_outputs: int, action_latent_dim: int,
+                 hidden: int = 256):
+        super().__init__()
+        self.state_encoder = nn.Sequential(mlp(obs_dim, hidden, hidden, 1), nn.SiLU())
+        self.action_encoder = mlp(horizon * action_dim, action_latent_dim, hidden)
+        self.projection = mlp(hidden + action_latent_dim, num_outputs, hidden, 1)
+        nn.init.zeros_(self.projection[-1].weight)
+        nn.init.zeros_(self.projection[-1].bias)
+
+    @property
+    def num_outputs(self) -> int:
+        return self.projection[-1].out_features
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.projection(torch.cat([self.state_encoder(observation),
+                                          self.action_encoder(action.flatten(-2))], -1))
+
+
 class StateActionEmbedding(nn.Module):
-    """(s_t, a_{t:t+H}) -> raw play weights w [..., M], with the action latent it went through."""
+    """(s_t, a_{t:t+H}) -> raw play weights w [..., M], with the action latent it went through.
+
+    After :meth:`grow` (FOSTER-style extension, sec 4.1), the extended embedding model adds the logits of the
+    original projection (zero-padded to the new M) and of every :class:`EmbeddingBranch`, and w is their sigmoid.
+    """
 
     def __init__(self, obs_dim: int, action_dim: int, horizon: int, num_primitives: int, action_latent_dim: int,
                  hidden: int = 256):
@@ -55,6 +83,12 @@ class StateActionEmbedding(nn.Module):
         self.state_encoder = nn.Sequential(mlp(obs_dim, hidden, hidden, 1), nn.SiLU())
         self.action_encoder = GaussianMLP(horizon * action_dim, action_latent_dim, hidden)  # psi
         self.projection = mlp(hidden + action_latent_dim, num_primitives, hidden, 1)
+        self.branches = nn.ModuleList()  # embedding models added by grow()
+
+    @property
+    def num_outputs(self) -> int:
+        """M: the size of w."""
+        return self.branches[-1].num_outputs if len(self.branches) else self.projection[-1].out_features
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor):
         """observation [..., D], action [..., H, A] -> (w, z^a, z^a loc, z^a scale).
@@ -63,8 +97,70 @@ class StateActionEmbedding(nn.Module):
         """
         z_loc, z_scale = self.action_encoder(action.flatten(-2))
         z = z_loc + z_scale * torch.randn_like(z_loc) if self.training else z_loc
-        w = torch.sigmoid(self.projection(torch.cat([self.state_encoder(observation), z], -1)))  # in the plays' range
+        logits = self.projection(torch.cat([self.state_encoder(observation), z], -1))
+        if len(self.branches):
+            w = self._extended(logits, observation, action)
+        else:
+            w = torch.sigmoid(logits)  # in the plays' range
         return w, z, z_loc, z_scale
+
+    def _extended(self, logits: torch.Tensor, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """sigmoid(original logits, zero-padded, + every branch's logits, zero-padded), [..., M].
+
+        Computed per group of dimensions (the original M, then each growth's new ones), each group a tensor of its
+        own: the original group is then sigmoid(logits + branches), the same operation on a tensor of the same
+        layout as without branches, so while the branches output 0 (right after :meth:`grow`) w on the original
+        dimensions is bit-identical to the unextended model's.
+        """
+        sources = [logits] + [b(observation, action) for b in self.branches]
+        edges = sorted({0, *(s.shape[-1] for s in sources)})
+        parts = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            group = [s[..., lo:hi] for s in sources if s.shape[-1] >= hi]
+            total = group[0]
+            for g in group[1:]:
+                total = total + g
+            parts.append(torch.sigmoid(total))
+        return torch.cat(parts, -1)
+
+    def _branch(self, num_outputs: int) -> EmbeddingBranch:
+        first = self.state_encoder[0][0]
+        ref = first.weight
+        return EmbeddingBranch(first.in_features, self.action_encoder.net[0].in_features // self.horizon,
+                               self.horizon, num_outputs, self.action_encoder.net[-1].out_features // 2,
+                               first.out_features).to(device=ref.device, dtype=ref.dtype)
+
+    def grow(self, new_outputs: int) -> list[nn.Parameter]:
+        """Add a new embedding model (:class:`EmbeddingBranch`) over M + ``new_outputs`` dimensions.
+
+        The original networks are left as they are (same parameter objects); the branch starts at zero, so w on
+        the old dimensions is unchanged and the new dimensions start at sigmoid(0) = 0.5. Returns its parameters.
+        """
+        branch = self._branch(self.num_outputs + new_outputs)
+        self.branches.append(branch)
+        return list(branch.parameters())
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """Take the layout of a checkpoint saved after :meth:`grow` (original M, ``branches.k`` with M_k).
+
+        So it loads into ``StateActionEmbedding(..., M + m, ...)`` (what ``Playbook(PlaybookConfig(**cfg))``
+        builds from the updated config); only when the final M agrees, otherwise the usual size-mismatch error
+        reports. Re-created layers are allocated under a forked RNG, so loading draws no random numbers.
+        """
+        last = len(self.projection) - 1
+        key = f"{prefix}projection.{last}.weight"
+        if key in state_dict:
+            saved = [state_dict[key].shape[0]]
+            while f"{prefix}branches.{len(saved) - 1}.projection.{last}.weight" in state_dict:
+                saved.append(state_dict[f"{prefix}branches.{len(saved) - 1}.projection.{last}.weight"].shape[0])
+            current = [self.projection[-1].out_features] + [b.num_outputs for b in self.branches]
+            if saved != current and saved[-1] == self.num_outputs:
+                with torch.random.fork_rng(devices=[]):
+                    old = self.projection[-1]
+                    self.projection[-1] = nn.Linear(old.in_features, saved[0]).to(device=old.weight.device,
+                                                                                  dtype=old.weight.dtype)
+                    self.branches = nn.ModuleList(self._branch(m) for m in saved[1:])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 class LatentMapping(nn.Module):

@@ -10,6 +10,8 @@ primitives with probabilities w / sum(w).
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 from torch import distributions as D
 
@@ -50,3 +52,39 @@ class MixtureOfPrimitives(D.MixtureSameFamily):
     @property
     def mode(self) -> torch.Tensor:
         return self.deterministic_sample
+
+
+def product_composite(play_weights: torch.Tensor, prim_loc: torch.Tensor, prim_scale: torch.Tensor,
+                      groups: Sequence[int], eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor]:
+    """The MCP product of ``_Product`` (weights normalized to sum to one), summed group by group of primitives.
+
+    With one group this is exactly ``_Product``'s computation. With several (``Primitives.group_sizes`` after
+    :func:`extend`), every sum over M is taken per group and the group sums are added in order; a group whose
+    weights are all 0 then contributes exact zeros, so an old play (weight 0 on the added primitives) gets its
+    pre-extension composite bit for bit, whatever M. (``torch.sum`` over the whole [..., M + m] does not
+    guarantee that: how it groups partial sums depends on the length, e.g. M = 6, 7, 15, 31 on an AVX-512 CPU.)
+
+    Args:
+        play_weights: [..., M] non-negative play weights.
+        prim_loc, prim_scale: [..., M, A].
+        groups: heads per group, summing to M.
+
+    Returns:
+        (loc, scale) of the composite, [..., A].
+    """
+    if len(groups) == 1:
+        weights = play_weights / play_weights.sum(-1, keepdim=True).clamp_min(1e-8)
+        return mcp_composite(weights, prim_loc, prim_scale, eps)
+    w = play_weights.split(list(groups), -1)
+    locs, scales = prim_loc.split(list(groups), -2), prim_scale.split(list(groups), -2)
+    norm = w[0].contiguous().sum(-1, keepdim=True)
+    for g in w[1:]:
+        norm = norm + g.contiguous().sum(-1, keepdim=True)
+    norm = norm.clamp_min(1e-8)
+    total = weighted = None
+    for g, loc, scale in zip(w, locs, scales):
+        precision = (g / norm).unsqueeze(-1) / scale.pow(2)  # [..., M_g, A]
+        t, s = precision.sum(-2), (precision * loc).sum(-2)
+        total, weighted = (t, s) if total is None else (total + t, weighted + s)
+    total = total.clamp_min(eps)
+    return weighted / total, total.rsqrt()

@@ -11,26 +11,29 @@ use them, so training, conversion and acting share one set of parameters:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import torch
+import tyro
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
 from torchrl_playbook.modules.encoders import LatentMapping, StateActionEmbedding, StateVAE
-from torchrl_playbook.modules.mcp import MixtureOfPrimitives, mcp_composite
+from torchrl_playbook.modules.extend import extend as _extend
+from torchrl_playbook.modules.mcp import MixtureOfPrimitives, product_composite
 from torchrl_playbook.modules.plays import PlaySet
 from torchrl_playbook.modules.primitives import Primitives
 
 
 @dataclass
 class PlaybookConfig:
-    """Sizes and switches of a playbook."""
+    """Sizes and switches of a playbook (the one config of the model: recipes expose every field but the two
+    sizes, which come from the data)."""
 
-    obs_dim: int
+    obs_dim: Annotated[Optional[int], tyro.conf.Suppress] = None
     """state size (after zero-padding)"""
-    action_dim: int
+    action_dim: Annotated[Optional[int], tyro.conf.Suppress] = None
     """action size (7 for pd_ee_delta_pose)"""
     horizon: int = 10
     """window size H: steps per play"""
@@ -101,9 +104,14 @@ class _Product(nn.Module):
     removes that direction; the primitives' own variances set the spread.
     """
 
+    def __init__(self, pb: Optional["Playbook"] = None):
+        super().__init__()
+        self.pb = pb
+
     def forward(self, play_weights, prim_loc, prim_scale):
-        weights = play_weights / play_weights.sum(-1, keepdim=True).clamp_min(1e-8)
-        return mcp_composite(weights, prim_loc, prim_scale)
+        # summed group by group of primitives, so primitives added by `extend` leave old plays' composites exact
+        groups = (play_weights.shape[-1],) if self.pb is None else self.pb.primitives.group_sizes
+        return product_composite(play_weights, prim_loc, prim_scale, groups)
 
 
 class Playbook(nn.Module):
@@ -112,6 +120,9 @@ class Playbook(nn.Module):
     def __init__(self, config: PlaybookConfig):
         super().__init__()
         c = config
+        if c.obs_dim is None or c.action_dim is None:
+            raise ValueError("PlaybookConfig.obs_dim and action_dim must be set (from the data: "
+                             "dataclasses.replace(config, obs_dim=demos.obs_dim, action_dim=demos.action_dim))")
         self.config = c
         self.normalizer = Normalizer(c.obs_dim)
         self.embedding = StateActionEmbedding(c.obs_dim, c.action_dim, c.horizon, c.num_primitives,
@@ -141,7 +152,7 @@ class Playbook(nn.Module):
         prims = TensorDictModule(_Primitives(self), in_keys=["observation"], out_keys=["prim_loc", "prim_scale"])
         if self.config.composite == "mixture":
             return TensorDictSequential(prims)
-        product = TensorDictModule(_Product(), in_keys=["play_weights", "prim_loc", "prim_scale"],
+        product = TensorDictModule(_Product(self), in_keys=["play_weights", "prim_loc", "prim_scale"],
                                    out_keys=["loc", "scale"])
         return TensorDictSequential(prims, product)
 
@@ -164,6 +175,11 @@ class Playbook(nn.Module):
             composite, in_keys=in_keys, distribution_class=dist, spec=spec, safe=spec is not None,
             out_keys=["action"],
         )
+
+    def extend(self, new_plays: int, new_primitives: int = 0, *, freeze: bool = True) -> list[nn.Parameter]:
+        """Grow plays, primitives and the embedding's output together for continual play learning; returns the new
+        parameters to optimize (see :func:`~torchrl_playbook.modules.extend.extend`)."""
+        return _extend(self, new_plays, new_primitives, freeze=freeze)
 
     @torch.no_grad()
     def set_normalization(self, loc: torch.Tensor, scale: torch.Tensor) -> None:

@@ -9,11 +9,18 @@ index. The codebook and commitment terms of eq. 3 are computed by :class:`~torch
 
 Dead plays: the set keeps an exponential moving average of how often each play is chosen in training;
 :meth:`PlaySet.reseed_dead` moves plays whose usage fell below a threshold onto raw vectors of the current
-batch, so a play that never wins does not stay wasted. The set can :meth:`grow` for continual play learning.
+batch, so a play that never wins does not stay wasted.
+
+Continual play learning (sec 4.1; :func:`~torchrl_playbook.modules.extend.extend`): :meth:`PlaySet.grow` adds plays
+as new parameter blocks next to the old ones instead of replacing the parameter, so the old plays stay the very
+tensor they were (frozen or still in an optimizer) and the new ones can be optimized alone. The plays matrix is
+block lower-triangular: a block added when there were M_k primitives has weight exactly 0 (a constant, not a
+parameter) on the primitives added after it.
 """
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -51,6 +58,7 @@ class PlaySet(nn.Module):
         self.usage_decay = usage_decay
         self.register_buffer("usage", torch.full((num_plays,), 1.0 / num_plays))
         self.register_buffer("initialized", torch.tensor(fixed_one_hot))
+        self.extra = nn.ParameterList()  # play blocks added by grow(): [n_k, M_k] logits each
 
     @property
     def num_plays(self) -> int:
@@ -62,8 +70,34 @@ class PlaySet(nn.Module):
 
     @property
     def plays(self) -> torch.Tensor:
-        """[N, M] play vectors in (0, 1)."""
-        return self._fixed if self.fixed_one_hot else torch.sigmoid(self.free)
+        """[N, M] play vectors in (0, 1) (exactly 0 where a grown block predates a primitive)."""
+        if self.fixed_one_hot:
+            return self._fixed
+        if len(self.extra) == 0:
+            return torch.sigmoid(self.free)
+        M = self.extra[-1].shape[1]
+        return torch.cat([F.pad(torch.sigmoid(p), (0, M - p.shape[1])) for p in self._blocks()], 0)
+
+    def _blocks(self) -> list[nn.Parameter]:
+        """The play parameter blocks, old first: ``free`` then those added by :meth:`grow`."""
+        return [self.free, *self.extra]
+
+    def _trainable_rows(self) -> torch.Tensor:
+        """[N] bool: plays whose block requires grad (frozen blocks are neither re-initialized nor re-seeded)."""
+        return torch.cat([torch.full((len(p),), p.requires_grad, dtype=torch.bool, device=self.usage.device)
+                          for p in self._blocks()])
+
+    def _set_logits(self, rows: torch.Tensor, logits: torch.Tensor) -> None:
+        """Write play logits [len(rows), M] into the rows' blocks (a block keeps only its own columns)."""
+        if len(self.extra) == 0:
+            self.free[rows] = logits
+            return
+        start = 0
+        for p in self._blocks():
+            mine = (rows >= start) & (rows < start + len(p))
+            if mine.any():
+                p[rows[mine] - start] = logits[mine, : p.shape[1]]
+            start += len(p)
 
     def nearest(self, w: torch.Tensor) -> torch.Tensor:
         """Index of the nearest play, [...] long (eq. 1)."""
@@ -101,7 +135,11 @@ class PlaySet(nn.Module):
             return
         w = w.reshape(-1, w.shape[-1])
         pick = torch.randint(len(w), (self.num_plays,), device=w.device)
-        self.free.copy_(_logit(w[pick]))
+        if len(self.extra) == 0:
+            self.free.copy_(_logit(w[pick]))
+        else:  # a grown set: only the blocks that are trained
+            rows = torch.nonzero(self._trainable_rows()).flatten()
+            self._set_logits(rows, _logit(w[pick[rows]]))
         self.initialized.fill_(True)
 
     @torch.no_grad()
@@ -111,12 +149,15 @@ class PlaySet(nn.Module):
         A play is dead when its EMA usage is below ``threshold`` (default 1 / (10 N)). Each dead play moves onto
         one of the batch vectors farthest from their nearest play, among those farther than ``min_error``
         (RMS per dimension); when every vector is that close to a play, nothing moves, so spare plays do not
-        keep splitting clusters that are already well served. Returns the number of plays re-seeded.
+        keep splitting clusters that are already well served. Plays in frozen blocks (``extend(freeze=True)``)
+        are never moved. Returns the number of plays re-seeded.
         """
         if self.fixed_one_hot:
             return 0
         threshold = 1.0 / (10 * self.num_plays) if threshold is None else threshold
         dead = torch.nonzero(self.usage < threshold).flatten()
+        if len(self.extra):
+            dead = dead[self._trainable_rows()[dead]]
         if len(dead) == 0:
             return 0
         w = w.reshape(-1, w.shape[-1])
@@ -129,7 +170,7 @@ class PlaySet(nn.Module):
         if len(order) == 0:
             return 0
         dead = dead[: len(order)]
-        self.free[dead] = _logit(w[order])
+        self._set_logits(dead, _logit(w[order]))
         self.usage[dead] = 1.0 / self.num_plays
         return len(dead)
 
@@ -140,14 +181,56 @@ class PlaySet(nn.Module):
         return torch.exp(-(p * torch.log(p.clamp_min(1e-12))).sum())
 
     @torch.no_grad()
-    def grow(self, new_plays: int, new_primitives: int = 0) -> None:
-        """Add plays (and primitive dimensions, with weight ~0 in the old plays) for continual play learning."""
+    def grow(self, new_plays: int, new_primitives: int = 0) -> list[nn.Parameter]:
+        """Add ``new_plays`` plays over M + ``new_primitives`` dimensions (continual play learning, sec 4.1).
+
+        The old plays keep their parameter (the same ``nn.Parameter`` objects, values untouched) and get weight
+        exactly 0 on the new dimensions: a constant zero block, not a parameter, so no optimizer can move it. The
+        new plays are one new parameter block, initialized like the set's own plays (uniform in (0.1, 0.9));
+        dead-play re-seeding then moves the unused ones onto the new data. Usage statistics extend: the old
+        shares are scaled by N / (N + n) and each new play starts at 1 / (N + n), so they still sum to one.
+
+        Fixed one-hot sets (ablation gamma) grow to the identity on M + ``new_primitives`` and need
+        ``new_plays == new_primitives``.
+
+        Returns:
+            the new parameters (empty for a fixed one-hot set).
+        """
+        N, M = self.num_plays, self.num_primitives
         if self.fixed_one_hot:
-            raise ValueError("fixed one-hot plays cannot grow")
-        old = self.plays
-        N, M = old.shape
-        plays = torch.full((N + new_plays, M + new_primitives), 1e-3, device=old.device)
-        plays[:N, :M] = old
-        plays[N:] = torch.empty(new_plays, M + new_primitives, device=old.device).uniform_(0.1, 0.9)
-        self.free = nn.Parameter(_logit(plays))
-        self.usage = torch.cat([self.usage, self.usage.new_full((new_plays,), 1.0 / (N + new_plays))])
+            if new_plays != new_primitives:
+                raise ValueError(f"fixed one-hot plays grow by as many plays as primitives, got {new_plays} != "
+                                 f"{new_primitives}")
+            self._fixed = torch.eye(M + new_primitives, dtype=self._fixed.dtype, device=self._fixed.device)
+            new = []
+        else:
+            ref = self.free
+            init = torch.empty(new_plays, M + new_primitives).uniform_(0.1, 0.9)
+            block = nn.Parameter(_logit(init).to(device=ref.device, dtype=ref.dtype))
+            self.extra.append(block)
+            new = [block]
+        self.usage = torch.cat([self.usage * (N / (N + new_plays)),
+                                self.usage.new_full((new_plays,), 1.0 / (N + new_plays))])
+        return new
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """Take the block layout of a checkpoint from a grown set (``free``, ``extra.0``, ...).
+
+        So a checkpoint saved after :meth:`grow` loads into ``PlaySet(N + n, M + m)`` (what
+        ``Playbook(PlaybookConfig(**cfg))`` builds from the updated config). Only when the totals agree; otherwise
+        the usual size-mismatch error is left to report. Re-created blocks require grad.
+        """
+        if not self.fixed_one_hot and prefix + "free" in state_dict:
+            saved = [state_dict[prefix + "free"].shape]
+            while f"{prefix}extra.{len(saved) - 1}" in state_dict:
+                saved.append(state_dict[f"{prefix}extra.{len(saved) - 1}"].shape)
+            saved = [tuple(s) for s in saved]
+            current = [tuple(p.shape) for p in self._blocks()]
+            fits = (sum(s[0] for s in saved) == self.num_plays and saved[-1][1] == self.num_primitives
+                    and all(len(s) == 2 for s in saved)
+                    and all(a[1] <= b[1] for a, b in zip(saved[:-1], saved[1:])))
+            if saved != current and fits:
+                like = dict(device=self.free.device, dtype=self.free.dtype)
+                self.free = nn.Parameter(torch.empty(saved[0], **like))
+                self.extra = nn.ParameterList([nn.Parameter(torch.empty(s, **like)) for s in saved[1:]])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

@@ -4,7 +4,8 @@
 observation. :class:`PlayScheduler` keeps the acting state in the tensordict, the way TorchRL's recurrent
 modules do, so collectors carry it across steps and reset it at episode starts:
 
-* reads ``play_index`` and ``play_steps_left`` (absent or 0 at an episode start: a new play is chosen);
+* asks its selector for a play (any module writing ``play_logits`` or ``play_index``: play BC today, goal-conditioned
+  selectors and planners next) when ``play_steps_left`` is absent or 0 (every episode start, then every H steps);
 * writes ``play_index`` / ``play_weights`` (the play used now) and ``("next", "play_index")``,
   ``("next", "play_steps_left")`` (the state of the next step).
 
@@ -25,6 +26,11 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_playbook.modules.encoders import mlp
 
+PLAY_LOGITS = "play_logits"
+"""key of a selector's logits over the plays"""
+PLAY_INDEX = "play_index"
+"""key of the play in use (and of a selector's direct choice)"""
+
 
 class PlayBC(nn.Module):
     """logits over N plays from a (normalized) state, optionally with a task id or goal state."""
@@ -36,10 +42,13 @@ class PlayBC(nn.Module):
         self.normalizer = normalizer
         self.net = mlp(obs_dim + num_tasks + goal_dim, num_plays, hidden, depth)
 
-    def forward(self, observation: torch.Tensor, *conditions: torch.Tensor) -> torch.Tensor:
-        """``observation`` [..., D], then ``task`` [...] if task-conditioned, then ``goal`` [..., D] if goal-conditioned."""
-        task = conditions[0] if self.num_tasks else None
-        goal = conditions[-1] if self.goal_dim else None
+    def forward(self, observation: torch.Tensor, task: Optional[torch.Tensor] = None,
+                goal: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``observation`` [..., D]; ``task`` [...] ids if task-conditioned; ``goal`` [..., D] if goal-conditioned."""
+        if self.num_tasks and task is None:
+            raise ValueError("this selector is task-conditioned: pass task (ids in 0..num_tasks-1)")
+        if self.goal_dim and goal is None:
+            raise ValueError("this selector is goal-conditioned: pass goal")
         x = [self.normalizer(observation) if self.normalizer is not None else observation]
         if self.num_tasks:
             x.append(nn.functional.one_hot(task.reshape(observation.shape[:-1]).long(), self.num_tasks).float())
@@ -47,44 +56,80 @@ class PlayBC(nn.Module):
             x.append(self.normalizer(goal) if self.normalizer is not None else goal)
         return self.net(torch.cat(x, -1))
 
-    def td_module(self) -> TensorDictModule:
-        in_keys = ["observation"] + (["task"] if self.num_tasks else []) + (["goal"] if self.goal_dim else [])
-        return TensorDictModule(self, in_keys=in_keys, out_keys=["play_logits"])
+    def td_module(self, task: Optional[int] = None) -> TensorDictModule:
+        """``observation`` (``task``, ``goal`` when conditioned on them) -> ``play_logits``.
+
+        ``task``: for a task-conditioned selector, act always for this task id (no ``task`` key needed).
+        """
+        if task is not None:
+            if not self.num_tasks:
+                raise ValueError("task= is for task-conditioned selectors (num_tasks > 0)")
+            return TensorDictModule(_FixedTask(self, task), in_keys=["observation"], out_keys=[PLAY_LOGITS])
+        in_keys = {"observation": "observation"}
+        if self.num_tasks:
+            in_keys["task"] = "task"
+        if self.goal_dim:
+            in_keys["goal"] = "goal"
+        return TensorDictModule(self, in_keys=in_keys, out_keys=[PLAY_LOGITS])
+
+
+class _FixedTask(nn.Module):
+    def __init__(self, bc: PlayBC, task: int):
+        super().__init__()
+        self.bc, self.task = bc, task
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.bc(observation, task=torch.full(observation.shape[:-1], self.task, device=observation.device))
 
 
 class PlayScheduler(TensorDictModuleBase):
     """Choose a play with ``selector`` every ``horizon`` steps and hold it in between.
 
-    In ``ExplorationType.RANDOM`` the play is sampled from the selector's logits, otherwise it is the argmax.
+    The selector contract: a ``TensorDictModule`` whose ``out_keys`` hold ``play_logits`` ([..., N]: in
+    ``ExplorationType.RANDOM`` the play is sampled from them, otherwise it is their argmax) or ``play_index``
+    ([...] long: the play itself, e.g. a planner's choice). It is called on a copy of the tensordict, only when
+    some env needs a new play, and only its output for those envs is used.
     """
 
-    def __init__(self, selector: TensorDictModule, plays, horizon: int):
+    def __init__(self, selector: TensorDictModuleBase, plays, horizon: int):
         super().__init__()
+        if PLAY_LOGITS in selector.out_keys:
+            self.choice_key = PLAY_LOGITS
+        elif PLAY_INDEX in selector.out_keys:
+            self.choice_key = PLAY_INDEX
+        else:
+            raise ValueError(f"a play selector must write {PLAY_LOGITS!r} or {PLAY_INDEX!r}; its out_keys are "
+                             f"{selector.out_keys}")
         self.selector = selector
         self.plays = plays
         self.horizon = horizon
-        self.in_keys = list(selector.in_keys) + ["play_index", "play_steps_left"]
-        self.out_keys = ["play_index", "play_weights", ("next", "play_index"), ("next", "play_steps_left")]
+        self.in_keys = list(dict.fromkeys(list(selector.in_keys) + [PLAY_INDEX, "play_steps_left"]))
+        self.out_keys = [PLAY_INDEX, "play_weights", ("next", PLAY_INDEX), ("next", "play_steps_left")]
+
+    def _choose(self, tensordict: TensorDictBase) -> torch.Tensor:
+        out = self.selector(tensordict.clone(False))
+        if self.choice_key == PLAY_INDEX:
+            return out.get(PLAY_INDEX).long()
+        logits = out.get(PLAY_LOGITS)
+        if exploration_type() == ExplorationType.RANDOM:
+            return torch.distributions.Categorical(logits=logits).sample()
+        return logits.argmax(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = tensordict.get("observation").shape[:-1]
         device = tensordict.get("observation").device
-        index = tensordict.get("play_index", None)
+        index = tensordict.get(PLAY_INDEX, None)
         left = tensordict.get("play_steps_left", None)
         index = torch.zeros(shape, dtype=torch.long, device=device) if index is None else index.reshape(shape).long()
         left = torch.zeros(shape, dtype=torch.long, device=device) if left is None else left.reshape(shape).long()
         new = left <= 0
         if new.any():
-            logits = self.selector(tensordict.clone(False)).get("play_logits")
-            if exploration_type() == ExplorationType.RANDOM:
-                chosen = torch.distributions.Categorical(logits=logits).sample()
-            else:
-                chosen = logits.argmax(-1)
+            chosen = self._choose(tensordict).reshape(shape)
             index = torch.where(new, chosen, index)
             left = torch.where(new, torch.full_like(left, self.horizon), left)
-        tensordict.set("play_index", index)
+        tensordict.set(PLAY_INDEX, index)
         tensordict.set("play_weights", self.plays.weights_from_index(index))
-        tensordict.set(("next", "play_index"), index)
+        tensordict.set(("next", PLAY_INDEX), index)
         tensordict.set(("next", "play_steps_left"), (left - 1).unsqueeze(-1))
         return tensordict
 
@@ -105,7 +150,8 @@ def make_playbook_policy(playbook, selector: TensorDictModule, spec=None, replan
 
     Args:
         playbook: a trained :class:`~torchrl_playbook.modules.Playbook`.
-        selector: a module writing ``play_logits`` (e.g. ``PlayBC.td_module()``).
+        selector: a module writing ``play_logits`` or ``play_index`` (e.g. ``PlayBC.td_module()``; see
+            :class:`PlayScheduler`).
         spec: the env's action spec (actions are projected into its bounds).
         replan_every: steps a chosen play is held; default the playbook's window ``H``. Other values are for
             diagnostics (a selector trained on state-play data has seen states every ``H`` steps only).

@@ -15,11 +15,12 @@ Ablations (sec 6.5): ``alpha`` is ``ib_beta=0`` (no KL penalty), ``beta`` is ``c
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
@@ -27,16 +28,35 @@ from torchrl_playbook.modules.encoders import gaussian_log_prob, kl_to_standard_
 from torchrl_playbook.modules.playbook import Playbook
 
 
+@dataclass
+class PlaybookLossConfig:
+    """Weights and estimator sizes of :class:`PlaybookLoss` (sec 3, eq. 3 and 5)."""
+
+    c1: float = 1.0
+    """codebook weight"""
+    c2: float = 0.25
+    """commitment weight"""
+    c3: float = 0.1
+    """IB weight (0: ablation beta)"""
+    c4: float = 0.1
+    """state-VAE weight"""
+    ib_beta: float = 1e-2
+    """KL penalty of the IB (0: ablation alpha)"""
+    vae_beta: float = 1e-3
+    """beta of the state beta-VAE"""
+    ib_negatives: int = 32
+    """latents of the batch in the IB marginal's estimate (the window's own and K - 1 others)"""
+
+
 class PlaybookLoss(LossModule):
     """Loss of a :class:`~torchrl_playbook.modules.Playbook` on windows from ``Demonstrations.window_buffer``.
 
     Args:
         playbook: the networks.
-        c1, c2, c3, c4: weights of the codebook, commitment, IB and VAE terms.
-        ib_beta: beta of eq. 4/5 (KL penalty on the action latent).
-        vae_beta: beta of the state beta-VAE.
-        ib_negatives: latents of the batch that estimate log E_{z^a}[p_xi] (the window's own plus K - 1 others);
-            the batch size gives the paper's estimate, fewer cost less (the pair term is O(B K)).
+        config: the weights (:class:`PlaybookLossConfig`; its defaults when None).
+        **overrides: fields of the config to replace, e.g. ``PlaybookLoss(pb, c3=0.0)`` (ablation beta).
+            ``ib_negatives`` set to the batch size gives the paper's estimate; fewer cost less (the pair term
+            is O(B K)).
     """
 
     @dataclass
@@ -58,14 +78,14 @@ class PlaybookLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, playbook: Playbook, *, c1: float = 1.0, c2: float = 0.25, c3: float = 0.1, c4: float = 0.1,
-                 ib_beta: float = 1e-2, vae_beta: float = 1e-3, ib_negatives: int = 32):
+    def __init__(self, playbook: Playbook, config: Optional[PlaybookLossConfig] = None, **overrides):
         super().__init__()
+        self.config = dataclasses.replace(config or PlaybookLossConfig(), **overrides)
         self.playbook = playbook
         self.actor = playbook.composite_actor()
-        self.c1, self.c2, self.c3, self.c4 = c1, c2, c3, c4
-        self.ib_beta, self.vae_beta = ib_beta, vae_beta
-        self.ib_negatives = ib_negatives
+        c = self.config
+        self.c1, self.c2, self.c3, self.c4 = c.c1, c.c2, c.c3, c.c4
+        self.ib_beta, self.vae_beta, self.ib_negatives = c.ib_beta, c.vae_beta, c.ib_negatives
 
     @property
     def in_keys(self):

@@ -19,6 +19,10 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_playbook.io import atomic_save
+from torchrl_playbook.objectives import total_loss
+from torchrl_playbook.progress import Progress
+
 logger = logging.getLogger(__name__)
 
 
@@ -36,14 +40,6 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
-
-
-def atomic_save(obj, path: str | os.PathLike) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 class OfflineTrainer:
@@ -102,13 +98,10 @@ class OfflineTrainer:
 
     def run(self, stop_at: Optional[int] = None) -> list[dict]:
         """Train to ``steps`` (or stop early at ``stop_at``, e.g. to test resuming); returns the logged history."""
-        from tqdm.auto import tqdm
-
         self.maybe_resume()
         end = self.steps if stop_at is None else min(stop_at, self.steps)
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        bar = tqdm(total=self.steps, initial=self.step, desc=self.name, disable=not self.progress, leave=False,
-                   dynamic_ncols=True)
+        bar = Progress(self.steps, self.name, initial=self.step, unit="step", enabled=self.progress)
         if self.flush_denormal:
             torch.set_flush_denormal(True)
         try:
@@ -124,7 +117,7 @@ class OfflineTrainer:
         while self.step < end:
             batch = self.sample()
             loss_td = self.loss_fn(batch)
-            loss = sum(v for k, v in loss_td.items() if k.startswith("loss_"))
+            loss = total_loss(loss_td)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.grad_clip:

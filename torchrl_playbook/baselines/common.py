@@ -1,0 +1,138 @@
+"""What the offline baselines share: their config, the networks (TorchRL ``MLP`` s on normalized states), the
+action spec, and the :class:`Baseline` interface the trainer drives."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal, Optional
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import LossModule, SoftUpdate
+
+from torchrl_playbook.modules.encoders import mlp
+from torchrl_playbook.modules.playbook import Normalizer
+
+ACTION_EPS = 1e-3
+
+
+def action_spec(action_dim: int) -> Bounded:
+    """The action spec of ManiSkill's normalized controllers, [-1, 1] per dimension (what the demonstration
+    files' actions and the environments' ``action_spec`` use)."""
+    return Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
+
+
+@dataclass
+class BaselineConfig:
+    """A baseline and its training."""
+
+    steps: int = 20_000
+    """optimization steps"""
+    batch_size: int = 256
+    """transitions per batch"""
+    lr: float = 3e-4
+    """Adam learning rate (actor, critics, alpha)"""
+    depth: int = 3
+    """hidden layers of every MLP"""
+    hidden: Optional[int] = None
+    """MLP width; None: matched to ``match_params``"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """target-network soft update"""
+    reward: Literal["dense", "sparse"] = "dense"
+    """ManiSkill's normalized dense reward, or success as a sparse reward"""
+    iql_expectile: float = 0.7
+    """IQL expectile"""
+    iql_temperature: float = 0.5
+    """IQL advantage temperature (inverse, beta): 0.5 is the IQL paper's setting for its manipulation datasets
+    (Franka Kitchen, Adroit); TorchRL's locomotion recipe uses 3, which fails on our data (see the README)"""
+    cql_alpha: float = 1.0
+    """CQL conservative weight (min_q_weight)"""
+    cql_lagrange_thresh: float = 5.0
+    """CQL Lagrange threshold (tau of the CQL paper); <= 0: no Lagrange, the fixed weight cql_alpha"""
+    cql_bc_fraction: float = 0.4
+    """share of the steps in which CQL's actor is trained by behaviour cloning (TorchRL's policy_eval_start)"""
+
+
+class _Obs(nn.Module):
+    def __init__(self, normalizer: Normalizer, net: nn.Module):
+        super().__init__()
+        self.normalizer, self.net = normalizer, net
+
+    def forward(self, observation, *rest):
+        return self.net(torch.cat([self.normalizer(observation), *rest], -1))
+
+
+def _normalizer(loc, scale) -> Normalizer:
+    n = Normalizer(loc.shape[-1])
+    n.set(loc, scale)
+    return n
+
+
+def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tanh: bool) -> ProbabilisticActor:
+    net = nn.Sequential(mlp(obs_dim, 2 * action_dim, hidden, depth),
+                        NormalParamExtractor())
+    module = TensorDictModule(_Obs(_normalizer(obs_loc, obs_scale), net), in_keys=["observation"],
+                              out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal if tanh
+                              else IndependentNormal, safe=not tanh, return_log_prob=False)
+
+
+def make_qvalue(obs_dim, action_dim, hidden, depth, obs_loc, obs_scale) -> ValueOperator:
+    net = mlp(obs_dim + action_dim, 1, hidden, depth)
+    return ValueOperator(_Obs(_normalizer(obs_loc, obs_scale), net), in_keys=["observation", "action"])
+
+
+def make_value(obs_dim, hidden, depth, obs_loc, obs_scale) -> ValueOperator:
+    net = mlp(obs_dim, 1, hidden, depth)
+    return ValueOperator(_Obs(_normalizer(obs_loc, obs_scale), net), in_keys=["observation"])
+
+
+class Baseline:
+    """A baseline's policy, TorchRL loss, target updater and data preparation; one subclass per method.
+
+    Subclasses set ``tanh`` (the actor's squashing) and build ``self.loss`` in :meth:`build_loss`.
+    """
+
+    method: str = ""
+    tanh: bool = True
+
+    def __init__(self, cfg: BaselineConfig, obs_dim: int, action_dim: int, spec, obs_loc, obs_scale, hidden: int):
+        self.cfg, self.hidden = cfg, hidden
+        self.actor = make_actor(obs_dim, action_dim, hidden, cfg.depth, spec, obs_loc, obs_scale, tanh=self.tanh)
+        self.loss: LossModule = self.build_loss(obs_dim, action_dim, spec, obs_loc, obs_scale)
+        self.updater = None
+        if self.uses_targets:
+            self.loss.make_value_estimator(gamma=cfg.gamma)
+            self.updater = SoftUpdate(self.loss, tau=cfg.tau)
+
+    uses_targets = True
+
+    def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale) -> LossModule:
+        raise NotImplementedError
+
+    def num_params(self) -> int:
+        """Trainable parameters (targets are buffers in TorchRL, so not counted)."""
+        return sum(p.numel() for p in self.loss.parameters() if p.requires_grad and p.dim() > 0)
+
+    def prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        if self.tanh:
+            batch.set("action", batch.get("action").clamp(-1 + ACTION_EPS, 1 - ACTION_EPS))
+        if self.cfg.reward == "sparse":
+            batch.set(("next", "reward"), batch.get(("next", "success")).float())
+        return batch
+
+    def loss_fn(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        return lambda batch: self.loss(self.prepare(batch))
+
+    def after_step(self) -> None:
+        if self.updater is not None:
+            self.updater.step()
+
+    def hook(self):
+        """The trainer hook run after every optimization step."""
+        return lambda step, batch, loss_td: self.after_step()

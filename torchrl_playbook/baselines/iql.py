@@ -1,0 +1,16 @@
+"""IQL (TorchRL's ``IQLLoss``): expectile value regression and advantage-weighted actor."""
+from __future__ import annotations
+
+from torchrl.objectives import IQLLoss
+
+from torchrl_playbook.baselines.common import Baseline, make_qvalue, make_value
+
+
+class IQL(Baseline):
+    method = "iql"
+
+    def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale):
+        cfg = self.cfg
+        q = make_qvalue(obs_dim, action_dim, self.hidden, cfg.depth, obs_loc, obs_scale)
+        v = make_value(obs_dim, self.hidden, cfg.depth, obs_loc, obs_scale)
+        return IQLLoss(self.actor, q, v, expectile=cfg.iql_expectile, temperature=cfg.iql_temperature)

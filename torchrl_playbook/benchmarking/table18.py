@@ -1,0 +1,265 @@
+"""Table 18 of the paper on our data: BC, CQL, IQL (TorchRL) against Playbook+BC, same data, same evaluation.
+
+    python benchmarks/table18.py                 # PushCube-v1 + LiftPegUpright-v1, 3 seeds, 100 episodes each
+    python benchmarks/table18.py --quick         # a few minutes: 1 seed, short training, 10 episodes
+    python benchmarks/table18.py --tasks PushCube-v1 PullCube-v1 --seeds 0 1 2
+    python benchmarks/table18.py --out results/full --report-only   # only the table, from finished cells
+
+Per (method, task, seed) cell the result is cached in ``OUT/cells/``; an interrupted run started again skips
+finished cells. Writes ``OUT/table18.md`` (mean ± std over seeds of the per-seed success rate, with the
+paper's numbers beside ours), ``OUT/episodes.csv`` (every evaluation episode) and ``OUT/table18.png``.
+
+Playbook+BC trains one playbook per seed on all tasks' data (zero-padded states, as in App. K) and one play
+BC per task; the baselines train per task. Every policy is evaluated by the same
+``torchrl_playbook.evaluation.evaluate`` on the same episode seeds.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from torchrl_playbook.baselines import METHODS, BaselineConfig
+from torchrl_playbook.config import DataConfig, EvalConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, cli
+from torchrl_playbook.evaluation import evaluate_task
+from torchrl_playbook.io import write_json
+from torchrl_playbook.pipeline import (
+    baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
+    train_baseline, train_play_bc, train_playbook,
+)
+
+PAPER = {  # Table 18 of the paper: mean ± std over 3 seeds x 100 episodes
+    "PushCube-v1": dict(bc="0.67 ± 0.06", cql="0.57 ± 0.13", iql="0.67 ± 0.04", playbook_bc="0.76 ± 0.04"),
+    "PullCube-v1": dict(bc="0.45 ± 0.11", cql="0.36 ± 0.11", iql="0.43 ± 0.15", playbook_bc="0.58 ± 0.04"),
+    "PokeCube-v1": dict(bc="0.56 ± 0.13", cql="0.41 ± 0.09", iql="0.58 ± 0.09", playbook_bc="0.66 ± 0.10"),
+    "LiftPegUpright-v1": dict(bc="0.30 ± 0.12", cql="0.16 ± 0.03", iql="0.19 ± 0.04", playbook_bc="0.46 ± 0.08"),
+}
+ALL_METHODS = ("bc", "cql", "iql", "playbook_bc")
+
+
+@dataclass
+class Table18Config:
+    """Table 18 benchmark."""
+
+    tasks: tuple[str, ...] = ("PushCube-v1", "LiftPegUpright-v1")
+    """ManiSkill tasks (PullCube-v1 needs its data: python -m torchrl_playbook.data.collect ...)"""
+    data_dir: str = "datasets"
+    """folder of {task}.h5 demonstration files"""
+    methods: tuple[str, ...] = ALL_METHODS
+    """methods to run"""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """training seeds (evaluation seed = training seed)"""
+    episodes: int = 100
+    """evaluation episodes per (method, task, seed)"""
+    out: str = "results"
+    """output folder"""
+    quick: bool = False
+    """a smoke-sized run: 1 seed, short training, 10 episodes (overrides the sizes below)"""
+    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    max_episodes_per_file: Optional[int] = None
+    """read at most this many demonstrations per task"""
+    progress: bool = True
+    """progress bars"""
+    report_only: bool = False
+    """train and evaluate nothing: write the outputs from the finished cells (missing cells are left out)"""
+
+
+def quick(cfg: Table18Config) -> Table18Config:
+    cfg.seeds = cfg.seeds[:1]
+    cfg.episodes = min(cfg.episodes, 10)
+    cfg.playbook = dataclasses.replace(cfg.playbook, steps=min(cfg.playbook.steps, 400), batch_size=64)
+    cfg.play_bc = dataclasses.replace(cfg.play_bc, steps=min(cfg.play_bc.steps, 300))
+    cfg.baseline = dataclasses.replace(cfg.baseline, steps=min(cfg.baseline.steps, 150))
+    cfg.max_episodes_per_file = cfg.max_episodes_per_file or 300
+    return cfg
+
+
+def cell_path(out: Path, method: str, task: str, seed: int) -> Path:
+    return out / "cells" / f"{method}__{task}__{seed}.json"
+
+
+@dataclass
+class PlaybookCellConfig:
+    """What a Playbook+BC cell's results depend on (recorded in its run folder)."""
+
+    data: DataConfig
+    playbook: PlaybookTrainConfig
+    play_bc: PlayBCTrainConfig
+    eval: EvalConfig
+    seed: int
+
+
+def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
+    """One playbook on all tasks' data, one play BC per task, each task evaluated: the main recipe's stages."""
+    if all(cell_path(out, "playbook_bc", t, seed).exists() for t in cfg.tasks):
+        return
+    cell = PlaybookCellConfig(
+        data=DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
+                        max_episodes_per_file=cfg.max_episodes_per_file),
+        playbook=cfg.playbook, play_bc=cfg.play_bc, eval=EvalConfig(episodes=cfg.episodes, seed=seed, video=False),
+        seed=seed)
+    run = open_run(cell, "playbook_bc", seed, RunConfig(run_dir=str(out / "runs" / f"playbook_bc__{seed}"),
+                                                         progress=cfg.progress))
+    demos = load_data(cell.data, run, cell.playbook.horizon)
+    playbook = train_playbook(cell.playbook, demos, run)
+    state_play = convert(playbook, demos, run, cell.play_bc.window_stride)
+    selectors = train_play_bc(cell.play_bc, state_play, playbook, run)
+    save_playbook_bc(run.dir / "checkpoints" / "playbook_bc.pt", cell, playbook, selectors, demos.tasks)
+    for task_id, task in enumerate(demos.tasks):
+        def policy(env, bc=selectors[task], task_id=task_id):
+            return playbook_bc_policy(playbook, bc, task_id, env.action_spec)
+
+        row = evaluate_task(policy, task, demos.obs_dim, cell.eval, run.dir / "eval", run.progress, demos=demos)
+        write_cell(cell_path(out, "playbook_bc", task, seed), dict(row, method="playbook_bc", train_seed=seed))
+
+
+def write_cell(path: Path, row: dict) -> None:
+    write_json(row, path)
+
+
+def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, seed: int, match_params: int) -> None:
+    """A baseline trained on one task's data and evaluated there."""
+    path = cell_path(out, method, task, seed)
+    if path.exists():
+        return
+    run = open_run(dict(method=method, task=task, seed=seed, baseline=dataclasses.asdict(cfg.baseline),
+                        max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params),
+                   f"{method}__{task}", seed,
+                   RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress))
+    data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
+    demos = load_data(data, run, horizon=1)
+    baseline, train_s = train_baseline(method, cfg.baseline, demos, run, match_params, name=f"{method}_{task}")
+    summary = evaluate_task(lambda env: baseline_policy(baseline, demos, env.action_spec), task, demos.obs_dim,
+                            EvalConfig(episodes=cfg.episodes, seed=seed, video=False), run.dir / "eval",
+                            cfg.progress, demos=demos)
+    write_cell(path, dict(summary, method=method, train_seed=seed, params=baseline.num_params(),
+                          hidden=baseline.hidden, train_s=train_s))
+
+
+def playbook_param_count(cfg: Table18Config) -> int:
+    """Parameters of the playbook every baseline is matched to (built on the first task's data)."""
+    from torchrl_playbook.pipeline import Run
+
+    demos = load_data(DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
+                                 max_episodes_per_file=5), Run(Path(cfg.out) / "runs" / "param_count"),
+                      cfg.playbook.horizon)
+    return sum(p.numel() for p in build_playbook(cfg.playbook, demos).parameters())
+
+
+def finished_cells(out: Path) -> dict:
+    """{(method, task, seed): cell} for every finished cell in ``OUT/cells``."""
+    rows = {}
+    for p in sorted((out / "cells").glob("*__*__*.json")):
+        method, task, seed = p.stem.split("__")
+        if method in ALL_METHODS:
+            rows[(method, task, int(seed))] = json.loads(p.read_text())
+    return rows
+
+
+def write_outputs(cfg: Table18Config, out: Path) -> str:
+    """Writes the table, CSV and chart from every finished cell in OUT, not only this run's: a run of one method
+    or one task (e.g. ``--methods cql``) adds its column to the folder's table instead of replacing the table."""
+    rows = finished_cells(out)
+    methods = [m for m in ALL_METHODS if m in cfg.methods or any(k[0] == m for k in rows)]
+    tasks = list(cfg.tasks) + sorted({k[1] for k in rows} - set(cfg.tasks))
+    with open(out / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "task", "seed", "episode", "episode_seed", "success_once", "success_at_end"])
+        for (method, task, seed), r in sorted(rows.items()):
+            for i, (once, end, es) in enumerate(zip(r["success_once_per_episode"], r["success_at_end_per_episode"],
+                                                   r["episode_seeds"])):
+                w.writerow([method, task, seed, i, es, int(once), int(end)])
+    table = table_from_csv(out / "episodes.csv", methods, tasks)
+    (out / "table18.md").write_text(table + "\n")
+    bar_chart(out / "episodes.csv", methods, tasks, out / "table18.png")
+    return table
+
+
+def _per_seed(csv_path: Path) -> dict:
+    """{(method, task): {seed: success_once rate}} from an episodes CSV."""
+    acc: dict = {}
+    with open(csv_path) as f:
+        for r in csv.DictReader(f):
+            acc.setdefault((r["method"], r["task"]), {}).setdefault(int(r["seed"]), []).append(int(r["success_once"]))
+    return {k: {s: float(np.mean(v)) for s, v in seeds.items()} for k, seeds in acc.items()}
+
+
+def table_from_csv(csv_path: Path, methods=ALL_METHODS, tasks=None) -> str:
+    """The paper's layout: one row per task, one column per method (ours, then the paper's in brackets)."""
+    stats = _per_seed(csv_path)
+    tasks = tasks or sorted({t for _, t in stats})
+    head = "| Task | " + " | ".join(f"{m} (ours) | {m} (paper)" for m in methods) + " |"
+    lines = [head, "| --- |" + " --- | --- |" * len(methods)]
+    for task in tasks:
+        cells = []
+        for m in methods:
+            v = list(stats.get((m, task), {}).values())
+            ours = f"{np.mean(v):.2f} ± {np.std(v):.2f} (n={len(v)})" if v else "–"
+            cells += [ours, PAPER.get(task, {}).get(m, "–")]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bar_chart(csv_path: Path, methods, tasks, png: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        logging.warning("matplotlib is not installed (pip install -e '.[bench]'); no bar chart")
+        return
+    stats = _per_seed(csv_path)
+    fig, ax = plt.subplots(figsize=(2 + 1.6 * len(tasks), 3.2))
+    width = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        means = [np.mean(list(stats.get((m, t), {0: np.nan}).values())) for t in tasks]
+        stds = [np.std(list(stats.get((m, t), {0: np.nan}).values())) for t in tasks]
+        ax.bar(np.arange(len(tasks)) + k * width, means, width, yerr=stds, label=m, capsize=3)
+    ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, tasks)
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    cfg = cli(Table18Config, argv=argv, description=__doc__.split("\n\n")[0])
+    if cfg.quick:
+        cfg = quick(cfg)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    unknown = set(cfg.methods) - set(ALL_METHODS)
+    if unknown:
+        raise SystemExit(f"unknown methods {sorted(unknown)}; known: {', '.join(ALL_METHODS)}")
+    for t in cfg.tasks:
+        if not (Path(cfg.data_dir) / f"{t}.h5").exists():
+            raise SystemExit(f"{Path(cfg.data_dir) / f'{t}.h5'} is missing: python -m torchrl_playbook.data.collect "
+                             f"--task {t} --episodes 1000 --out {Path(cfg.data_dir) / f'{t}.h5'}")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    match = playbook_param_count(cfg)
+    for seed in () if cfg.report_only else cfg.seeds:
+        if "playbook_bc" in cfg.methods:
+            run_playbook_cells(cfg, out, seed)
+        for method in cfg.methods:
+            if method in METHODS:
+                for task in cfg.tasks:
+                    run_baseline_cell(cfg, out, method, task, seed, match)
+    table = write_outputs(cfg, out)
+    print(table)
+    print(f"\nplaybook parameters (baselines matched to it): {match}; wall time {time.time() - start:.0f} s")
+
+

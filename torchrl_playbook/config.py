@@ -1,0 +1,198 @@
+"""Typed configs of every stage, their presets, and the command line that reads them (tyro).
+
+Each model has one config, defined beside the model (:class:`~torchrl_playbook.modules.PlaybookConfig`,
+:class:`~torchrl_playbook.objectives.PlaybookLossConfig`, :class:`~torchrl_playbook.baselines.BaselineConfig`);
+the stage configs here embed them without a prefix, so ``--playbook.num-plays`` sets ``PlaybookConfig.num_plays``
+and ``--playbook.c3`` sets ``PlaybookLossConfig.c3``. Presets are named partial configs applied before the
+command line (:func:`cli`), so flags given after ``--preset`` override them.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal, Optional, Sequence, TypeVar
+
+import tyro
+
+from torchrl_playbook.modules.playbook import PlaybookConfig
+from torchrl_playbook.objectives.playbook import PlaybookLossConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_FILES = ("datasets/PushCube-v1.h5", "datasets/LiftPegUpright-v1.h5")
+
+_Flat = tyro.conf.arg(name="")  # embed a model's config without a prefix of its own
+
+
+@dataclass
+class DataConfig:
+    """Demonstrations."""
+
+    files: tuple[str, ...] = DEFAULT_FILES
+    """ManiSkill trajectory files (.h5 with a .json beside), one task each"""
+    obs_pad_to: Optional[int] = None
+    """zero-pad states to this size (default: the largest state of the files)"""
+    max_episodes_per_file: Optional[int] = None
+    """read at most this many episodes per file"""
+
+
+@dataclass
+class PlaybookTrainConfig:
+    """The playbook (sec 3): its model, its loss and their optimization."""
+
+    model: Annotated[PlaybookConfig, _Flat] = field(default_factory=PlaybookConfig)
+    loss: Annotated[PlaybookLossConfig, _Flat] = field(default_factory=PlaybookLossConfig)
+    steps: int = 10_000
+    """optimization steps"""
+    batch_size: int = 128
+    """windows per batch"""
+    lr: float = 3e-4
+    """Adam learning rate"""
+    reseed_every: int = 1000
+    """steps between dead-play re-seeding (0: never)"""
+    reseed_until: float = 1.0
+    """fraction of the steps after which dead plays are no longer re-seeded, so the last ones settle (1.0: to the
+    end, as in the measured tables)"""
+
+    @property
+    def horizon(self) -> int:
+        return self.model.horizon
+
+
+@dataclass
+class PlayBCTrainConfig:
+    """The play selector of Playbook+BC."""
+
+    steps: int = 3000
+    """optimization steps per task"""
+    batch_size: int = 256
+    """state-play pairs per batch"""
+    lr: float = 3e-4
+    """Adam learning rate"""
+    hidden: int = 256
+    """width"""
+    task_conditioned: bool = False
+    """one selector for all tasks with a task id input, instead of one per task"""
+    window_stride: Optional[int] = None
+    """start a state-play window every this many steps (1..H; default H: non-overlapping, as in the paper)"""
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation in ManiSkill (success_once and success_at_end over full-length episodes)."""
+
+    episodes: int = 100
+    """episodes per task"""
+    seed: int = 0
+    """evaluation seed"""
+    video: bool = True
+    """record the first episode of each task to mp4"""
+    video_size: int = 128
+    """frame side in pixels (CPU rendering is slow)"""
+    max_episode_steps: Optional[int] = None
+    """override the tasks' registered episode length"""
+    fresh_scene: bool = False
+    """rebuild the scene before every episode (ManiSkill's reconfiguration_freq=1), so that no simulator state
+    carries from one episode into the next; about 0.4 s more per episode on the CPU"""
+
+
+@dataclass
+class LoggerConfig:
+    """TorchRL logger."""
+
+    backend: Literal["csv", "wandb", "tensorboard"] = "csv"
+    """logger type"""
+    wandb_mode: Literal["offline", "online"] = "offline"
+    """wandb mode (offline needs no account)"""
+    project: str = "torchrl_playbook"
+    """wandb project"""
+
+
+@dataclass
+class RunConfig:
+    """Where a run lives and how it is shown; none of it changes results."""
+
+    run_dir: Optional[str] = None
+    """run folder (default runs/{name}__{seed}__{time}); an existing one is resumed"""
+    force: bool = False
+    """resume a run folder even though its config.json differs from this config (it is then rewritten)"""
+    threads: Optional[int] = None
+    """torch CPU threads (default: torch's choice)"""
+    progress: bool = True
+    """progress bars on a terminal (periodic log lines otherwise)"""
+
+
+@dataclass
+class PlaybookBCConfig:
+    """Train a playbook on demonstrations, convert them, train play BC, evaluate in ManiSkill."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
+    seed: int = 0
+    """training seed"""
+
+    def __post_init__(self):
+        stride, H = self.play_bc.window_stride, self.playbook.horizon
+        if stride is not None and not 1 <= stride <= H:  # checked before hours of training, not after them
+            raise ValueError(f"--play-bc.window-stride must be in 1..--playbook.horizon={H}, got {stride}")
+
+
+PLAYBOOK_BC_PRESETS = {
+    "default": dict(),
+    # Table 18's settings (Tables 9/18 of the paper): H 10, batch 128, lr 3e-4, 3e5 steps, N 32 / M 16.
+    "paper": dict(playbook=dict(steps=300_000, batch_size=128, lr=3e-4,
+                                model=dict(horizon=10, num_plays=32, num_primitives=16, state_latent_dim=64,
+                                           action_latent_dim=32)),
+                  play_bc=dict(steps=50_000)),
+    # a minute-long end-to-end run, for smoke tests
+    "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), play_bc=dict(steps=50, batch_size=64),
+                  eval=dict(episodes=2, max_episode_steps=12, video_size=64),
+                  data=dict(max_episodes_per_file=40)),
+}
+
+C = TypeVar("C")
+
+
+def replace(cfg: C, values: dict) -> C:
+    """``dataclasses.replace`` that descends into nested configs: ``replace(cfg, {"playbook": {"steps": 5}})``."""
+    changes = {}
+    for name, value in values.items():
+        current = getattr(cfg, name)
+        changes[name] = replace(current, value) if isinstance(value, dict) and dataclasses.is_dataclass(current) \
+            else value
+    return dataclasses.replace(cfg, **changes)
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def cli(config_type: type[C], presets: Optional[dict] = None, argv: Optional[Sequence[str]] = None,
+        description: Optional[str] = None, default: Optional[C] = None) -> C:
+    """Read ``config_type`` from the command line: ``--preset NAME`` (when ``presets`` are given) picks the
+    defaults, every other flag is tyro's and overrides them."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    default = default if default is not None else config_type()
+    if presets:
+        pre = argparse.ArgumentParser(add_help=False)
+        pre.add_argument("--preset", default="default", choices=sorted(presets))
+        known, argv = pre.parse_known_args(argv)
+        default = replace(default, presets[known.preset])
+        if description:
+            description += f"\n\n--preset {{{','.join(sorted(presets))}}} picks the defaults (default: 'default')."
+    return tyro.cli(config_type, default=default, args=argv, description=description)
+
+
+def resolve_files(files, root: Path = ROOT) -> list[Path]:
+    """Relative paths are taken from the working directory, then from the repository root."""
+    out = []
+    for f in files:
+        p = Path(f)
+        out.append(p if p.is_absolute() or p.exists() else root / p)
+    return out

@@ -1,0 +1,85 @@
+"""Writes that survive a kill: every file is written beside its destination and moved over it in one step."""
+from __future__ import annotations
+
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import torch
+
+
+def temporary_path(path: str | os.PathLike) -> Path:
+    """Where :func:`atomic_path` writes ``path`` first: ``name.tmp.ext`` beside it (resume code skips these)."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.tmp{path.suffix}")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; when the block ends without an error, it replaces ``path``.
+
+    A kill at any moment leaves ``path`` either as it was or whole, never half-written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(path)
+    try:
+        yield tmp
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def atomic_save(obj, path: str | os.PathLike) -> None:
+    """``torch.save`` through :func:`atomic_path`."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def write_json(obj, path: str | os.PathLike, indent: int | None = None) -> None:
+    """JSON through :func:`atomic_path`."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=indent))
+
+
+class ConfigMismatchError(ValueError):
+    """A folder holds work done under another config than the one asked for."""
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(_flatten(v, key + ".") if isinstance(v, dict) else {key: v})
+    return out
+
+
+def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Dotted names of the fields where two (nested) configs differ, e.g. ``["playbook.steps"]``;
+    fields under a name in ``ignore`` (``"run"`` ignores ``run.*``) are left out."""
+    old, new = _flatten(json.loads(json.dumps(old))), _flatten(json.loads(json.dumps(new)))
+    skip = lambda k: any(k == i or k.startswith(i + ".") for i in ignore)  # noqa: E731
+    return sorted(k for k in set(old) | set(new) if not skip(k) and old.get(k, "<absent>") != new.get(k, "<absent>"))
+
+
+def check_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ...] = (), force: bool = False,
+                 hint: str = "start a new folder, or pass --force to resume under the new config") -> None:
+    """Record ``config`` at ``path`` (a ``config.json``), or check it against the one recorded there.
+
+    Raises:
+        ConfigMismatchError: naming the fields that differ (outside ``ignore``), unless ``force``, which rewrites
+            the record instead.
+    """
+    path = Path(path)
+    if path.exists() and not force:
+        diff = config_differences(json.loads(path.read_text()), config, ignore)
+        if diff:
+            old = _flatten(json.loads(path.read_text()))
+            new = _flatten(json.loads(json.dumps(config)))
+            detail = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff)
+            raise ConfigMismatchError(f"{path.parent} holds work done under another config ({detail}); {hint}")
+        return
+    write_json(config, path, indent=1)
