@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 import torch
 from torchrl.envs import TransformedEnv
 
@@ -61,6 +62,7 @@ def test_policy_in_sync_collector():
     _check_play_schedule(batch.reshape(-1))
 
 
+@pytest.mark.slow
 def test_policy_in_multisync_collector():
     collector = MultiSyncDataCollector([make_env, make_env], _policy(), frames_per_batch=4 * EPISODE,
                                        total_frames=4 * EPISODE, cat_results="stack")

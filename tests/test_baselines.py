@@ -166,6 +166,7 @@ def test_run_folder_refuses_another_config(tmp_path):
     run(3.0)
 
 
+@pytest.mark.slow
 def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     """`table18.py --quick` (shrunk further: one task, a few dozen steps, 2 episodes) trains and evaluates all four methods on the
     shipped data in real ManiSkill, writes every output, and a second run recomputes nothing."""

@@ -182,6 +182,7 @@ def test_drop_short(tmp_path):
     assert data.episode_sources.tolist() == [[0, 0], [0, 2]]
 
 
+@pytest.mark.slow
 def test_generator_resumes_after_kill(tmp_path):
     out = tmp_path / "push.h5"
     cmd = [sys.executable, "-m", "torchrl_playbook.data.collect", "--task", "PushCube-v1", "--episodes", "500",
@@ -230,6 +231,7 @@ def test_exact_attempt_does_not_depend_on_earlier_episodes():
         np.testing.assert_array_equal(after[key], alone[key], err_msg=key)
 
 
+@pytest.mark.slow
 def test_exact_file_does_not_depend_on_worker_count(tmp_path):
     """Seeds 1,000,006+: without ``exact`` the 5th episode differs between 1 and 2 workers (mani-skill 3.0.1)."""
     from torchrl_playbook.data.collect import collect

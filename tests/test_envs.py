@@ -87,6 +87,7 @@ def test_success_reported_from_maniskill_info():
         env.close()
 
 
+@pytest.mark.slow
 def test_video_recording(tmp_path):
     import imageio.v3 as iio
 

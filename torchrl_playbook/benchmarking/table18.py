@@ -31,7 +31,7 @@ from torchrl_playbook.config import DataConfig, EvalConfig, PlayBCTrainConfig, P
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.io import write_json
 from torchrl_playbook.pipeline import (
-    baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
+    Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
 )
 
@@ -147,8 +147,6 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
 
 def playbook_param_count(cfg: Table18Config) -> int:
     """Parameters of the playbook every baseline is matched to (built on the first task's data)."""
-    from torchrl_playbook.pipeline import Run
-
     demos = load_data(DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
                                  max_episodes_per_file=5), Run(Path(cfg.out) / "runs" / "param_count"),
                       cfg.playbook.horizon)
