@@ -10,15 +10,29 @@ load time.
 """
 from __future__ import annotations
 
-import argparse
-import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+import torch  # noqa: F401  (imported before measuring)
+
+from torchrl_playbook.config import cli
+from torchrl_playbook.data import iter_episodes, load_demonstrations
+from torchrl_playbook.data.trajectories import create_file, write_episode
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+
+
+@dataclass
+class LoadMemoryConfig:
+    """How much data to load."""
+
+    episodes: int = 10_000
+    """episodes of the file that is loaded"""
+    source: str = str(ROOT / "datasets" / "PushCube-v1.h5")
+    """demonstrations repeated to make it"""
 
 
 def rss_kib(field: str) -> int:
@@ -28,22 +42,13 @@ def rss_kib(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=10_000)
-    p.add_argument("--source", default=str(ROOT / "datasets" / "PushCube-v1.h5"))
-    args = p.parse_args()
-
-    import torch  # noqa: F401  (imported before measuring)
-
-    from torchrl_playbook.data import iter_episodes, load_demonstrations
-    from torchrl_playbook.data.trajectories import create_file, write_episode
-
+def main(argv=None) -> None:
+    cfg = cli(LoadMemoryConfig, argv=argv, description=__doc__.split("\n\n")[0])
     tmp = Path(tempfile.mkdtemp(prefix="load_memory_"))
-    src = list(iter_episodes(args.source))
+    src = list(iter_episodes(cfg.source))
     path = tmp / "big.h5"
     with create_file(path) as h5:
-        for i in range(args.episodes):
+        for i in range(cfg.episodes):
             ep = src[i % len(src)]
             write_episode(h5, i, dict(obs=ep.obs, actions=ep.actions, rewards=ep.rewards, terminated=ep.terminated,
                                       truncated=ep.truncated, success=ep.success))

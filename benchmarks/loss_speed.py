@@ -14,41 +14,51 @@ short warm-up cannot show it, since networks produce them only after some traini
 """
 from __future__ import annotations
 
-import argparse
-import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
+
+import torch
+import tyro
+
+from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
+from torchrl_playbook.objectives import PlaybookLoss
+from torchrl_playbook.pipeline import Run, build_playbook, load_data
+from torchrl_playbook.training import OfflineTrainer
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", default=str(ROOT / "datasets" / "PushCube-v1.h5"))
-    p.add_argument("--methods", nargs="+", default=["bc", "iql", "cql", "playbook"])
-    p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    p.add_argument("--max-episodes", type=int, default=200)
-    p.add_argument("--no-flush-denormal", action="store_true",
-                   help="keep subnormal floats (the trainer flushes them to zero); compare after a long --warmup")
-    args = p.parse_args()
+@dataclass
+class LossSpeedConfig:
+    """Which methods to time, on which data, for how long."""
 
-    import torch
+    data: str = str(ROOT / "datasets" / "PushCube-v1.h5")
+    """demonstration file the methods train on"""
+    methods: tuple[str, ...] = ("bc", "iql", "cql", "playbook")
+    """methods to time"""
+    steps: int = 30
+    """timed optimization steps per method"""
+    warmup: int = 5
+    """untimed steps before them"""
+    threads: Optional[int] = None
+    """torch intra-op threads (default: torch's)"""
+    max_episodes: int = 200
+    """read at most this many episodes of the file"""
+    no_flush_denormal: tyro.conf.FlagCreatePairsOff[bool] = False
+    """keep subnormal floats (the trainer flushes them to zero); compare after a long --warmup"""
 
-    from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
-    from torchrl_playbook.config import DataConfig, PlaybookTrainConfig
-    from torchrl_playbook.pipeline import Run, build_playbook, load_data
-    from torchrl_playbook.objectives import PlaybookLoss
-    from torchrl_playbook.training import OfflineTrainer
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+def main(argv=None) -> None:
+    cfg = cli(LossSpeedConfig, argv=argv, description=__doc__.split("\n\n")[0])
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     tmp = Path(tempfile.mkdtemp(prefix="loss_speed_"))
     pcfg = PlaybookTrainConfig()
-    demos = load_data(DataConfig(files=(args.data,), max_episodes_per_file=args.max_episodes), Run(tmp),
+    demos = load_data(DataConfig(files=(cfg.data,), max_episodes_per_file=cfg.max_episodes), Run(tmp),
                       horizon=pcfg.horizon)
     spec = action_spec(demos.action_dim)
     match = sum(p.numel() for p in build_playbook(pcfg, demos).parameters())
@@ -65,16 +75,16 @@ def main() -> None:
     print(f"torch threads {torch.get_num_threads()}; batch: playbook {pcfg.batch_size} windows of "
           f"{pcfg.horizon} steps, baselines {bcfg.batch_size} transitions")
     rows = []
-    for method in args.methods:
+    for method in cfg.methods:
         module, loss_fn, sample, hooks, params = build(method)
         opt = torch.optim.Adam([q for q in module.parameters() if q.requires_grad], 3e-4)
-        trainer = OfflineTrainer(method, module, loss_fn, opt, sample, args.warmup + args.steps, hooks=hooks,
+        trainer = OfflineTrainer(method, module, loss_fn, opt, sample, cfg.warmup + cfg.steps, hooks=hooks,
                                  progress=False, log_every=10**9,
-                                 flush_denormal=not args.no_flush_denormal)
-        trainer.run(stop_at=args.warmup)
+                                 flush_denormal=not cfg.no_flush_denormal)
+        trainer.run(stop_at=cfg.warmup)
         t = time.perf_counter()
         trainer.run()
-        ms = (time.perf_counter() - t) / args.steps * 1e3
+        ms = (time.perf_counter() - t) / cfg.steps * 1e3
         rows.append((method, params, ms))
     bc_ms = next((ms for m, _, ms in rows if m == "bc"), None)
     print(f"{'method':10s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'h/10k steps':>12s}")

@@ -19,27 +19,43 @@ Strategies come from each episode's ``strategy`` in the file's JSON (written by 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+import tempfile
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Optional
 
 import numpy as np
 import torch
+import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from torchrl_playbook.config import cli
+from torchrl_playbook.data import load_demonstrations, read_metadata
 
-from torchrl_playbook.data import load_demonstrations, read_metadata  # noqa: E402
+
+@dataclass
+class MultimodalityConfig:
+    """Which files to analyse, and how."""
+
+    files: tyro.conf.Positional[tuple[str, ...]] = tyro.MISSING
+    """demonstration files (.h5 with a .json beside), one or more"""
+    samples: int = 1000
+    """sampled steps per phase"""
+    k: Annotated[int, tyro.conf.arg(aliases=("-k",))] = 10
+    """nearest neighbours"""
+    seed: int = 0
+    """seed of the sampled steps"""
+    json: Optional[str] = None
+    """also write the rows here"""
+
 
 PHASES = ((0, 1), (1, 3), (3, 8), (8, 15), (15, 10_000))
 
 
 def load(path: str):
     """Per step of ``path``: observation, action, strategy, step in episode, episode."""
-    import tempfile
-
     with tempfile.TemporaryDirectory() as tmp:
         demos = load_demonstrations(path, scratch_dir=tmp)
         steps = demos.storage[: demos.num_steps]
@@ -88,20 +104,17 @@ def analyse(path: str, samples: int, k: int, seed: int) -> list[dict]:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("files", nargs="+")
-    p.add_argument("--samples", type=int, default=1000, help="sampled steps per phase")
-    p.add_argument("-k", type=int, default=10, help="nearest neighbours")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", help="also write the rows here")
-    args = p.parse_args(argv)
-    rows = [r for f in args.files for r in analyse(f, args.samples, args.k, args.seed)]
+    cfg = cli(MultimodalityConfig, argv=argv, description=__doc__.split("\n\n")[0])
+    if not cfg.files:  # tyro reads a variable-length positional as zero or more values
+        print("error: the following arguments are required: files (see --help)", file=sys.stderr)
+        raise SystemExit(2)
+    rows = [r for f in cfg.files for r in analyse(f, cfg.samples, cfg.k, cfg.seed)]
     print("| task | steps | sampled | mixed (chance) | gap | avg_err |\n| --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['task']} | {r['steps']} | {r['n']} | {r['mixed']:.2f} ({r['chance']:.2f}) | {r['gap']:.2f} | "
               f"{r['avg_err']:.2f} |")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+    if cfg.json:
+        Path(cfg.json).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

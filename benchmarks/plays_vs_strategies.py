@@ -14,21 +14,29 @@ window with the episode's ``strategy`` (from the files' JSON, written by ``torch
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
+import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from torchrl_playbook.config import DataConfig, cli
+from torchrl_playbook.data.state_play import convert
+from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc
 
-from torchrl_playbook.config import DataConfig  # noqa: E402
-from torchrl_playbook.data.state_play import convert  # noqa: E402
-from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc  # noqa: E402
+
+@dataclass
+class PlaysVsStrategiesConfig:
+    """Which run to analyse."""
+
+    run_dir: tyro.conf.Positional[Path] = tyro.MISSING
+    """a run folder of recipes/maniskill_bc.py (or benchmarks/table18.py)"""
+    json: Optional[str] = None
+    """also write the rows here"""
 
 
 def nmi(x: np.ndarray, y: np.ndarray) -> float:
@@ -74,19 +82,16 @@ def analyse(run_dir: Path) -> list[dict]:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run_dir", type=Path, help="a run folder of recipes/maniskill_bc.py (or benchmarks/table18.py)")
-    ap.add_argument("--json", help="also write the rows here")
-    args = ap.parse_args(argv)
+    cfg = cli(PlaysVsStrategiesConfig, argv=argv, description=__doc__.split("\n\n")[0])
     torch.manual_seed(0)
-    rows = analyse(args.run_dir)
+    rows = analyse(cfg.run_dir)
     print("| task | windows | nmi_first | nmi_all | purity (chance) | plays (multi-strategy) |\n"
           "| --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['task']} | {r['windows']} | {r['nmi_first']:.2f} | {r['nmi_all']:.2f} | {r['purity']:.2f} "
               f"({r['chance']:.2f}) | {r['plays']} ({r['shared']}) |")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+    if cfg.json:
+        Path(cfg.json).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

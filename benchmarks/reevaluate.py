@@ -15,23 +15,45 @@ result owes to the simulator state its episodes pass on to each other.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
+import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
+from torchrl_playbook.benchmarking.table18 import cell_path
+from torchrl_playbook.config import DataConfig, EvalConfig, cli
+from torchrl_playbook.evaluation import evaluate_task
+from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc, playbook_bc_policy
 
-from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline  # noqa: E402
-from torchrl_playbook.benchmarking.table18 import cell_path  # noqa: E402
-from torchrl_playbook.config import DataConfig, EvalConfig  # noqa: E402
-from torchrl_playbook.evaluation import evaluate_task  # noqa: E402
-from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc, playbook_bc_policy  # noqa: E402
+
+@dataclass
+class ReevaluateConfig:
+    """Which finished cells to evaluate again, and on which episodes."""
+
+    out: tyro.conf.Positional[Path] = tyro.MISSING
+    """a --out folder of benchmarks/table18.py"""
+    methods: tuple[str, ...] = ("bc", "cql", "iql", "playbook_bc")
+    """methods whose cells are evaluated"""
+    tasks: tuple[str, ...] = ("PushCube-v1", "LiftPegUpright-v1")
+    """tasks whose cells are evaluated"""
+    train_seeds: tuple[int, ...] = (0,)
+    """training seeds whose cells are evaluated"""
+    eval_seed: int = 3
+    """evaluation seed of the new episodes"""
+    episodes: int = 100
+    """episodes per cell"""
+    data_dir: str = "datasets"
+    """folder of the baselines' demonstrations (TASK.h5)"""
+    replan_every: Optional[int] = None
+    """Playbook+BC: re-choose the play every K steps (default: the playbook's window H)"""
+    fresh_scene: bool = False
+    """rebuild the scene before every episode (table18 runs a cell's episodes in one scene)"""
 
 
 def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_dir: str, demos_cache: dict,
@@ -61,51 +83,39 @@ def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_d
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("out", type=Path, help="a --out folder of benchmarks/table18.py")
-    p.add_argument("--methods", nargs="+", default=["bc", "cql", "iql", "playbook_bc"])
-    p.add_argument("--tasks", nargs="+", default=["PushCube-v1", "LiftPegUpright-v1"])
-    p.add_argument("--train-seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--eval-seed", type=int, default=3)
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--data-dir", default="datasets")
-    p.add_argument("--replan-every", type=int, default=None,
-                   help="Playbook+BC: re-choose the play every K steps (default: the playbook's window H)")
-    p.add_argument("--fresh-scene", action="store_true",
-                   help="rebuild the scene before every episode (table18 runs a cell's episodes in one scene)")
-    args = p.parse_args(argv)
+    cfg = cli(ReevaluateConfig, argv=argv, description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     rows, cache = [], {}
-    for method in args.methods:
-        for task in args.tasks:
-            for seed in args.train_seeds:
-                cp = cell_path(args.out, method, task, seed)
+    for method in cfg.methods:
+        for task in cfg.tasks:
+            for seed in cfg.train_seeds:
+                cp = cell_path(cfg.out, method, task, seed)
                 if not cp.exists():
                     continue
                 cell = json.loads(cp.read_text())
-                make_policy, obs_dim, demos = cell_policy(args.out, method, task, seed, cell, args.data_dir, cache,
-                                                          args.replan_every)
-                eval_cfg = EvalConfig(episodes=args.episodes, seed=args.eval_seed, video=False,
-                                      fresh_scene=args.fresh_scene)
+                make_policy, obs_dim, demos = cell_policy(cfg.out, method, task, seed, cell, cfg.data_dir, cache,
+                                                          cfg.replan_every)
+                eval_cfg = EvalConfig(episodes=cfg.episodes, seed=cfg.eval_seed, video=False,
+                                      fresh_scene=cfg.fresh_scene)
                 data_seeds = demos.episode_seeds(task)
                 orig_seen = sum(s in data_seeds for s in cell["episode_seeds"])
-                tag = f"__replan{args.replan_every}" if args.replan_every and method == "playbook_bc" else ""
-                tag += "__fresh" if args.fresh_scene else ""
-                out_dir = args.out / "reevaluated" / f"{method}__{task}__{seed}__eval{args.eval_seed}{tag}"
+                tag = f"__replan{cfg.replan_every}" if cfg.replan_every and method == "playbook_bc" else ""
+                tag += "__fresh" if cfg.fresh_scene else ""
+                out_dir = cfg.out / "reevaluated" / f"{method}__{task}__{seed}__eval{cfg.eval_seed}{tag}"
                 new = evaluate_task(make_policy, task, obs_dim, eval_cfg, out_dir, progress=True, demos=demos)
                 rows.append(dict(method=method, task=task, train_seed=seed, orig=cell["success_once"],
-                                 orig_seen=orig_seen, orig_n=cell["episodes"], eval_seed=args.eval_seed,
+                                 orig_seen=orig_seen, orig_n=cell["episodes"], eval_seed=cfg.eval_seed,
                                  new=new["success_once"], new_seen=new.get("seen_initial_states"),
                                  new_n=new["episodes"]))
     print("| method | task | train seed | success (eval seed = train seed) | seen | "
-          f"success (eval seed {args.eval_seed}) | seen |\n| --- | --- | --- | --- | --- | --- | --- |")
+          f"success (eval seed {cfg.eval_seed}) | seen |\n| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['method']} | {r['task']} | {r['train_seed']} | {r['orig']:.2f} | {r['orig_seen']}/{r['orig_n']} "
               f"| {r['new']:.2f} | {r['new_seen']}/{r['new_n']} |")
     if rows:
-        tag = (f"_replan{args.replan_every}" if args.replan_every else "") + ("_fresh" if args.fresh_scene else "")
-        (args.out / "reevaluated" / f"summary_eval{args.eval_seed}{tag}.json").write_text(json.dumps(rows, indent=1))
+        tag = (f"_replan{cfg.replan_every}" if cfg.replan_every else "") + ("_fresh" if cfg.fresh_scene else "")
+        (cfg.out / "reevaluated" / f"summary_eval{cfg.eval_seed}{tag}.json").write_text(json.dumps(rows, indent=1))
         diff = np.array([r["new"] - r["orig"] for r in rows])
         print(f"\nmean change {diff.mean():+.3f} over {len(rows)} cells")
 

@@ -8,33 +8,38 @@ reversed, shuffled), once as the generator does by default and once with the sce
 """
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 import time
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from torchrl_playbook.config import cli
+from torchrl_playbook.data.collect import _make_env, run_episode
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="PushCube-v1")
-    p.add_argument("--episodes", type=int, default=30)
-    p.add_argument("--seed", type=int, default=1_000_000)
-    args = p.parse_args()
-    from torchrl_playbook.data.collect import _make_env, run_episode
+@dataclass
+class SceneCarryoverConfig:
+    """Which task and seeds to run."""
 
+    task: str = "PushCube-v1"
+    """ManiSkill task with a scripted expert"""
+    episodes: int = 30
+    """seeds to run, from --seed on"""
+    seed: int = 1_000_000
+    """first seed"""
+
+
+def main(argv=None) -> None:
+    cfg = cli(SceneCarryoverConfig, argv=argv, description=__doc__.split("\n\n")[0])
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    seeds = list(range(args.seed, args.seed + args.episodes))
+    seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     orders = [seeds, seeds[::-1], np.random.default_rng(0).permutation(seeds).tolist()]
     for exact in (False, True):
-        env = _make_env(args.task, exact)
+        env = _make_env(cfg.task, exact)
         runs, t = [], time.perf_counter()
         for order in orders:
-            runs.append({s: run_episode(env, args.task, s, 50, 5)["obs"] for s in order})
+            runs.append({s: run_episode(env, cfg.task, s, 50, 5)["obs"] for s in order})
         per_attempt = (time.perf_counter() - t) / (len(orders) * len(seeds))
         env.close()
         differ = sum(any(r[s].shape != runs[0][s].shape or not np.array_equal(r[s], runs[0][s]) for r in runs[1:])

@@ -10,16 +10,7 @@ from torchrl_playbook.modules.playbook import _Product
 from torchrl_playbook.objectives import PlaybookLoss
 from torchrl_playbook.objectives.playbook import total_loss
 
-H, D, A = 4, 3, 2
-
-
-def _batch(B=64, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.rand(B, H, D, generator=g)
-    mode = torch.randint(0, 2, (B,), generator=g) * 2 - 1
-    actions = (0.8 * mode.float())[:, None, None].expand(B, H, A) + 0.05 * torch.randn(B, H, A, generator=g)
-    return TensorDict({"observation": obs[:, 0], "action": actions, ("window", "observation"): obs,
-                       ("next", "observation"): torch.rand(B, D, generator=g)}, batch_size=[B])
+from test_playbook import A, D, H, _batch  # noqa: E402  (one toy batch for the playbook's tests)
 
 
 def _trained(steps=3, **kw):

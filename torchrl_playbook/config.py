@@ -174,7 +174,7 @@ def to_dict(cfg) -> dict:
 
 
 def cli(config_type: type[C], presets: Optional[dict] = None, argv: Optional[Sequence[str]] = None,
-        description: Optional[str] = None, default: Optional[C] = None) -> C:
+        description: Optional[str] = None, default: Optional[C] = None, prog: Optional[str] = None) -> C:
     """Read ``config_type`` from the command line: ``--preset NAME`` (when ``presets`` are given) picks the
     defaults, every other flag is tyro's and overrides them."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -186,7 +186,7 @@ def cli(config_type: type[C], presets: Optional[dict] = None, argv: Optional[Seq
         default = replace(default, presets[known.preset])
         if description:
             description += f"\n\n--preset {{{','.join(sorted(presets))}}} picks the defaults (default: 'default')."
-    return tyro.cli(config_type, default=default, args=argv, description=description)
+    return tyro.cli(config_type, default=default, args=argv, description=description, prog=prog)
 
 
 def resolve_files(files, root: Path = ROOT) -> list[Path]:

@@ -17,7 +17,6 @@ the file is regenerated exactly, at about 4.5x the time. Keep seeds below 10**9:
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import multiprocessing as mp
@@ -26,10 +25,14 @@ import shutil
 import sys
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+import tyro
 
+from torchrl_playbook.config import cli
 from torchrl_playbook.data.experts import EXPERTS
 from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
 from torchrl_playbook.io import atomic_path, check_config, write_json
@@ -253,23 +256,37 @@ def collect(
     return stats
 
 
+@dataclass
+class CollectConfig:
+    """What to generate, and where."""
+
+    task: Literal[tuple(sorted(EXPERTS))] = tyro.MISSING  # type: ignore[valid-type]
+    """task with a scripted expert"""
+    episodes: int = 1000
+    """successful episodes to keep"""
+    out: str = tyro.MISSING
+    """output .h5 (a .json is written beside it)"""
+    workers: int | None = None
+    """processes (default: all cores)"""
+    seed: int = 0
+    """seed of attempt 0; attempt j uses seed + j"""
+    max_steps: int | None = None
+    """episode limit (default: the task's, 50)"""
+    hold_steps: int = 5
+    """steps recorded after the first success"""
+    keep_failed: bool = False
+    """keep failed attempts too"""
+    exact: bool = False
+    """rebuild the scene before every attempt: bit-exact regeneration, about 4.5x slower"""
+
+
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m torchrl_playbook.data.collect", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True, choices=sorted(EXPERTS))
-    p.add_argument("--episodes", type=int, default=1000, help="successful episodes to keep")
-    p.add_argument("--out", required=True, help="output .h5 (a .json is written beside it)")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    p.add_argument("--seed", type=int, default=0, help="seed of attempt 0; attempt j uses seed + j")
-    p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's, 50)")
-    p.add_argument("--hold-steps", type=int, default=5, help="steps recorded after the first success")
-    p.add_argument("--keep-failed", action="store_true", help="keep failed attempts too")
-    p.add_argument("--exact", action="store_true",
-                   help="rebuild the scene before every attempt: bit-exact regeneration, about 4.5x slower")
-    args = p.parse_args(argv)
+    cfg = cli(CollectConfig, argv=argv, description=__doc__.split("\n\n")[0],
+              prog="python -m torchrl_playbook.data.collect")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     stats = collect(
-        args.task, args.episodes, args.out, workers=args.workers, seed=args.seed, max_steps=args.max_steps,
-        hold_steps=args.hold_steps, keep_failed=args.keep_failed, exact=args.exact,
+        cfg.task, cfg.episodes, cfg.out, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
+        hold_steps=cfg.hold_steps, keep_failed=cfg.keep_failed, exact=cfg.exact,
     )
     json.dump(stats, sys.stdout, indent=1)
     print()
