@@ -55,3 +55,60 @@ def test_progress_logs_lines_off_a_terminal(caplog, capsys):
         caplog.clear()
         Progress(10, "quiet", enabled=False, interactive=False).update(10)
     assert not caplog.records
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--playbook.horizon", "0"], "--playbook.horizon must be an integer >= 1, got 0"),
+    (["--playbook.num-plays", "0"], "--playbook.num-plays must be an integer >= 1, got 0"),
+    (["--playbook.batch-size", "0"], "--playbook.batch-size must be an integer >= 1, got 0"),
+    (["--playbook.steps", "-5"], "--playbook.steps must be an integer >= 1, got -5"),
+    (["--playbook.lr", "0"], "--playbook.lr must be > 0, got 0.0"),
+    (["--playbook.c3", "-0.1"], "--playbook.c3 must be >= 0, got -0.1"),
+    (["--playbook.min-scale", "0"], "--playbook.min-scale must be > 0 and <= 1, got 0.0"),
+    (["--playbook.reseed-until", "1.5"], "--playbook.reseed-until must be >= 0 and <= 1, got 1.5"),
+    (["--playbook.fixed-one-hot"], "--playbook.num-plays must equal num_primitives=16 with fixed_one_hot"),
+    (["--play-bc.steps", "0"], "--play-bc.steps must be an integer >= 1, got 0"),
+    (["--play-bc.window-stride", "11"], "--play-bc.window-stride must be in 1..--playbook.horizon=10, got 11"),
+    (["--eval.episodes", "0"], "--eval.episodes must be an integer >= 1, got 0"),
+    (["--eval.seed", "-1"], "--eval.seed must be an integer >= 0 and <= 32948, got -1"),
+    (["--eval.max-episode-steps", "0"], "--eval.max-episode-steps must be an integer >= 1 (or None), got 0"),
+    (["--data.max-episodes-per-file", "0"], "--data.max-episodes-per-file must be an integer >= 1 (or None)"),
+    (["--threads", "0"], "--threads must be an integer >= 1 (or None), got 0"),
+])
+def test_bad_values_fail_before_any_work_naming_the_flag(argv, message, capsys, tmp_path):
+    """Every config field is checked when the config is read: exit status 2, one line naming the flag and
+    the allowed range, nothing written."""
+    with pytest.raises(SystemExit) as exit_:
+        cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=argv + ["--run-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err, err
+    assert err.count("\n") == 1 and not (tmp_path / "run").exists()
+
+
+def test_configs_built_in_python_are_checked_too():
+    from torchrl_playbook.baselines import BaselineConfig
+    from torchrl_playbook.checks import FieldError
+    from torchrl_playbook.config import EvalConfig, PlaybookTrainConfig, replace
+
+    with pytest.raises(FieldError, match="PlaybookConfig.horizon must be an integer >= 1, got 0"):
+        PlaybookConfig(horizon=0)
+    with pytest.raises(FieldError, match="BaselineConfig.tau must be > 0 and <= 1, got 0"):
+        BaselineConfig(tau=0)
+    with pytest.raises(FieldError, match="EvalConfig.episodes"):
+        replace(PlaybookBCConfig(), {"eval": {"episodes": 0}})
+    assert PlaybookTrainConfig().steps == 10_000 and EvalConfig(seed=32948).seed == 32948
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "PushCube-v1", "--out", "x.h5", "--episodes", "0"], "--episodes must be an integer >= 1, got 0"),
+    (["--task", "PushCube-v1", "--out", "x.h5", "--workers", "-1"], "--workers must be an integer >= 1 (or None)"),
+    (["--task", "PushCube-v1", "--out", "x.h5", "--max-steps", "0"], "--max-steps must be an integer >= 1 (or None)"),
+])
+def test_generator_refuses_bad_values_before_starting(argv, message, capsys, tmp_path, monkeypatch):
+    from torchrl_playbook.data import collect
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        collect.main(argv)
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # no OUT.parts/ left behind

@@ -1,5 +1,6 @@
 """Generator -> ManiSkill trajectory file -> TorchRL replay buffer, with real files on disk."""
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -323,3 +324,38 @@ def test_episode_fields_and_held_out_evaluation(tmp_path):
     assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) == len(
         {s + base for s in seeds} & set(episode_seeds(10)))
     assert seen_initial_states(data, "PushCube-v1", EvalConfig(episodes=10, seed=0)) >= 9
+
+
+@pytest.mark.parametrize("meta, match", [
+    (None, r"\.json: missing; it names the task"),
+    (dict(env_info=dict(env_kwargs=dict(control_mode="pd_ee_delta_pose"))), "env_info.env_id is missing"),
+    (dict(env_info=dict(env_id="NoSuchTask-v9")), "env_info.env_id 'NoSuchTask-v9' is not a registered ManiSkill"),
+    (dict(env_info=dict(env_id="PushCube-v1", env_kwargs=dict(control_mode="pd_joint_pos"))),
+     "control_mode is 'pd_joint_pos', but the run acts in 'pd_ee_delta_pose'; convert the file with "
+     "python -m mani_skill.trajectory.replay_trajectory"),
+    (dict(env_info=dict(env_id="PushCube-v1", env_kwargs=dict(obs_mode="rgbd"))), "obs_mode is 'rgbd'"),
+])
+def test_pipeline_checks_file_metadata_before_reading_episodes(tmp_path, meta, match):
+    from torchrl_playbook.config import DataConfig
+    from torchrl_playbook.pipeline import Run, load_data
+
+    path = _write(tmp_path / "d.h5", [_episode(12)])
+    if meta is None:
+        path.with_suffix(".json").unlink()
+    else:
+        path.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(TrajectoryFileError, match=match):
+        load_data(DataConfig(files=(str(path),)), Run(tmp_path / "run"), horizon=10)
+    assert not (tmp_path / "run" / "buffers").exists()  # refused before any episode was stored
+    if "pd_joint_pos" in str(meta):  # a user who means it says so
+        demos = load_data(DataConfig(files=(str(path),), ignore_control_mode=True), Run(tmp_path / "run"), 10)
+        assert demos.tasks == ["PushCube-v1"]
+
+
+def test_window_longer_than_every_episode_says_so(tmp_path, caplog):
+    path = _write(tmp_path / "s.h5", [_episode(12), _episode(8, seed=1)])
+    with pytest.raises(TrajectoryFileError, match="all 2 are shorter than 60 steps \\(the longest has 12\\)"):
+        load_demonstrations(path, min_length=60, drop_short=True)
+    with caplog.at_level(logging.INFO, logger="torchrl_playbook.data.buffer"):
+        load_demonstrations(path, min_length=10, drop_short=True)
+    assert "1 episodes dropped, shorter than 10 steps" in caplog.text

@@ -230,16 +230,6 @@ def test_policy_replans_every_k_steps_when_asked():
         assert len(calls) == expected, replan_every
 
 
-def test_config_rejects_bad_window_stride_before_training(capsys):
-    from torchrl_playbook.config import PlaybookBCConfig, PlayBCTrainConfig, cli
-
-    with pytest.raises(ValueError, match="window-stride must be in 1..--playbook.horizon=10, got 11"):
-        PlaybookBCConfig(play_bc=PlayBCTrainConfig(window_stride=11))
-    with pytest.raises(SystemExit) as exit_:  # the same check on the command line: a usage error, status 2
-        cli(PlaybookBCConfig, argv=["--playbook.horizon", "4", "--play-bc.window-stride", "5"])
-    assert exit_.value.code == 2 and "horizon=4, got 5" in capsys.readouterr().err
-
-
 def test_play_bc_takes_task_and_goal_by_name():
     from torchrl_playbook.modules.policy import PlayBC
 

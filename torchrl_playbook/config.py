@@ -17,12 +17,15 @@ from typing import Annotated, Literal, Optional, Sequence, TypeVar
 
 import tyro
 
+from torchrl_playbook.checks import FieldError, check_range, check_tree, deferred, positive, run_checks
+from torchrl_playbook.evaluation import EPISODE_SEED_BASE, EPISODE_SEED_STRIDE
 from torchrl_playbook.modules.playbook import PlaybookConfig
 from torchrl_playbook.objectives.playbook import PlaybookLossConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FILES = ("datasets/PushCube-v1.h5", "datasets/LiftPegUpright-v1.h5")
 
+MAX_EVAL_SEED = (2**32 - EPISODE_SEED_BASE) // EPISODE_SEED_STRIDE - 1  # ManiSkill seeds are uint32
 _Flat = tyro.conf.arg(name="")  # embed a model's config without a prefix of its own
 
 
@@ -36,6 +39,16 @@ class DataConfig:
     """zero-pad states to this size (default: the largest state of the files)"""
     max_episodes_per_file: Optional[int] = None
     """read at most this many episodes per file"""
+    ignore_control_mode: bool = False
+    """train on files whose JSON names another control mode than pd_ee_delta_pose (the run still acts in it)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        if not self.files:
+            raise FieldError(self, "files", "must name at least one demonstration file")
+        positive(self, "obs_pad_to", "max_episodes_per_file", optional=True)
 
 
 @dataclass
@@ -60,6 +73,15 @@ class PlaybookTrainConfig:
     def horizon(self) -> int:
         return self.model.horizon
 
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size")
+        check_range(self, "lr", 0, lo_open=True)
+        check_range(self, "reseed_every", 0, integer=True)
+        check_range(self, "reseed_until", 0, 1)
+
 
 @dataclass
 class PlayBCTrainConfig:
@@ -77,6 +99,14 @@ class PlayBCTrainConfig:
     """one selector for all tasks with a task id input, instead of one per task"""
     window_stride: Optional[int] = None
     """start a state-play window every this many steps (1..H; default H: non-overlapping, as in the paper)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size", "hidden")
+        positive(self, "window_stride", optional=True)
+        check_range(self, "lr", 0, lo_open=True)
 
 
 @dataclass
@@ -96,6 +126,14 @@ class EvalConfig:
     fresh_scene: bool = False
     """rebuild the scene before every episode (ManiSkill's reconfiguration_freq=1), so that no simulator state
     carries from one episode into the next; about 0.4 s more per episode on the CPU"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "episodes", "video_size")
+        positive(self, "max_episode_steps", optional=True)
+        check_range(self, "seed", 0, MAX_EVAL_SEED, integer=True)
 
 
 @dataclass
@@ -123,6 +161,12 @@ class RunConfig:
     progress: bool = True
     """progress bars on a terminal (periodic log lines otherwise)"""
 
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "threads", optional=True)
+
 
 @dataclass
 class PlaybookBCConfig:
@@ -138,9 +182,12 @@ class PlaybookBCConfig:
     """training seed"""
 
     def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
         stride, H = self.play_bc.window_stride, self.playbook.horizon
         if stride is not None and not 1 <= stride <= H:  # checked before hours of training, not after them
-            raise ValueError(f"--play-bc.window-stride must be in 1..--playbook.horizon={H}, got {stride}")
+            raise FieldError(self, "play_bc.window_stride", f"must be in 1..--playbook.horizon={H}, got {stride}")
 
 
 PLAYBOOK_BC_PRESETS = {
@@ -178,15 +225,22 @@ def cli(config_type: type[C], presets: Optional[dict] = None, argv: Optional[Seq
     """Read ``config_type`` from the command line: ``--preset NAME`` (when ``presets`` are given) picks the
     defaults, every other flag is tyro's and overrides them."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    default = default if default is not None else config_type()
-    if presets:
-        pre = argparse.ArgumentParser(add_help=False)
-        pre.add_argument("--preset", default="default", choices=sorted(presets))
-        known, argv = pre.parse_known_args(argv)
-        default = replace(default, presets[known.preset])
-        if description:
-            description += f"\n\n--preset {{{','.join(sorted(presets))}}} picks the defaults (default: 'default')."
-    return tyro.cli(config_type, default=default, args=argv, description=description, prog=prog)
+    with deferred():  # checked once whole, so that an error names the flag
+        default = default if default is not None else config_type()
+        if presets:
+            pre = argparse.ArgumentParser(add_help=False)
+            pre.add_argument("--preset", default="default", choices=sorted(presets))
+            known, argv = pre.parse_known_args(argv)
+            default = replace(default, presets[known.preset])
+            if description:
+                description += f"\n\n--preset {{{','.join(sorted(presets))}}} picks the defaults (default: 'default')."
+        cfg = tyro.cli(config_type, default=default, args=argv, description=description, prog=prog)
+    try:
+        check_tree(cfg)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return cfg
 
 
 def resolve_files(files, root: Path = ROOT) -> list[Path]:

@@ -13,6 +13,7 @@ from torchrl.data import Bounded
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
+from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.modules.encoders import mlp
 from torchrl_playbook.modules.playbook import Normalizer
 
@@ -56,6 +57,22 @@ class BaselineConfig:
     """CQL Lagrange threshold (tau of the CQL paper); <= 0: no Lagrange, the fixed weight cql_alpha"""
     cql_bc_fraction: float = 0.4
     """share of the steps in which CQL's actor is trained by behaviour cloning (TorchRL's policy_eval_start)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size", "depth")
+        positive(self, "hidden", optional=True)
+        check_range(self, "lr", 0, lo_open=True)
+        check_range(self, "gamma", 0, 1)
+        check_range(self, "tau", 0, 1, lo_open=True)
+        check_range(self, "iql_expectile", 0, 1, lo_open=True)
+        check_range(self, "iql_temperature", 0)
+        check_range(self, "cql_alpha", 0)
+        check_range(self, "cql_bc_fraction", 0, 1)
+        if self.reward not in ("dense", "sparse"):
+            raise FieldError(self, "reward", f"must be 'dense' or 'sparse', got {self.reward!r}")
 
 
 class _Obs(nn.Module):

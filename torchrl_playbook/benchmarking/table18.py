@@ -27,6 +27,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from torchrl_playbook.baselines import METHODS, BaselineConfig
+from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import DataConfig, EvalConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, cli
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.io import write_json
@@ -71,6 +72,20 @@ class Table18Config:
     """progress bars"""
     report_only: bool = False
     """train and evaluate nothing: write the outputs from the finished cells (missing cells are left out)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "episodes")
+        positive(self, "max_episodes_per_file", optional=True)
+        unknown = sorted(set(self.methods) - set(ALL_METHODS))
+        if unknown:
+            raise FieldError(self, "methods", f"must be among {', '.join(ALL_METHODS)}, got {unknown}")
+        if not self.tasks:
+            raise FieldError(self, "tasks", "must name at least one task")
+        if any(not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise FieldError(self, "seeds", f"must be integers >= 0, got {list(self.seeds)}")
 
 
 def quick(cfg: Table18Config) -> Table18Config:
@@ -238,9 +253,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         cfg = quick(cfg)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    unknown = set(cfg.methods) - set(ALL_METHODS)
-    if unknown:
-        raise SystemExit(f"unknown methods {sorted(unknown)}; known: {', '.join(ALL_METHODS)}")
     for t in cfg.tasks:
         if not (Path(cfg.data_dir) / f"{t}.h5").exists():
             raise SystemExit(f"{Path(cfg.data_dir) / f'{t}.h5'} is missing: python -m torchrl_playbook.data.collect "

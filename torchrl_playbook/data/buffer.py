@@ -19,19 +19,23 @@ ManiSkill's normalized dense reward; ``("next", "success")`` is the sparse one.
 """
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
 
-from torchrl_playbook.data.trajectories import TrajectoryFileError, env_id_of, iter_episodes, read_metadata, scan
+from torchrl_playbook.data.trajectories import (
+    TrajectoryFileError, check_metadata, env_id_of, iter_episodes, read_metadata, scan,
+)
 
+logger = logging.getLogger(__name__)
 _CHUNK_STEPS = 16384
 
 
@@ -171,6 +175,10 @@ def load_demonstrations(
     drop_short: bool = False,
     scratch_dir: Optional[str | os.PathLike] = None,
     max_episodes_per_file: Optional[int] = None,
+    require_metadata: bool = False,
+    control_mode: Optional[str] = None,
+    obs_mode: Optional[str] = None,
+    is_known_task: Optional[Callable[[str], bool]] = None,
 ) -> Demonstrations:
     """Read ManiSkill trajectory files into one on-disk TorchRL storage.
 
@@ -182,6 +190,10 @@ def load_demonstrations(
         min_length: shortest acceptable episode (use the window H); shorter ones raise unless ``drop_short``.
         scratch_dir: folder of the memory-mapped storage (default: a new temporary folder).
         max_episodes_per_file: read at most this many episodes of each file.
+        require_metadata: every file must have its JSON, checked by
+            :func:`~torchrl_playbook.data.trajectories.check_metadata` against ``control_mode``, ``obs_mode`` and
+            ``is_known_task`` (e.g. ManiSkill's registry) before any episode is read; without it a file with no
+            JSON takes its stem as its task.
 
     Raises:
         TrajectoryFileError: for a missing, corrupt or inconsistent file, naming the file and key.
@@ -191,7 +203,11 @@ def load_demonstrations(
         raise ValueError("no demonstration files given")
     shapes = [scan(f) for f in files]
     metas = [read_metadata(f) for f in files]
-    file_tasks = [env_id_of(f, m) or f.stem for f, m in zip(files, metas)]
+    if require_metadata:
+        file_tasks = [check_metadata(f, m, control_mode=control_mode, obs_mode=obs_mode, is_known_task=is_known_task)
+                      for f, m in zip(files, metas)]
+    else:
+        file_tasks = [env_id_of(f, m) or f.stem for f, m in zip(files, metas)]
     tasks = list(tasks) if tasks is not None else list(dict.fromkeys(file_tasks))
     for f, t in zip(files, file_tasks):
         if t not in tasks:
@@ -223,9 +239,12 @@ def load_demonstrations(
         pending, pending_steps = [], 0
 
     sources = []
+    dropped_total, longest = 0, 0
     for file_index, (f, task) in enumerate(zip(files, file_tasks)):
         task_id = tasks.index(task)
-        for k, ep in enumerate(iter_episodes(f, action_dim=action_dim, min_length=min_length, drop_short=drop_short)):
+        dropped: list[int] = []
+        for k, ep in enumerate(iter_episodes(f, action_dim=action_dim, min_length=min_length, drop_short=drop_short,
+                                             dropped=dropped)):
             if max_episodes_per_file is not None and k >= max_episodes_per_file:
                 break
             T = len(ep)
@@ -259,9 +278,15 @@ def load_demonstrations(
             pending_steps += T
             if pending_steps >= _CHUNK_STEPS:
                 flush()
+        if dropped:
+            logger.info("%s: %d episodes dropped, shorter than %d steps", f, len(dropped), min_length)
+        dropped_total += len(dropped)
+        longest = max([longest, *dropped])
     flush()
     if episode == 0:
-        raise TrajectoryFileError(f"no usable episodes in {', '.join(map(str, files))}")
+        why = (f": all {dropped_total} are shorter than {min_length} steps (the longest has {longest}); use a "
+               f"shorter window") if dropped_total else ""
+        raise TrajectoryFileError(f"no usable episodes in {', '.join(map(str, files))}{why}")
     # samplers see the storage's length: the rows written, not the capacity (an upper bound)
     if len(storage) != cursor:
         raise RuntimeError(f"the demonstration storage reports {len(storage)} rows after {cursor} were written")

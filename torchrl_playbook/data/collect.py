@@ -32,15 +32,16 @@ from typing import Literal
 import numpy as np
 import tyro
 
+from torchrl_playbook.checks import check_range, positive, run_checks
 from torchrl_playbook.config import cli
 from torchrl_playbook.data.experts import EXPERTS
+from torchrl_playbook.envs.maniskill import CONTROL_MODE
 from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
 from torchrl_playbook.io import atomic_path, check_config, write_json
 from torchrl_playbook.progress import Progress
 
 logger = logging.getLogger(__name__)
 
-CONTROL_MODE = "pd_ee_delta_pose"
 REWARD_MODE = "normalized_dense"
 _WORKER: dict = {}
 
@@ -149,6 +150,7 @@ def collect(
     ``exact`` rebuilds the scene before every attempt, which makes the file independent of the number of workers
     and of resumes (see the module docstring).
     """
+    CollectConfig(task, episodes, str(out), workers, seed, max_steps, hold_steps, keep_failed, exact)  # checks
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for {task!r}; experts exist for: {', '.join(EXPERTS)}")
     from torchrl_playbook.envs.maniskill import max_episode_steps
@@ -278,6 +280,15 @@ class CollectConfig:
     """keep failed attempts too"""
     exact: bool = False
     """rebuild the scene before every attempt: bit-exact regeneration, about 4.5x slower"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "episodes")
+        positive(self, "workers", "max_steps", optional=True)
+        check_range(self, "seed", 0, integer=True)
+        check_range(self, "hold_steps", 0, integer=True)
 
 
 def main(argv=None) -> None:

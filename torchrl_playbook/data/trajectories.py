@@ -11,7 +11,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import h5py
 import numpy as np
@@ -76,6 +76,40 @@ def env_id_of(h5_path: str | os.PathLike, meta: Optional[dict] = None) -> Option
     return meta.get("env_info", {}).get("env_id")
 
 
+def check_metadata(h5_path: str | os.PathLike, meta: dict, *, control_mode: Optional[str] = None,
+                   obs_mode: Optional[str] = None, is_known_task: Optional[Callable[[str], bool]] = None) -> str:
+    """Check a file's JSON against what a run will do with it; returns the file's task (``env_info.env_id``).
+
+    Raises :class:`TrajectoryFileError` naming the file and field when the JSON is missing or names no task, when
+    ``is_known_task`` (e.g. ManiSkill's registry) does not know the task, or when the episodes were recorded in
+    another control mode or observation mode than ``control_mode`` / ``obs_mode``.
+    """
+    path = json_path(h5_path)
+    if not meta:
+        raise TrajectoryFileError(f"{path}: missing; it names the task (env_info.env_id) and the control and "
+                                  "observation modes the episodes were recorded in")
+    env_info = meta.get("env_info", {})
+    task = env_info.get("env_id")
+    if not task:
+        raise TrajectoryFileError(f"{path}: env_info.env_id is missing (the task the episodes were recorded in)")
+    if is_known_task is not None and not is_known_task(task):
+        raise TrajectoryFileError(f"{path}: env_info.env_id {task!r} is not a registered ManiSkill task")
+    kwargs = env_info.get("env_kwargs", {})
+    recorded = kwargs.get("control_mode")
+    if control_mode is not None and recorded is not None and recorded != control_mode:
+        raise TrajectoryFileError(
+            f"{path}: env_info.env_kwargs.control_mode is {recorded!r}, but the run acts in {control_mode!r}; "
+            f"convert the file with python -m mani_skill.trajectory.replay_trajectory --traj-path {h5_path} "
+            f"-c {control_mode} -o state --save-traj, or pass --data.ignore-control-mode to train on it as it is")
+    recorded_obs = kwargs.get("obs_mode")
+    if obs_mode is not None and recorded_obs is not None and recorded_obs != obs_mode:
+        raise TrajectoryFileError(
+            f"{path}: env_info.env_kwargs.obs_mode is {recorded_obs!r}, but the run observes {obs_mode!r}; "
+            f"convert the file with python -m mani_skill.trajectory.replay_trajectory --traj-path {h5_path} "
+            f"-o {obs_mode} --save-traj")
+    return task
+
+
 def _check_array(path, key, arr, shape_prefix=None):
     if shape_prefix is not None and arr.shape[: len(shape_prefix)] != tuple(shape_prefix):
         raise TrajectoryFileError(f"{path}: {key} has shape {arr.shape}, expected leading dims {tuple(shape_prefix)}")
@@ -90,12 +124,14 @@ def iter_episodes(
     action_dim: Optional[int] = None,
     min_length: int = 1,
     drop_short: bool = False,
+    dropped: Optional[list] = None,
 ) -> Iterator[Episode]:
     """Yield validated episodes of a ManiSkill trajectory file, in ``traj_<i>`` order.
 
     Raises :class:`TrajectoryFileError` naming the file and key on: a missing or unreadable file, a missing
     ``obs`` / ``actions`` dataset, an action dimension other than ``action_dim``, NaN/inf values, mismatched
-    lengths, and episodes shorter than ``min_length`` steps (unless ``drop_short``, which skips them).
+    lengths, and episodes shorter than ``min_length`` steps (unless ``drop_short``, which skips them and appends
+    their lengths to ``dropped`` when given).
     """
     path = Path(h5_path)
     if not path.exists():
@@ -138,6 +174,8 @@ def iter_episodes(
             _check_array(where + "/actions", "actions", actions)
             if T < min_length:
                 if drop_short:
+                    if dropped is not None:
+                        dropped.append(T)
                     continue
                 raise TrajectoryFileError(
                     f"{where}: episode has {T} steps, fewer than the window of {min_length}; "

@@ -3,9 +3,12 @@ from torchrl_playbook.envs.maniskill import (
     TASKS,
     ManiSkillEnv,
     VulkanUnavailableError,
+    CONTROL_MODE,
     check_vulkan,
+    is_registered,
     make_env,
     max_episode_steps,
 )
 
-__all__ = ["TASKS", "ManiSkillEnv", "VulkanUnavailableError", "check_vulkan", "make_env", "max_episode_steps"]
+__all__ = ["CONTROL_MODE", "TASKS", "ManiSkillEnv", "VulkanUnavailableError", "check_vulkan", "is_registered", "make_env",
+           "max_episode_steps"]

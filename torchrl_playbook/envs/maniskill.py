@@ -58,6 +58,18 @@ def default_backends() -> tuple[str, str]:
     return "physx_cpu", "cpu"
 
 
+CONTROL_MODE = "pd_ee_delta_pose"
+"""the controller every env, expert and policy of this project uses (7-D end-effector deltas in [-1, 1])"""
+
+
+def is_registered(task: str) -> bool:
+    """Whether ManiSkill (or anything registered with gymnasium beside it) knows ``task``."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    return task in gym.registry
+
+
 def max_episode_steps(task: str) -> int:
     """The episode length a ManiSkill task was registered with (50 for the four tasks of this project)."""
     import gymnasium as gym
@@ -95,7 +107,7 @@ class ManiSkillEnv(EnvBase):
         task: str,
         num_envs: int = 1,
         *,
-        control_mode: str = "pd_ee_delta_pose",
+        control_mode: str = CONTROL_MODE,
         obs_pad_to: Optional[int] = None,
         max_episode_steps: Optional[int] = None,
         ignore_terminations: bool = True,

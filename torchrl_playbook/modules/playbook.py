@@ -19,6 +19,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
+from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.modules.encoders import LatentMapping, StateActionEmbedding, StateVAE
 from torchrl_playbook.modules.extend import extend as _extend
 from torchrl_playbook.modules.mcp import MixtureOfPrimitives, product_composite
@@ -57,6 +58,20 @@ class PlaybookConfig:
     """ablation gamma: N = M fixed one-hot plays"""
     min_scale: float = 1e-2
     """smallest primitive standard deviation"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "obs_dim", "action_dim", optional=True)
+        positive(self, "horizon", "num_plays", "num_primitives", "hidden", "ib_hidden", "primitive_hidden",
+                 "action_latent_dim", "state_latent_dim")
+        check_range(self, "min_scale", 0, 1, lo_open=True)
+        if self.composite not in ("product", "mixture"):
+            raise FieldError(self, "composite", f"must be 'product' or 'mixture', got {self.composite!r}")
+        if self.fixed_one_hot and self.num_plays != self.num_primitives:
+            raise FieldError(self, "num_plays", f"must equal num_primitives={self.num_primitives} with "
+                             f"fixed_one_hot (ablation gamma), got {self.num_plays}")
 
 
 class Normalizer(nn.Module):

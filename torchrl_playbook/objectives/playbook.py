@@ -24,6 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from torchrl_playbook.checks import check_range, positive, run_checks
 from torchrl_playbook.modules.encoders import gaussian_log_prob, kl_to_standard_normal
 from torchrl_playbook.modules.playbook import Playbook
 
@@ -46,6 +47,14 @@ class PlaybookLossConfig:
     """beta of the state beta-VAE"""
     ib_negatives: int = 32
     """latents of the batch in the IB marginal's estimate (the window's own and K - 1 others)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        for name in ("c1", "c2", "c3", "c4", "ib_beta", "vae_beta"):
+            check_range(self, name, 0)
+        positive(self, "ib_negatives")
 
 
 class PlaybookLoss(LossModule):

@@ -19,6 +19,7 @@ import torch
 from torchrl_playbook.config import DataConfig, PlayBCTrainConfig, PlaybookTrainConfig, to_dict, resolve_files
 from torchrl_playbook.data import Demonstrations, load_demonstrations
 from torchrl_playbook.data.state_play import StatePlayData, convert as convert_demonstrations
+from torchrl_playbook.envs import CONTROL_MODE, is_registered
 from torchrl_playbook.io import atomic_save, write_json
 from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
@@ -28,14 +29,18 @@ from torchrl_playbook.training import OfflineTrainer
 
 logger = logging.getLogger(__name__)
 
-ACTION_DIM = 7  # ManiSkill's pd_ee_delta_pose
+ACTION_DIM = 7  # of CONTROL_MODE
 
 
 def load_data(cfg: DataConfig, run: Run, horizon: int) -> Demonstrations:
-    """Stage 1: the demonstrations, with episodes shorter than ``horizon`` dropped."""
+    """Stage 1: the demonstrations, with episodes shorter than ``horizon`` dropped; every file's JSON must name a
+    registered ManiSkill task, state observations and ManiSkill's ``pd_ee_delta_pose`` control mode (unless
+    ``cfg.ignore_control_mode``), checked before any episode is read."""
     demos = load_demonstrations(resolve_files(cfg.files), obs_pad_to=cfg.obs_pad_to, action_dim=ACTION_DIM,
                                 min_length=horizon, drop_short=True, scratch_dir=run.dir / "buffers" / "demos",
-                                max_episodes_per_file=cfg.max_episodes_per_file)
+                                max_episodes_per_file=cfg.max_episodes_per_file, require_metadata=True,
+                                control_mode=None if cfg.ignore_control_mode else CONTROL_MODE, obs_mode="state",
+                                is_known_task=is_registered)
     logger.info("loaded %d episodes (%d steps) of %s", demos.num_episodes, demos.num_steps, demos.tasks)
     return demos
 
