@@ -76,7 +76,7 @@ def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_d
                 demonstrations(tuple(config["data"]["files"])))
     demos = demonstrations((str(Path(data_dir) / f"{task}.h5"),))
     baseline = make_baseline(method, BaselineConfig(hidden=cell["hidden"]), demos, action_spec(demos.action_dim))
-    state = torch.load(out / "runs" / f"{method}__{task}__{seed}" / "checkpoint.pt", weights_only=False)
+    state = torch.load(out / "runs" / f"{method}__{task}__{seed}" / "checkpoint.pt", weights_only=True)
     baseline.loss.load_state_dict(state["module"])
     actor = baseline.actor.eval()
     return (lambda env: actor), demos.obs_dim, demos

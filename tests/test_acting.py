@@ -92,11 +92,11 @@ def test_training_resumes_exactly(tmp_path):
         demos = load_demonstrations(path, min_length=5, scratch_dir=run_dir / "demos")
         if stop_at is not None:  # the interrupted run: stops after stop_at steps, its checkpoint on disk
             train_playbook(cfg, demos, Run(run_dir, progress=False), stop_at=stop_at)
-            assert torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)["step"] == stop_at
+            assert torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=True)["step"] == stop_at
             seed_everything(123)  # a new process: whatever RNG state it starts with
             demos = load_demonstrations(path, min_length=5, scratch_dir=run_dir / "demos2")
         pb = train_playbook(cfg, demos, Run(run_dir, progress=False))
-        return pb.state_dict(), torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)
+        return pb.state_dict(), torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=True)
 
     straight, _ = run(tmp_path / "a")
     resumed, checkpoint = run(tmp_path / "b", stop_at=9)
@@ -157,7 +157,7 @@ def test_main_recipe_smoke(tmp_path):
     assert (run_dir / "metrics").exists()
     # the saved playbook + play BC + config load back into a policy that acts in the env
     pb, selectors, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
-    trained = torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=False)["module"]
+    trained = torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=True)["module"]
     assert all(torch.equal(v, trained[k]) for k, v in pb.state_dict().items())
     assert tasks == ["PushCube-v1", "LiftPegUpright-v1"] and config["playbook"]["steps"] == 60
     env = ManiSkillEnv("PushCube-v1", obs_pad_to=pb.config.obs_dim, max_episode_steps=3)
@@ -172,3 +172,33 @@ def test_main_recipe_smoke(tmp_path):
     # the same folder under another config: refused before any work, naming the field, exit status 2
     changed = subprocess.run(cmd + ["--playbook.steps", "61"], capture_output=True, text=True, timeout=600)
     assert changed.returncode == 2 and "playbook.steps: 60 -> 61" in changed.stderr, changed.stderr[-2000:]
+
+
+def test_a_killed_run_logs_each_step_once_and_a_bad_checkpoint_names_itself(tmp_path):
+    """Rows reach the logger only once a checkpoint holds their step, so a run killed between checkpoints and
+    resumed logs every step once; a checkpoint that does not load says which file and what to do."""
+    from tensordict import TensorDict
+    from torchrl.record.loggers import CSVLogger
+    from torchrl_playbook.training import OfflineTrainer
+
+    w = torch.nn.Parameter(torch.zeros(()))
+
+    def trainer(logger, hooks=()):
+        return OfflineTrainer("t", torch.nn.ParameterList([w]), lambda b: TensorDict({"loss_w": (w - 1) ** 2}, []),
+                              torch.optim.SGD([w], 0.1), lambda: None, 30, checkpoint=tmp_path / "ckpt.pt",
+                              checkpoint_every=10, log_every=5, hooks=hooks, logger=logger, progress=False)
+
+    def kill_at_17(step, batch, loss_td):
+        if step == 17:
+            raise KeyboardInterrupt  # a kill between the checkpoints of steps 10 and 20
+
+    logger = CSVLogger("run", log_dir=str(tmp_path / "metrics"))
+    with pytest.raises(KeyboardInterrupt):
+        trainer(logger, (kill_at_17,)).run()
+    trainer(CSVLogger("run", log_dir=str(tmp_path / "metrics"))).run()
+    steps = [int(line.split(",")[0]) for line in
+             (tmp_path / "metrics" / "run" / "scalars" / "t" / "loss.csv").read_text().split()]
+    assert steps == [5, 10, 15, 20, 25, 30]
+    (tmp_path / "ckpt.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RuntimeError, match="ckpt.pt: not a loadable checkpoint .*delete it to train this stage"):
+        trainer(None).run()

@@ -9,7 +9,6 @@ starts at 0): an episode reset with a seed a demonstration used would start from
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -23,7 +22,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, TensorDictPrimer, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_playbook.io import write_json
+from torchrl_playbook.io import read_json, write_json
 from torchrl_playbook.progress import Progress
 
 logger = logging.getLogger(__name__)
@@ -175,7 +174,7 @@ def evaluate_task(make_policy: Callable, task: str, obs_dim: int, cfg, out_dir: 
 
     cached = out_dir / f"{task}.json"
     if cached.exists():
-        return json.loads(cached.read_text())
+        return read_json(cached, "delete it to evaluate again")
     seen = seen_initial_states(demos, task, cfg) if demos is not None else None
     extra = dict(reconfiguration_freq=1) if cfg.fresh_scene else {}
     env = ManiSkillEnv(task, obs_pad_to=obs_dim, render_size=cfg.video_size, max_episode_steps=cfg.max_episode_steps,

@@ -45,6 +45,20 @@ def write_json(obj, path: str | os.PathLike, indent: int | None = None) -> None:
         tmp.write_text(json.dumps(obj, indent=indent))
 
 
+class UnreadableFileError(ValueError):
+    """A file this project wrote and reads back does not parse (it was edited, or not written by us)."""
+
+
+def read_json(path: str | os.PathLike, recover: str = "delete it to recompute it"):
+    """JSON written by :func:`write_json`; a file that does not parse raises :class:`UnreadableFileError` naming
+    it and ``recover``, what to do about it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise UnreadableFileError(f"{path}: not readable JSON ({err}); {recover}") from err
+
+
 class ConfigMismatchError(ValueError):
     """A folder holds work done under another config than the one asked for."""
 
@@ -75,9 +89,10 @@ def check_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ..
     """
     path = Path(path)
     if path.exists() and not force:
-        diff = config_differences(json.loads(path.read_text()), config, ignore)
+        recorded = read_json(path, "delete it (or pass --force) to record this run's config again")
+        diff = config_differences(recorded, config, ignore)
         if diff:
-            old = _flatten(json.loads(path.read_text()))
+            old = _flatten(recorded)
             new = _flatten(json.loads(json.dumps(config)))
             detail = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff)
             raise ConfigMismatchError(f"{path.parent} holds work done under another config ({detail}); {hint}")

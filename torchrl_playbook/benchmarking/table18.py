@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -30,7 +29,7 @@ from torchrl_playbook.baselines import METHODS, BaselineConfig
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import DataConfig, EvalConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, cli
 from torchrl_playbook.evaluation import evaluate_task
-from torchrl_playbook.io import write_json
+from torchrl_playbook.io import read_json, write_json
 from torchrl_playbook.pipeline import (
     Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
@@ -174,7 +173,7 @@ def finished_cells(out: Path) -> dict:
     for p in sorted((out / "cells").glob("*__*__*.json")):
         method, task, seed = p.stem.split("__")
         if method in ALL_METHODS:
-            rows[(method, task, int(seed))] = json.loads(p.read_text())
+            rows[(method, task, int(seed))] = read_json(p, "delete it to run the cell again")
     return rows
 
 

@@ -125,7 +125,7 @@ def load_playbook_bc(path: str | Path):
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such checkpoint (run recipes/maniskill_bc.py first)")
-    state = torch.load(path, weights_only=False)
+    state = torch.load(path, weights_only=True)
     pb = Playbook(PlaybookConfig(**state["playbook_config"]))
     pb.load_state_dict(state["playbook"])
     pb.eval()

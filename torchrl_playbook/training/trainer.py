@@ -27,12 +27,17 @@ logger = logging.getLogger(__name__)
 
 
 def rng_state() -> dict:
-    return dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), python=random.getstate())
+    """Every RNG's state in tensors and plain containers, so checkpoints load with ``weights_only=True``."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return dict(torch=torch.get_rng_state(), python=random.getstate(),
+                numpy=dict(name=name, keys=torch.from_numpy(keys.astype(np.int64)), pos=int(pos),
+                           has_gauss=int(has_gauss), cached=float(cached)))
 
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
     random.setstate(state["python"])
 
 
@@ -73,6 +78,7 @@ class OfflineTrainer:
         self.hooks, self.logger, self.progress = hooks, logger, progress
         self.step = 0
         self.history: list[dict] = []
+        self._unlogged: list[dict] = []  # rows waiting for the next checkpoint (see _log)
 
     def state_dict(self) -> dict:
         return dict(step=self.step, module=self.module.state_dict(), optimizer=self.optimizer.state_dict(),
@@ -88,13 +94,30 @@ class OfflineTrainer:
     def save(self) -> None:
         if self.checkpoint is not None:
             atomic_save(self.state_dict(), self.checkpoint)
+        self._flush_log()
 
     def maybe_resume(self) -> bool:
         if self.checkpoint is not None and self.checkpoint.exists():
-            self.load_state_dict(torch.load(self.checkpoint, weights_only=False))
+            try:
+                state = torch.load(self.checkpoint, weights_only=True)
+            except Exception as err:  # a checkpoint is written atomically; one that does not load is not ours
+                first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
+                raise RuntimeError(f"{self.checkpoint}: not a loadable checkpoint ({type(err).__name__}: "
+                                   f"{first_line}); delete it to train this stage from the start") from err
+            self.load_state_dict(state)
             logger.info("%s: resumed from %s at step %d", self.name, self.checkpoint, self.step)
             return True
         return False
+
+    def _flush_log(self) -> None:
+        """Send the rows of the steps a checkpoint now holds to the logger. Logged only once checkpointed, a step
+        reaches the logs once even when a run is killed and resumed from an earlier checkpoint."""
+        if self.logger is not None:
+            for row in self._unlogged:
+                for k, v in row.items():
+                    if k != "step":
+                        self.logger.log_scalar(f"{self.name}/{k}", v, step=row["step"])
+        self._unlogged.clear()
 
     def run(self, stop_at: Optional[int] = None) -> list[dict]:
         """Train to ``steps`` (or stop early at ``stop_at``, e.g. to test resuming); returns the logged history."""
@@ -132,10 +155,8 @@ class OfflineTrainer:
                 row["steps_per_s"] = self.log_every / max(time.time() - t0, 1e-9)
                 t0 = time.time()
                 self.history.append(dict(step=self.step, **row))
-                if self.logger is not None:
-                    for k, v in row.items():
-                        self.logger.log_scalar(f"{self.name}/{k}", v, step=self.step)
+                self._unlogged.append(self.history[-1])
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
-            if self.checkpoint is not None and (self.step % self.checkpoint_every == 0 or self.step == end):
+            if self.step % self.checkpoint_every == 0 or self.step == end:
                 self.save()
             bar.update(1)
