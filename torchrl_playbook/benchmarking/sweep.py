@@ -1,0 +1,204 @@
+"""Sweeps of a recipe's config on Ray Tune: every combination of the swept flags x seeds is one trial, one run of
+the recipe (train + evaluate) in its own run folder.
+
+    python benchmarks/sweep.py --grid playbook.horizon=5,10 playbook.num-plays=8,32 --seeds 0 1 2 --out results/sweep
+    python benchmarks/sweep.py --grid playbook.c3=0,0.1 --fixed preset=smoke --seeds 0      # a minute-long sweep
+    python benchmarks/sweep.py ... --address auto                                          # an existing Ray cluster
+
+A trial runs the recipe as a subprocess with ``--threads`` = its CPU share, so trials side by side do not fight
+over the cores (two torch processes at the default thread count on two cores slow each other several-fold).
+Trials are scheduled by Ray Tune (local Ray on ``--cpus`` cores unless ``--address`` names a cluster; a GPU share
+per trial with ``--gpus-per-trial``). A finished trial (``trials/NAME/trial.json``) is never rerun; an unfinished
+one resumes from its checkpoints, since each trial's run folder resumes; so a killed sweep resumes when started
+again. Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
+grid point) and ``OUT/sweep_<axis>.png`` per swept axis. Each trial logs through the recipe's TorchRL logger
+(``--fixed logger.backend=wandb``: one wandb run per trial, offline by default).
+"""
+from __future__ import annotations
+
+import csv
+import itertools
+import logging
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
+from torchrl_playbook.config import ROOT, cli
+from torchrl_playbook.io import read_json, write_json
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class SweepConfig:
+    """A grid of recipe flags, the seeds, and where the trials run."""
+
+    grid: tuple[str, ...] = ("playbook.horizon=5,10", "playbook.num-plays=8,32")
+    """swept flags, each FLAG=V1,V2,... (the recipe's flag without its dashes); every combination is run"""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """training seeds of every grid point (each trial is evaluated on its own seed's episodes)"""
+    fixed: tuple[str, ...] = ()
+    """flags every trial gets: FLAG=VALUE, or FLAG alone for a switch (e.g. preset=smoke eval.no-video)"""
+    recipe: str = "recipes/maniskill_bc.py"
+    """the recipe each trial runs"""
+    out: str = "results/sweep"
+    """output folder: trials/ (one run folder each), sweep.csv, sweep.md, plots"""
+    address: Optional[str] = None
+    """Ray cluster to run on ("auto": the one this machine belongs to); default: local Ray on --cpus cores"""
+    cpus: Optional[int] = None
+    """cores of the local Ray (default: all)"""
+    cpus_per_trial: int = 1
+    """cores (and torch threads) per trial"""
+    gpus_per_trial: float = 0.0
+    """GPU share per trial, where GPUs exist"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "cpus_per_trial")
+        positive(self, "cpus", optional=True)
+        check_range(self, "gpus_per_trial", 0)
+        if not self.seeds or any(not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise FieldError(self, "seeds", f"must be one or more integers >= 0, got {list(self.seeds)}")
+        for item in self.grid:
+            flag, _, values = item.partition("=")
+            if not flag or not values or any(v == "" for v in values.split(",")):
+                raise FieldError(self, "grid", f"items must read FLAG=V1,V2,..., got {item!r}")
+
+
+def _flag_args(item: str) -> list[str]:
+    """``a.b=c`` -> ``["--a.b", "c"]``; ``a.b`` -> ``["--a.b"]``."""
+    flag, sep, value = item.partition("=")
+    return [f"--{flag}", value] if sep else [f"--{flag}"]
+
+
+def trials(cfg: SweepConfig) -> list[dict]:
+    """Every (grid point, seed): ``name``, ``point`` ({axis: value}) and ``seed``."""
+    axes = [item.partition("=")[0] for item in cfg.grid]
+    values = [item.partition("=")[2].split(",") for item in cfg.grid]
+    out = []
+    for combo in itertools.product(*values):
+        point = dict(zip(axes, combo))
+        for seed in cfg.seeds:
+            name = "__".join([f"{a.split('.')[-1]}={v}" for a, v in point.items()] + [f"seed={seed}"])
+            out.append(dict(name=name, point=point, seed=seed))
+    return out
+
+
+def run_trial(trial: dict, cfg: SweepConfig, out: Path) -> dict:
+    """One recipe run; returns (and writes to ``trial.json``) its evaluation summary per task."""
+    run_dir = out / "trials" / trial["name"]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(run_dir), "--threads", str(cfg.cpus_per_trial),
+           "--seed", str(trial["seed"]), "--eval.seed", str(trial["seed"]), "--no-progress"]
+    for item in cfg.fixed:
+        cmd += _flag_args(item)
+    for axis, value in trial["point"].items():
+        cmd += _flag_args(f"{axis}={value}")
+    env = dict(os.environ, OMP_NUM_THREADS=str(cfg.cpus_per_trial), MKL_NUM_THREADS=str(cfg.cpus_per_trial))
+    with open(run_dir / "log.txt", "a") as log:
+        done = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    if done.returncode != 0:
+        raise RuntimeError(f"trial {trial['name']} failed (exit status {done.returncode}); see {run_dir / 'log.txt'}")
+    rows = [read_json(p) for p in sorted((run_dir / "eval").glob("*.json"))]
+    result = dict(trial, tasks={r["task"]: dict(success_once=r["success_once"], success_at_end=r["success_at_end"],
+                                                episodes=r["episodes"]) for r in rows})
+    write_json(result, run_dir / "trial.json", indent=1)
+    return result
+
+
+def run_sweep(cfg: SweepConfig) -> list[dict]:
+    """Run the trials that are not finished on Ray Tune; returns every finished trial's result."""
+    import ray  # the optional dependency of sweeps: pip install -e '.[sweep]'
+    from ray import tune
+
+    out = Path(cfg.out).resolve()
+    todo = [t for t in trials(cfg) if not (out / "trials" / t["name"] / "trial.json").exists()]
+    logger.info("%d trials, %d to run", len(trials(cfg)), len(todo))
+    if todo:
+        if cfg.address:
+            ray.init(address=cfg.address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=cfg.cpus, include_dashboard=False, log_to_driver=False)
+        try:
+            def trainable(config):
+                result = run_trial(config["trial"], cfg, out)
+                tune.report({f"{task}/success_once": r["success_once"] for task, r in result["tasks"].items()})
+
+            resources = {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}
+            tuner = tune.Tuner(
+                tune.with_resources(trainable, resources),
+                param_space={"trial": tune.grid_search(todo)},
+                run_config=tune.RunConfig(storage_path=str(out / "ray"), name="tune", verbose=0),
+            )
+            grid = tuner.fit()
+            failed = [r.error for r in grid if r.error is not None]
+            if failed:
+                logger.error("%d trials failed: %s", len(failed), "; ".join(map(str, failed)))
+        finally:
+            ray.shutdown()
+    return [read_json(out / "trials" / t["name"] / "trial.json") for t in trials(cfg)
+            if (out / "trials" / t["name"] / "trial.json").exists()]
+
+
+def write_outputs(cfg: SweepConfig, results: Sequence[dict]) -> str:
+    """``sweep.csv``, ``sweep.md`` (mean ± std over seeds per grid point and task) and a plot per swept axis."""
+    out = Path(cfg.out)
+    axes = [item.partition("=")[0] for item in cfg.grid]
+    rows = [dict(**r["point"], seed=r["seed"], task=task, **v) for r in results for task, v in r["tasks"].items()]
+    with open(out / "sweep.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=axes + ["seed", "task", "success_once", "success_at_end", "episodes"])
+        w.writeheader()
+        w.writerows(rows)
+    tasks = sorted({r["task"] for r in rows})
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(tuple(r[a] for a in axes), {}).setdefault(r["task"], []).append(r["success_once"])
+    lines = ["| " + " | ".join(axes + [f"{t} success_once" for t in tasks]) + " |",
+             "| " + " | ".join(["---"] * (len(axes) + len(tasks))) + " |"]
+    for key, per_task in groups.items():
+        cells = [f"{np.mean(v):.2f} ± {np.std(v):.2f} (n={len(v)})" if (v := per_task.get(t)) else "–" for t in tasks]
+        lines.append("| " + " | ".join(list(key) + cells) + " |")
+    table = "\n".join(lines)
+    (out / "sweep.md").write_text(table + "\n")
+    _plots(out, axes, tasks, rows)
+    return table
+
+
+def _plots(out: Path, axes: list[str], tasks: list[str], rows: list[dict]) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        logger.warning("matplotlib is not installed (pip install -e '.[bench]'); no plots")
+        return
+    for axis in axes:
+        values = list(dict.fromkeys(r[axis] for r in rows))
+        fig, ax = plt.subplots(figsize=(4, 3))
+        for task in tasks:
+            means = [np.mean([r["success_once"] for r in rows if r[axis] == v and r["task"] == task]) for v in values]
+            ax.plot(values, means, marker="o", label=task)
+        ax.set_xlabel(axis)
+        ax.set_ylabel("success_once (mean over the other axes and seeds)")
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"sweep_{axis.split('.')[-1]}.png", dpi=110)
+        plt.close(fig)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    cfg = cli(SweepConfig, argv=argv, description=__doc__.split("\n\n")[0])
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    Path(cfg.out).mkdir(parents=True, exist_ok=True)
+    results = run_sweep(cfg)
+    print(write_outputs(cfg, results))
