@@ -2,6 +2,7 @@
 
     python benchmarks/loss_speed.py                       # all methods, PushCube-v1, torch's default threads
     python benchmarks/loss_speed.py --threads 1 --steps 50
+    python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --neighbour   # beside a busy process
 
 Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
 parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
@@ -14,6 +15,9 @@ short warm-up cannot show it, since networks produce them only after some traini
 """
 from __future__ import annotations
 
+import dataclasses
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -30,6 +34,7 @@ from torchrl_playbook.pipeline import Run, build_playbook, load_data
 from torchrl_playbook.training import OfflineTrainer
 
 ROOT = Path(__file__).resolve().parents[1]
+BUSY = "import torch; torch.set_num_threads(1); x = torch.randn(512, 512)\nwhile True: x = (x @ x).tanh()"
 
 
 @dataclass
@@ -38,8 +43,9 @@ class LossSpeedConfig:
 
     data: str = str(ROOT / "datasets" / "PushCube-v1.h5")
     """demonstration file the methods train on"""
-    methods: tuple[str, ...] = ("bc", "iql", "cql", "playbook")
-    """methods to time"""
+    methods: tuple[str, ...] = ("bc", "bc_pairs", "iql", "cql", "playbook")
+    """methods to time; bc_pairs is BC at the playbook's width (hidden) on as many (state, action) pairs per batch
+    as the playbook's windows hold (batch size x H), the yardstick of the playbook's step"""
     steps: int = 30
     """timed optimization steps per method"""
     warmup: int = 5
@@ -50,6 +56,8 @@ class LossSpeedConfig:
     """read at most this many episodes of the file"""
     no_flush_denormal: tyro.conf.FlagCreatePairsOff[bool] = False
     """keep subnormal floats (the trainer flushes them to zero); compare after a long --warmup"""
+    neighbour: bool = False
+    """time every step beside one busy process (a one-thread matmul loop), as when jobs share the cores"""
 
 
 def main(argv=None) -> None:
@@ -69,11 +77,17 @@ def main(argv=None) -> None:
             pb = build_playbook(pcfg, demos)
             loss = PlaybookLoss(pb, pcfg.loss)
             return pb, loss, demos.window_buffer(pcfg.horizon, pcfg.batch_size).sample, (), match
+        if method == "bc_pairs":
+            b = make_baseline("bc", dataclasses.replace(bcfg, hidden=pcfg.model.hidden), demos, spec)
+            pairs = pcfg.batch_size * pcfg.horizon
+            return b.loss, b.loss_fn(), demos.step_buffer(pairs).sample, (b.hook(),), b.num_params()
         b = make_baseline(method, bcfg, demos, spec, match_params=match)
         return (b.loss, b.loss_fn(), demos.step_buffer(bcfg.batch_size).sample, (b.hook(),), b.num_params())
 
     print(f"torch threads {torch.get_num_threads()}; batch: playbook {pcfg.batch_size} windows of "
-          f"{pcfg.horizon} steps, baselines {bcfg.batch_size} transitions")
+          f"{pcfg.horizon} steps, baselines {bcfg.batch_size} transitions, bc_pairs "
+          f"{pcfg.batch_size * pcfg.horizon}; {'one busy neighbour process' if cfg.neighbour else 'nothing beside'}")
+    busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
     rows = []
     for method in cfg.methods:
         module, loss_fn, sample, hooks, params = build(method)
@@ -86,11 +100,15 @@ def main(argv=None) -> None:
         trainer.run()
         ms = (time.perf_counter() - t) / cfg.steps * 1e3
         rows.append((method, params, ms))
+    if busy is not None:
+        busy.kill()
     bc_ms = next((ms for m, _, ms in rows if m == "bc"), None)
-    print(f"{'method':10s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'h/10k steps':>12s}")
+    pairs_ms = next((ms for m, _, ms in rows if m == "bc_pairs"), None)
+    print(f"{'method':10s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")
     for method, params, ms in rows:
         ratio = f"{ms / bc_ms:6.1f}" if bc_ms else "     -"
-        print(f"{method:10s} {params:9d} {ms:9.1f} {ratio} {ms * 1e4 / 3.6e6:12.2f}")
+        ratio_pairs = f"{ms / pairs_ms:10.2f}" if pairs_ms else "         -"
+        print(f"{method:10s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f}")
 
 
 if __name__ == "__main__":
