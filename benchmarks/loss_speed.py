@@ -87,9 +87,8 @@ def main(argv=None) -> None:
     print(f"torch threads {torch.get_num_threads()}; batch: playbook {pcfg.batch_size} windows of "
           f"{pcfg.horizon} steps, baselines {bcfg.batch_size} transitions, bc_pairs "
           f"{pcfg.batch_size * pcfg.horizon}; {'one busy neighbour process' if cfg.neighbour else 'nothing beside'}")
-    busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
-    rows = []
-    for method in cfg.methods:
+
+    def time_method(method):
         module, loss_fn, sample, hooks, params = build(method)
         opt = torch.optim.Adam([q for q in module.parameters() if q.requires_grad], 3e-4)
         trainer = OfflineTrainer(method, module, loss_fn, opt, sample, cfg.warmup + cfg.steps, hooks=hooks,
@@ -99,9 +98,14 @@ def main(argv=None) -> None:
         t = time.perf_counter()
         trainer.run()
         ms = (time.perf_counter() - t) / cfg.steps * 1e3
-        rows.append((method, params, ms))
-    if busy is not None:
-        busy.kill()
+        return method, params, ms
+
+    busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
+    try:
+        rows = [time_method(method) for method in cfg.methods]
+    finally:
+        if busy is not None:
+            busy.kill()
     bc_ms = next((ms for m, _, ms in rows if m == "bc"), None)
     pairs_ms = next((ms for m, _, ms in rows if m == "bc_pairs"), None)
     print(f"{'method':10s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")

@@ -55,11 +55,8 @@ def nmi(x: np.ndarray, y: np.ndarray) -> float:
 
 def analyse(run_dir: Path) -> list[dict]:
     pb, _, tasks, config = load_playbook_bc(run_dir / "checkpoints" / "playbook_bc.pt")
-    data = config["data"]
     with tempfile.TemporaryDirectory() as tmp:
-        demos = load_data(DataConfig(files=tuple(data["files"]), obs_pad_to=data.get("obs_pad_to"),
-                                     max_episodes_per_file=data.get("max_episodes_per_file")), Run(Path(tmp)),
-                          pb.horizon)
+        demos = load_data(DataConfig.from_dict(config["data"]), Run(Path(tmp)), pb.horizon)
         sp = convert(pb, demos, scratch_dir=Path(tmp) / "state_play")
         windows = sp.storage[: sp.num_windows]
         play, episode, task, step = (windows[k].numpy() for k in ("play_index", "episode", "task", "step_count"))

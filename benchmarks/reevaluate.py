@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-import torch
 import tyro
 
 from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
@@ -30,6 +29,7 @@ from torchrl_playbook.benchmarking.table18 import cell_path
 from torchrl_playbook.config import DataConfig, EvalConfig, cli
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.pipeline import Run, load_data, load_playbook_bc, playbook_bc_policy
+from torchrl_playbook.training import load_checkpoint
 
 
 @dataclass
@@ -62,21 +62,21 @@ def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_d
     and the demonstrations it was trained on (shared through ``demos_cache``: a playbook's data, all tasks'
     files, is loaded once for all its tasks)."""
 
-    def demonstrations(files: tuple[str, ...]):
-        if files not in demos_cache:
+    def demonstrations(data: DataConfig):
+        if data.files not in demos_cache:
             scratch = out / "reevaluated" / "buffers" / str(len(demos_cache))
-            demos_cache[files] = load_data(DataConfig(files=files), Run(scratch), horizon=1)
-        return demos_cache[files]
+            demos_cache[data.files] = load_data(data, Run(scratch), horizon=1)
+        return demos_cache[data.files]
 
     if method == "playbook_bc":
         pb, selectors, tasks, config = load_playbook_bc(out / "runs" / f"playbook_bc__{seed}" / "checkpoints"
                                                         / "playbook_bc.pt")
         bc, task_id = selectors[task], tasks.index(task)
         return ((lambda env: playbook_bc_policy(pb, bc, task_id, env.action_spec, replan_every)), pb.config.obs_dim,
-                demonstrations(tuple(config["data"]["files"])))
-    demos = demonstrations((str(Path(data_dir) / f"{task}.h5"),))
+                demonstrations(DataConfig.from_dict(config["data"])))
+    demos = demonstrations(DataConfig(files=(str(Path(data_dir) / f"{task}.h5"),)))
     baseline = make_baseline(method, BaselineConfig(hidden=cell["hidden"]), demos, action_spec(demos.action_dim))
-    state = torch.load(out / "runs" / f"{method}__{task}__{seed}" / "checkpoint.pt", weights_only=True)
+    state = load_checkpoint(out / "runs" / f"{method}__{task}__{seed}" / "checkpoint.pt")
     baseline.loss.load_state_dict(state["module"])
     actor = baseline.actor.eval()
     return (lambda env: actor), demos.obs_dim, demos

@@ -17,17 +17,20 @@ import time
 
 from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig, cli
 from torchrl_playbook.evaluation import evaluate_task, results_table
-from torchrl_playbook.io import ConfigMismatchError
+from torchrl_playbook.data import TrajectoryFileError
+from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError
 from torchrl_playbook.pipeline import (
-    convert, load_data, open_run, playbook_bc_policy, save_playbook_bc, train_play_bc, train_playbook,
+    convert, load_data, open_run, playbook_bc_policy, remove_stale_outputs, save_playbook_bc, train_play_bc,
+    train_playbook,
 )
 
 
 def main(cfg: PlaybookBCConfig) -> dict:
     start = time.time()
-    run = open_run(cfg, "playbook_bc", cfg.seed, cfg.run, cfg.logger)
+    run = open_run(cfg, "playbook_bc", cfg.seed, cfg.run, cfg.logger, on_force=remove_stale_outputs)
     with run.stage("load"):
         demos = load_data(cfg.data, run, cfg.playbook.horizon)
+    run.record_config()
     with run.stage("playbook"):
         playbook = train_playbook(cfg.playbook, demos, run)
     with run.stage("convert"):
@@ -42,10 +45,12 @@ def main(cfg: PlaybookBCConfig) -> dict:
             def policy(env, bc=selectors[task], task_id=task_id):
                 return playbook_bc_policy(playbook, bc, task_id, env.action_spec)
 
+            cached = (run.dir / "eval" / f"{task}.json").exists()
             rows.append(evaluate_task(policy, task, demos.obs_dim, cfg.eval, run.dir / "eval", run.progress,
                                       demos=demos))
-            run.log(f"eval/{task}/success_once", rows[-1]["success_once"])
-            run.log(f"eval/{task}/success_at_end", rows[-1]["success_at_end"])
+            if not cached:  # logged once, when evaluated
+                run.log(f"eval/{task}/success_once", rows[-1]["success_once"])
+                run.log(f"eval/{task}/success_at_end", rows[-1]["success_at_end"])
     table = results_table(rows)
     (run.dir / "results.md").write_text(table + "\n")
     run.write_timings(time.time() - start)
@@ -58,7 +63,7 @@ if __name__ == "__main__":
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     try:
         out = main(config)
-    except ConfigMismatchError as e:
+    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:  # bad input: one line, status 2
         sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
     t = out["timings"]
     print(f"\nPlaybook+BC, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total {t['total_s']:.0f} s "

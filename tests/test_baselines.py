@@ -147,23 +147,41 @@ def test_outputs_keep_the_cells_of_other_runs(tmp_path):
 
 
 def test_run_folder_refuses_another_config(tmp_path):
-    """Every resumable folder (recipe runs, Table-18 cells, generator parts) records its config and refuses to
-    resume under another one, naming the fields that differ; --force records the new one instead."""
-    from torchrl_playbook.config import RunConfig
-    from torchrl_playbook.pipeline import open_run
+    """A run folder records its config once its data has loaded and refuses to resume under another one, naming
+    the flags that differ (threads included: they change results); --force removes what the change makes stale
+    and records the new config."""
+    from torchrl_playbook.config import PlaybookBCConfig, RunConfig, replace
+    from torchrl_playbook.pipeline import open_run, remove_stale_outputs
 
-    def run(temperature, force=False, progress=True):
-        cfg = dict(method="iql", baseline=dict(iql_temperature=temperature), run=dict(progress=progress))
-        return open_run(cfg, "iql", 0, RunConfig(run_dir=str(tmp_path / "run"), force=force))
+    run_dir = tmp_path / "run"
 
-    run(0.5)
-    run(0.5, progress=False)  # the same config: resumed (fields under "run" do not change results)
-    with pytest.raises(ConfigMismatchError, match=r"baseline.iql_temperature: 0.5 -> 3.0"):
-        run(3.0)
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["baseline"]["iql_temperature"] == 0.5
-    run(3.0, force=True)
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["baseline"]["iql_temperature"] == 3.0
-    run(3.0)
+    def run(changes=None, force=False, progress=True, record=True):
+        cfg = replace(PlaybookBCConfig(run=RunConfig(run_dir=str(run_dir), force=force, progress=progress)),
+                      changes or {})
+        opened = open_run(cfg, "playbook_bc", 0, cfg.run, on_force=remove_stale_outputs)
+        if record:
+            opened.record_config()
+        return opened
+
+    run(record=False)
+    assert not (run_dir / "config.json").exists()  # nothing recorded before the data loaded
+    run({"playbook": {"model": {"horizon": 5}}}, record=True)  # so another config may still start here
+    run({"playbook": {"model": {"horizon": 5}}}, progress=False)  # how a run is shown is not its config
+    with pytest.raises(ConfigMismatchError, match=r"\(--playbook.horizon: 5 -> 10\); start a new --run-dir"):
+        run()
+    with pytest.raises(ConfigMismatchError, match=r"--threads: None -> 1"):
+        run({"playbook": {"model": {"horizon": 5}}, "run": {"threads": 1}})
+    for name in ("checkpoints/playbook.pt", "checkpoints/play_bc_PushCube-v1.pt", "eval/PushCube-v1.json"):
+        (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
+        (run_dir / name).write_text("x")
+    run({"playbook": {"model": {"horizon": 5}}, "eval": {"episodes": 7}}, force=True)  # eval only: eval goes
+    assert (run_dir / "checkpoints" / "play_bc_PushCube-v1.pt").exists() and not (run_dir / "eval").exists()
+    assert json.loads((run_dir / "config.json").read_text())["eval"]["episodes"] == 7
+    run({"playbook": {"model": {"horizon": 5}, "steps": 20_000}, "eval": {"episodes": 7}}, force=True)
+    assert (run_dir / "checkpoints" / "playbook.pt").exists()  # a longer training goes on from its checkpoint
+    assert not (run_dir / "checkpoints" / "play_bc_PushCube-v1.pt").exists()
+    run({"playbook": {"model": {"horizon": 6}, "steps": 20_000}, "eval": {"episodes": 7}}, force=True)
+    assert not (run_dir / "checkpoints" / "playbook.pt").exists()  # another model: trained anew
 
 
 @pytest.mark.slow

@@ -359,3 +359,18 @@ def test_window_longer_than_every_episode_says_so(tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="torchrl_playbook.data.buffer"):
         load_demonstrations(path, min_length=10, drop_short=True)
     assert "1 episodes dropped, shorter than 10 steps" in caplog.text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["PushCube-v1", "LiftPegUpright-v1"])
+def test_shipped_data_replays_in_maniskill(task, tmp_path):
+    """ManiSkill's own replay tool reproduces the recorded success of the shipped episodes (a sample: the first
+    20), so a user converting them to another control or observation mode with it keeps them all."""
+    import shutil
+
+    for suffix in (".h5", ".json"):
+        shutil.copy(ROOT / "datasets" / f"{task}{suffix}", tmp_path / f"{task}{suffix}")
+    out = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
+                          str(tmp_path / f"{task}.h5"), "--count", "20"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "Replayed 20 episodes, 20/20=100.00%" in out.stdout + out.stderr, (out.stdout + out.stderr)[-500:]

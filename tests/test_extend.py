@@ -5,7 +5,7 @@ from tensordict import TensorDict
 
 from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.modules.extend import extend, last_extension_parameters
-from torchrl_playbook.modules.mcp import product_composite
+from torchrl_playbook.modules.mcp import mcp_composite, product_composite
 from torchrl_playbook.modules.playbook import _Product
 from torchrl_playbook.objectives import PlaybookLoss
 from torchrl_playbook.objectives.playbook import total_loss
@@ -74,22 +74,29 @@ def test_fixed_one_hot_old_plays_unchanged():
         extend(pb, 2, 1)
 
 
+def _old_product(w, loc, scale):
+    """The playbook's composite before primitives could be added: normalized weights, one MCP product over M."""
+    return mcp_composite(w / w.sum(-1, keepdim=True).clamp_min(1e-8), loc, scale)
+
+
 @pytest.mark.parametrize("M", [3, 4, 5, 7, 15, 16, 31, 33])
 @pytest.mark.parametrize("m", [1, 2, 5])
 def test_grouped_product_is_exact_for_zero_weighted_new_primitives(M, m):
-    """product_composite (what _Product computes) keeps old composites bit for bit at any M."""
+    """product_composite (what _Product computes) equals the composite as it was computed before growth existed,
+    bit for bit, and keeps old composites bit for bit after zero-weighted primitives are added, at any M."""
     g = torch.Generator().manual_seed(M * 10 + m)
     w = torch.rand(8, 10, M, generator=g)
     loc, scale = torch.randn(8, 10, M + m, A, generator=g), torch.rand(8, 10, M + m, A, generator=g) + 0.01
-    before = _Product()(w, loc[..., :M, :], scale[..., :M, :])
+    before = _old_product(w, loc[..., :M, :], scale[..., :M, :])
     padded = torch.cat([w, torch.zeros(8, 10, m)], -1)
     after = product_composite(padded, loc, scale, (M, m))
     assert torch.equal(after[0], before[0]) and torch.equal(after[1], before[1])
     # one group: exactly _Product; several groups with weight everywhere: the same product up to rounding
+    assert all(torch.equal(a, b) for a, b in zip(_Product()(w, loc[..., :M, :], scale[..., :M, :]), before))
     assert all(torch.equal(a, b) for a, b in zip(product_composite(padded, loc, scale, (M + m,)),
-                                                 _Product()(padded, loc, scale)))
+                                                 _old_product(padded, loc, scale)))
     full = torch.rand(8, 10, M + m, generator=g)
-    for a, b in zip(product_composite(full, loc, scale, (M, m)), _Product()(full, loc, scale)):
+    for a, b in zip(product_composite(full, loc, scale, (M, m)), _old_product(full, loc, scale)):
         torch.testing.assert_close(a, b)
 
 

@@ -10,9 +10,10 @@ from torchrl_playbook.benchmarking import sweep
 def test_grid_names_every_combination_and_refuses_bad_items():
     cfg = sweep.SweepConfig(grid=("playbook.horizon=5,10", "playbook.c3=0,0.1"), seeds=(0, 1))
     names = [t["name"] for t in sweep.trials(cfg)]
-    assert len(names) == len(set(names)) == 8 and "horizon=5__c3=0.1__seed=1" in names
+    assert len(names) == len(set(names)) == 8 and "playbook.horizon=5__playbook.c3=0.1__seed=1" in names
     assert sweep._flag_args("eval.no-video") == ["--eval.no-video"]
     assert sweep._flag_args("preset=smoke") == ["--preset", "smoke"]
+    assert sweep._flag_args("data.files=a.h5 b.h5") == ["--data.files", "a.h5", "b.h5"]
     with pytest.raises(ValueError, match="FLAG=V1,V2"):
         sweep.SweepConfig(grid=("playbook.horizon=",))
 
@@ -23,7 +24,7 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
             "eval.no-video", "playbook.steps=20", "--out", str(tmp_path), "--cpus", "2"]
     sweep.main(argv)
     trials = sorted(p.name for p in (tmp_path / "trials").iterdir())
-    assert trials == ["steps=20__seed=0", "steps=40__seed=0"]
+    assert trials == ["play-bc.steps=20__seed=0", "play-bc.steps=40__seed=0"]
     for name in trials:
         result = json.loads((tmp_path / "trials" / name / "trial.json").read_text())
         assert set(result["tasks"]) == {"PushCube-v1", "LiftPegUpright-v1"}
@@ -33,8 +34,10 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
         assert config["run"]["threads"] == 1  # one thread per trial
     with open(tmp_path / "sweep.csv") as f:
         assert len(list(csv.DictReader(f))) == 4  # 2 trials x 2 tasks
-    assert (tmp_path / "sweep_steps.png").stat().st_size > 0
+    assert (tmp_path / "sweep_play-bc.steps.png").stat().st_size > 0
     stamps = {n: (tmp_path / "trials" / n / "trial.json").stat().st_mtime_ns for n in trials}
     sweep.main(argv)  # a finished trial is never rerun
     assert {n: (tmp_path / "trials" / n / "trial.json").stat().st_mtime_ns for n in trials} == stamps
     assert "n=1" in (tmp_path / "sweep.md").read_text()
+    with pytest.raises(ValueError, match="was run with other flags"):  # the same --out under other fixed flags
+        sweep.main([a if a != "eval.episodes=1" else "eval.episodes=2" for a in argv])

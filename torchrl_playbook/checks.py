@@ -74,6 +74,19 @@ def _flat(cls, name: str) -> bool:
     return any(getattr(m, "name", None) == "" for m in getattr(hint, "__metadata__", ()))
 
 
+def flag_name(cfg, path: str) -> str:
+    """The command-line flag of the dotted config path ``path`` of ``cfg`` (``playbook.model.horizon`` ->
+    ``--playbook.horizon``); a path into a plain dict is returned as it is."""
+    if not dataclasses.is_dataclass(cfg):
+        return path
+    parts, flag, node = path.split("."), [], cfg
+    for i, part in enumerate(parts):
+        if dataclasses.is_dataclass(node) and not _flat(type(node), part) or not dataclasses.is_dataclass(node):
+            flag.append(part)
+        node = getattr(node, part, None) if dataclasses.is_dataclass(node) else None
+    return "--" + ".".join(flag).replace("_", "-")
+
+
 def check_tree(cfg, prefix: str = "") -> None:
     """Check ``cfg`` and every config inside it; a :class:`FieldError` is raised again as a ``ValueError`` whose
     message names the field's flag (``--playbook.horizon``)."""

@@ -42,6 +42,13 @@ class DataConfig:
     ignore_control_mode: bool = False
     """train on files whose JSON names another control mode than pd_ee_delta_pose (the run still acts in it)"""
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "DataConfig":
+        """The config a run recorded (``config["data"]``), from any version of it."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k in known}
+        return cls(**dict(d, files=tuple(d["files"])))
+
     def __post_init__(self):
         run_checks(self)
 
@@ -150,14 +157,16 @@ class LoggerConfig:
 
 @dataclass
 class RunConfig:
-    """Where a run lives and how it is shown; none of it changes results."""
+    """Where a run lives, how it is shown, and its threads (which do change results: the config guard compares
+    them)."""
 
     run_dir: Optional[str] = None
     """run folder (default runs/{name}__{seed}__{time}); an existing one is resumed"""
     force: bool = False
-    """resume a run folder even though its config.json differs from this config (it is then rewritten)"""
+    """resume a run folder even though its config.json differs: what the changes make stale (the stages from the
+    first one a changed flag affects) is removed and recomputed, and the new config is recorded"""
     threads: Optional[int] = None
-    """torch CPU threads (default: torch's choice)"""
+    """torch CPU threads (default: torch's choice); set one per process when jobs share the cores"""
     progress: bool = True
     """progress bars on a terminal (periodic log lines otherwise)"""
 
@@ -185,9 +194,15 @@ class PlaybookBCConfig:
         run_checks(self)
 
     def check(self) -> None:
-        stride, H = self.play_bc.window_stride, self.playbook.horizon
-        if stride is not None and not 1 <= stride <= H:  # checked before hours of training, not after them
-            raise FieldError(self, "play_bc.window_stride", f"must be in 1..--playbook.horizon={H}, got {stride}")
+        check_window_stride(self)
+
+
+def check_window_stride(cfg) -> None:
+    """``cfg.play_bc.window_stride`` fits ``cfg.playbook``'s window; checked before hours of training, not at the
+    conversion after them."""
+    stride, H = cfg.play_bc.window_stride, cfg.playbook.horizon
+    if stride is not None and not 1 <= stride <= H:
+        raise FieldError(cfg, "play_bc.window_stride", f"must be in 1..--playbook.horizon={H}, got {stride}")
 
 
 PLAYBOOK_BC_PRESETS = {

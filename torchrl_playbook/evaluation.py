@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, TensorDictPrimer, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_playbook.envs import ManiSkillEnv
 from torchrl_playbook.io import read_json, write_json
 from torchrl_playbook.progress import Progress
 
@@ -170,8 +171,6 @@ def evaluate_task(make_policy: Callable, task: str, obs_dim: int, cfg, out_dir: 
 
     With ``demos`` the summary also counts ``seen_initial_states``: episodes that start where a demonstration did.
     """
-    from torchrl_playbook.envs import ManiSkillEnv  # SAPIEN loads only when an evaluation runs
-
     cached = out_dir / f"{task}.json"
     if cached.exists():
         return read_json(cached, "delete it to evaluate again")

@@ -63,18 +63,19 @@ class ConfigMismatchError(ValueError):
     """A folder holds work done under another config than the one asked for."""
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
+def flatten(d: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        out.update(_flatten(v, key + ".") if isinstance(v, dict) else {key: v})
+        out.update(flatten(v, key + ".") if isinstance(v, dict) else {key: v})
     return out
 
 
 def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = ()) -> list[str]:
     """Dotted names of the fields where two (nested) configs differ, e.g. ``["playbook.steps"]``;
     fields under a name in ``ignore`` (``"run"`` ignores ``run.*``) are left out."""
-    old, new = _flatten(json.loads(json.dumps(old))), _flatten(json.loads(json.dumps(new)))
+    old, new = flatten(json.loads(json.dumps(old))), flatten(json.loads(json.dumps(new)))
     skip = lambda k: any(k == i or k.startswith(i + ".") for i in ignore)  # noqa: E731
     return sorted(k for k in set(old) | set(new) if not skip(k) and old.get(k, "<absent>") != new.get(k, "<absent>"))
 
@@ -92,8 +93,8 @@ def check_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ..
         recorded = read_json(path, "delete it (or pass --force) to record this run's config again")
         diff = config_differences(recorded, config, ignore)
         if diff:
-            old = _flatten(recorded)
-            new = _flatten(json.loads(json.dumps(config)))
+            old = flatten(recorded)
+            new = flatten(json.loads(json.dumps(config)))
             detail = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff)
             raise ConfigMismatchError(f"{path.parent} holds work done under another config ({detail}); {hint}")
         return

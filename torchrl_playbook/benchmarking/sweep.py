@@ -74,9 +74,10 @@ class SweepConfig:
 
 
 def _flag_args(item: str) -> list[str]:
-    """``a.b=c`` -> ``["--a.b", "c"]``; ``a.b`` -> ``["--a.b"]``."""
+    """``a.b=c`` -> ``["--a.b", "c"]``; ``a.b=c d`` -> ``["--a.b", "c", "d"]`` (a list flag); ``a.b`` ->
+    ``["--a.b"]``."""
     flag, sep, value = item.partition("=")
-    return [f"--{flag}", value] if sep else [f"--{flag}"]
+    return [f"--{flag}", *value.split()] if sep else [f"--{flag}"]
 
 
 def trials(cfg: SweepConfig) -> list[dict]:
@@ -87,29 +88,48 @@ def trials(cfg: SweepConfig) -> list[dict]:
     for combo in itertools.product(*values):
         point = dict(zip(axes, combo))
         for seed in cfg.seeds:
-            name = "__".join([f"{a.split('.')[-1]}={v}" for a, v in point.items()] + [f"seed={seed}"])
+            name = "__".join([f"{a}={v}" for a, v in point.items()] + [f"seed={seed}"])
             out.append(dict(name=name, point=point, seed=seed))
     return out
+
+
+def trial_args(trial: dict, cfg: SweepConfig) -> list[str]:
+    """The recipe's flags of one trial (its run folder aside)."""
+    args = ["--threads", str(cfg.cpus_per_trial), "--seed", str(trial["seed"]), "--eval.seed", str(trial["seed"]),
+            "--no-progress"]
+    for item in cfg.fixed:
+        args += _flag_args(item)
+    for axis, value in trial["point"].items():
+        args += _flag_args(f"{axis}={value}")
+    return args
+
+
+def finished(trial: dict, cfg: SweepConfig, out: Path) -> bool:
+    """Whether the trial has its result; one that ran with other flags (another ``--fixed``) is refused."""
+    path = out / "trials" / trial["name"] / "trial.json"
+    if not path.exists():
+        return False
+    recorded = read_json(path, "delete it to run the trial again")
+    if [cfg.recipe, *trial_args(trial, cfg)] != recorded.get("command"):
+        raise ValueError(f"{path.parent} was run with other flags ({' '.join(recorded.get('command', []))}); "
+                         "pick another --out")
+    return True
 
 
 def run_trial(trial: dict, cfg: SweepConfig, out: Path) -> dict:
     """One recipe run; returns (and writes to ``trial.json``) its evaluation summary per task."""
     run_dir = out / "trials" / trial["name"]
     run_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(run_dir), "--threads", str(cfg.cpus_per_trial),
-           "--seed", str(trial["seed"]), "--eval.seed", str(trial["seed"]), "--no-progress"]
-    for item in cfg.fixed:
-        cmd += _flag_args(item)
-    for axis, value in trial["point"].items():
-        cmd += _flag_args(f"{axis}={value}")
+    cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(run_dir), *trial_args(trial, cfg)]
     env = dict(os.environ, OMP_NUM_THREADS=str(cfg.cpus_per_trial), MKL_NUM_THREADS=str(cfg.cpus_per_trial))
     with open(run_dir / "log.txt", "a") as log:
         done = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     if done.returncode != 0:
         raise RuntimeError(f"trial {trial['name']} failed (exit status {done.returncode}); see {run_dir / 'log.txt'}")
     rows = [read_json(p) for p in sorted((run_dir / "eval").glob("*.json"))]
-    result = dict(trial, tasks={r["task"]: dict(success_once=r["success_once"], success_at_end=r["success_at_end"],
-                                                episodes=r["episodes"]) for r in rows})
+    result = dict(trial, command=[cfg.recipe, *trial_args(trial, cfg)],
+                  tasks={r["task"]: dict(success_once=r["success_once"], success_at_end=r["success_at_end"],
+                                         episodes=r["episodes"]) for r in rows})
     write_json(result, run_dir / "trial.json", indent=1)
     return result
 
@@ -120,7 +140,7 @@ def run_sweep(cfg: SweepConfig) -> list[dict]:
     from ray import tune
 
     out = Path(cfg.out).resolve()
-    todo = [t for t in trials(cfg) if not (out / "trials" / t["name"] / "trial.json").exists()]
+    todo = [t for t in trials(cfg) if not finished(t, cfg, out)]
     logger.info("%d trials, %d to run", len(trials(cfg)), len(todo))
     if todo:
         if cfg.address:
@@ -192,7 +212,7 @@ def _plots(out: Path, axes: list[str], tasks: list[str], rows: list[dict]) -> No
         ax.set_ylim(0, 1)
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / f"sweep_{axis.split('.')[-1]}.png", dpi=110)
+        fig.savefig(out / f"sweep_{axis}.png", dpi=110)
         plt.close(fig)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import logging
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,9 +28,13 @@ import numpy as np
 
 from torchrl_playbook.baselines import METHODS, BaselineConfig
 from torchrl_playbook.checks import FieldError, positive, run_checks
-from torchrl_playbook.config import DataConfig, EvalConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, cli
+from torchrl_playbook.config import (
+    MAX_EVAL_SEED, DataConfig, EvalConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig,
+    check_window_stride, cli,
+)
 from torchrl_playbook.evaluation import evaluate_task
-from torchrl_playbook.io import read_json, write_json
+from torchrl_playbook.data import TrajectoryFileError
+from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, read_json, write_json
 from torchrl_playbook.pipeline import (
     Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
@@ -83,8 +88,9 @@ class Table18Config:
             raise FieldError(self, "methods", f"must be among {', '.join(ALL_METHODS)}, got {unknown}")
         if not self.tasks:
             raise FieldError(self, "tasks", "must name at least one task")
-        if any(not isinstance(s, int) or s < 0 for s in self.seeds):
-            raise FieldError(self, "seeds", f"must be integers >= 0, got {list(self.seeds)}")
+        if any(not isinstance(s, int) or not 0 <= s <= MAX_EVAL_SEED for s in self.seeds):  # each is an eval seed
+            raise FieldError(self, "seeds", f"must be integers in 0..{MAX_EVAL_SEED}, got {list(self.seeds)}")
+        check_window_stride(self)
 
 
 def quick(cfg: Table18Config) -> Table18Config:
@@ -111,6 +117,15 @@ class PlaybookCellConfig:
     eval: EvalConfig
     seed: int
 
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        check_window_stride(self)
+
+
+HINT = "delete that folder, or pick another --out"
+
 
 def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
     """One playbook on all tasks' data, one play BC per task, each task evaluated: the main recipe's stages."""
@@ -122,8 +137,9 @@ def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
         playbook=cfg.playbook, play_bc=cfg.play_bc, eval=EvalConfig(episodes=cfg.episodes, seed=seed, video=False),
         seed=seed)
     run = open_run(cell, "playbook_bc", seed, RunConfig(run_dir=str(out / "runs" / f"playbook_bc__{seed}"),
-                                                         progress=cfg.progress))
+                                                         progress=cfg.progress), LoggerConfig(), hint=HINT)
     demos = load_data(cell.data, run, cell.playbook.horizon)
+    run.record_config()
     playbook = train_playbook(cell.playbook, demos, run)
     state_play = convert(playbook, demos, run, cell.play_bc.window_stride)
     selectors = train_play_bc(cell.play_bc, state_play, playbook, run)
@@ -148,9 +164,10 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
     run = open_run(dict(method=method, task=task, seed=seed, baseline=dataclasses.asdict(cfg.baseline),
                         max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params),
                    f"{method}__{task}", seed,
-                   RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress))
+                   RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT)
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = load_data(data, run, horizon=1)
+    run.record_config()
     baseline, train_s = train_baseline(method, cfg.baseline, demos, run, match_params, name=f"{method}_{task}")
     summary = evaluate_task(lambda env: baseline_policy(baseline, demos, env.action_spec), task, demos.obs_dim,
                             EvalConfig(episodes=cfg.episodes, seed=seed, video=False), run.dir / "eval",
@@ -260,13 +277,17 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     match = playbook_param_count(cfg)
-    for seed in () if cfg.report_only else cfg.seeds:
-        if "playbook_bc" in cfg.methods:
-            run_playbook_cells(cfg, out, seed)
-        for method in cfg.methods:
-            if method in METHODS:
-                for task in cfg.tasks:
-                    run_baseline_cell(cfg, out, method, task, seed, match)
+    try:
+        for seed in () if cfg.report_only else cfg.seeds:
+            if "playbook_bc" in cfg.methods:
+                run_playbook_cells(cfg, out, seed)
+            for method in cfg.methods:
+                if method in METHODS:
+                    for task in cfg.tasks:
+                        run_baseline_cell(cfg, out, method, task, seed, match)
+    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:  # bad input: one line, status 2
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     table = write_outputs(cfg, out)
     print(table)
     print(f"\nplaybook parameters (baselines matched to it): {match}; wall time {time.time() - start:.0f} s")

@@ -35,7 +35,8 @@ import tyro
 from torchrl_playbook.checks import check_range, positive, run_checks
 from torchrl_playbook.config import cli
 from torchrl_playbook.data.experts import EXPERTS
-from torchrl_playbook.envs.maniskill import CONTROL_MODE
+from torchrl_playbook.envs.maniskill import CONTROL_MODE, max_episode_steps
+from torchrl_playbook.evaluation import EPISODE_SEED_BASE
 from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
 from torchrl_playbook.io import atomic_path, check_config, write_json
 from torchrl_playbook.progress import Progress
@@ -69,6 +70,10 @@ def _make_env(task: str, exact: bool = False):
 def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None) -> dict:
     """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``.
 
+    A successful attempt is cut after its last successful step, so it ends in success: ManiSkill's own tools
+    (``replay_trajectory``) judge an episode by its last step, and an object that drifts out of the goal while
+    the expert holds still would otherwise make a kept demonstration a failure there.
+
     ``strategy`` forces one of the expert's strategies (default: drawn from the seed).
     """
     import torch
@@ -89,6 +94,9 @@ def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, stra
             first = t
         if first is not None and t - first >= hold_steps:
             break
+    if first is not None:
+        T = max(t for t, s in enumerate(succ_l) if s) + 1
+        obs_l, act_l, rew_l, term_l, succ_l = obs_l[: T + 1], act_l[:T], rew_l[:T], term_l[:T], succ_l[:T]
     T = len(act_l)
     truncated = np.zeros(T, bool)
     truncated[-1] = True  # the episode was cut here, by the time limit or after the hold
@@ -153,9 +161,6 @@ def collect(
     CollectConfig(task, episodes, str(out), workers, seed, max_steps, hold_steps, keep_failed, exact)  # checks
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for {task!r}; experts exist for: {', '.join(EXPERTS)}")
-    from torchrl_playbook.envs.maniskill import max_episode_steps
-    from torchrl_playbook.evaluation import EPISODE_SEED_BASE
-
     if seed + 2 * episodes >= EPISODE_SEED_BASE:
         logger.warning("seeds from %d reach the evaluation's (>= %d): evaluation episodes may start where these "
                        "demonstrations did", seed, EPISODE_SEED_BASE)

@@ -3,12 +3,12 @@
 :func:`torchrl_playbook.evaluation.evaluate_task`."""
 from torchrl_playbook.pipeline.baselines import baseline_policy, train_baseline
 from torchrl_playbook.pipeline.playbook_bc import (
-    build_playbook, convert, load_data, load_playbook_bc, playbook_bc_policy, save_playbook_bc, train_play_bc,
-    train_playbook,
+    build_playbook, convert, load_data, load_playbook_bc, playbook_bc_policy, remove_stale_outputs, save_playbook_bc,
+    train_play_bc, train_playbook,
 )
 from torchrl_playbook.pipeline.run import Run, make_logger, open_run
 
 __all__ = [
     "Run", "baseline_policy", "build_playbook", "convert", "load_data", "load_playbook_bc", "make_logger",
-    "open_run", "playbook_bc_policy", "save_playbook_bc", "train_baseline", "train_play_bc", "train_playbook",
+    "open_run", "playbook_bc_policy", "remove_stale_outputs", "save_playbook_bc", "train_baseline", "train_play_bc", "train_playbook",
 ]

@@ -11,8 +11,8 @@ from torchrl_playbook.training import OfflineTrainer
 
 def train_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run: Run,
                    match_params: int | None = None, name: str | None = None) -> tuple[Baseline, float]:
-    """Train (or resume) ``method`` on ``demos`` (``checkpoint.pt`` in the run folder); returns the baseline, its
-    actor in eval mode, and the training wall time of all its steps (from the checkpointed log, so a resumed or
+    """Train (or resume) ``method`` on ``demos`` (``checkpoint.pt`` in the run folder); returns the baseline (its
+    actor in eval mode) and the training wall time of all its steps (from the checkpointed log, so a resumed or
     already finished run reports its whole training)."""
     baseline = make_baseline(method, cfg, demos, action_spec(demos.action_dim), match_params=match_params)
     optimizer = torch.optim.Adam(baseline.loss.parameters(), cfg.lr)

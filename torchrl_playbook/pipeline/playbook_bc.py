@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 from pathlib import Path
 from typing import Optional
 
@@ -43,6 +44,38 @@ def load_data(cfg: DataConfig, run: Run, horizon: int) -> Demonstrations:
                                 is_known_task=is_registered)
     logger.info("loaded %d episodes (%d steps) of %s", demos.num_episodes, demos.num_steps, demos.tasks)
     return demos
+
+
+# what each stage leaves in the run folder, in stage order (buffers are rebuilt by every run)
+STAGE_OUTPUTS = (("playbook", ("checkpoints/playbook.pt",)),
+                 ("play_bc", ("checkpoints/play_bc*.pt", "checkpoints/playbook_bc.pt")),
+                 ("eval", ("eval",)))
+
+
+def _first_stale_stage(field: str, old: dict, new: dict) -> str:
+    if field.startswith("eval."):
+        return "eval"
+    if field.startswith("play_bc."):
+        return "play_bc"
+    if field == "playbook.steps" and new.get(field, 0) > old.get(field, 0):
+        return "play_bc"  # the playbook's checkpoint trains on to the new length
+    return "playbook"
+
+
+def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
+    """What ``--force`` does to a Playbook+BC run folder: remove the outputs of the first stage a changed field
+    affects and of every stage after it, so they are recomputed under the new config; returns what was removed."""
+    stages = [name for name, _ in STAGE_OUTPUTS]
+    first = min(stages.index(_first_stale_stage(f, old, new)) for f in changed)
+    removed = []
+    for _, patterns in STAGE_OUTPUTS[first:]:
+        for pattern in patterns:
+            for path in run_dir.glob(pattern):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+                removed.append(path)
+    if removed:
+        logger.warning("removed what the changed config makes stale: %s", ", ".join(map(str, removed)))
+    return removed
 
 
 def build_playbook(cfg: PlaybookTrainConfig, demos: Demonstrations) -> Playbook:
@@ -143,7 +176,5 @@ def load_playbook_bc(path: str | Path):
 def playbook_bc_policy(playbook: Playbook, bc: PlayBC, task_id: int, spec, replan_every: Optional[int] = None):
     """Stage 6: the Playbook+BC policy of one task: ``bc`` picks plays, ``playbook`` acts (a task-conditioned
     ``bc`` is told ``task_id``); ``replan_every`` as in :func:`~torchrl_playbook.modules.policy.make_playbook_policy`."""
-    selector = bc.td_module()
-    if bc.num_tasks:
-        selector = bc.td_module(task=task_id)
+    selector = bc.td_module(task=task_id) if bc.num_tasks else bc.td_module()
     return make_playbook_policy(playbook, selector, spec=spec, replan_every=replan_every)

@@ -3,7 +3,8 @@
 A run lives in one folder: ``config.json``, ``checkpoints/``, ``buffers/`` (on-disk replay buffers),
 ``metrics/`` (the TorchRL logger's output), ``eval/`` (per-task results and videos), ``timings.json`` and
 ``results.md``. Started again with the same folder, a run resumes every stage; started with another config,
-it stops before any work and names the fields that differ (``--force`` resumes anyway and records the new one).
+it stops before any work and names the flags that differ (``--force`` resumes anyway: what the changes make
+stale is removed and recomputed, and the new config is recorded).
 """
 from __future__ import annotations
 
@@ -13,19 +14,21 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import torch
 from torchrl.record.loggers import Logger, get_logger
 
+from torchrl_playbook.checks import flag_name
 from torchrl_playbook.config import LoggerConfig, RunConfig, to_dict
-from torchrl_playbook.io import check_config, write_json
+from torchrl_playbook.io import ConfigMismatchError, config_differences, flatten, read_json, write_json
 from torchrl_playbook.training import seed_everything
 
 logger = logging.getLogger(__name__)
 
-# fields of a recipe's config that change how a run is shown or stored, never its results
-NOT_RESULTS = ("run", "logger")
+# fields of a recipe's config that change how a run is shown or stored, never its results (the thread count does:
+# floating-point sums regroup with it)
+NOT_RESULTS = ("run.run_dir", "run.force", "run.progress", "logger")
 
 
 @dataclass
@@ -36,6 +39,8 @@ class Run:
     logger: Optional[Logger] = None
     progress: bool = True
     timings: dict = field(default_factory=dict)
+    config_record: Optional[dict] = None
+    """the config to record in ``config.json`` by :meth:`record_config` (None: recorded already)"""
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -44,6 +49,13 @@ class Run:
         start = time.time()
         yield
         self.timings[f"{name}_s"] = time.time() - start
+
+    def record_config(self) -> None:
+        """Record the run's config, once its data has loaded (so that a run refused for its data, a mistyped
+        path say, can be started again in the same folder with the mistake mended)."""
+        if self.config_record is not None:
+            write_json(self.config_record, self.dir / "config.json", indent=1)
+            self.config_record = None
 
     def log(self, key: str, value: float, step: int = 0) -> None:
         if self.logger is not None:
@@ -64,15 +76,37 @@ def make_logger(cfg: LoggerConfig, run_dir: Path, exp_name: str) -> Logger:
     return get_logger(cfg.backend, logger_name=str(run_dir / "metrics"), experiment_name=exp_name, **kwargs)
 
 
-def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None) -> Run:
-    """Create or resume the run folder of ``config`` (a recipe's whole config), refusing a changed config; then
-    set torch's threads, seed every RNG and open the logger."""
+def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None, *,
+             on_force: Optional[Callable[[Path, list[str], dict, dict], None]] = None,
+             hint: str = "start a new --run-dir, or pass --force to resume under the new config") -> Run:
+    """Create or resume the run folder of ``config`` (a recipe's whole config, a dataclass or a dict); then set
+    torch's threads, seed every RNG and open the logger.
+
+    A folder that holds work done under another config is refused (:class:`ConfigMismatchError` naming the flags
+    that differ and ``hint``) unless ``run.force``; then ``on_force(run_dir, changed, old, new)`` (the changed
+    dotted fields, the recorded and the new config flattened) removes what the changes make stale. The config is recorded by :meth:`Run.record_config`.
+    """
     if run.threads:
         torch.set_num_threads(run.threads)
     run_dir = Path(run.run_dir or f"runs/{name}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}")
-    run_dir.mkdir(parents=True, exist_ok=True)
     record = config if isinstance(config, dict) else to_dict(config)
-    check_config(run_dir / "config.json", record, ignore=NOT_RESULTS, force=run.force)
+    recorded_path = run_dir / "config.json"
+    pending = record
+    if recorded_path.exists():
+        recorded = read_json(recorded_path, "delete it to record this run's config again")
+        changed = config_differences(recorded, record, NOT_RESULTS)
+        if not changed:
+            pending = None
+        elif not run.force:
+            old, new = flatten(recorded), flatten(record)
+            detail = ", ".join(f"{flag_name(config, k)}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
+                               for k in changed)
+            raise ConfigMismatchError(f"{run_dir} holds work done under another config ({detail}); {hint}")
+        else:
+            logger.warning("%s: resuming under a changed config (%s)", run_dir, ", ".join(changed))
+            if on_force is not None:
+                on_force(run_dir, changed, flatten(recorded), flatten(record))
+    run_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(seed)
     log = make_logger(logger_cfg, run_dir, name) if logger_cfg is not None else None
-    return Run(dir=run_dir, logger=log, progress=run.progress)
+    return Run(dir=run_dir, logger=log, progress=run.progress, config_record=pending)

@@ -37,8 +37,22 @@ def rng_state() -> dict:
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    if isinstance(n, tuple):  # checkpoints written before RNG states were stored as tensors
+        np.random.set_state(n)
+    else:
+        np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
     random.setstate(state["python"])
+
+
+# what a checkpoint written before RNG states were tensors needs beyond weights_only's defaults: numpy arrays
+_OLD_CHECKPOINT_GLOBALS = [np._core.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """``torch.load(path, weights_only=True)``; checkpoints of earlier versions hold a numpy RNG state, whose array
+    type is allowed for them (still no arbitrary code)."""
+    with torch.serialization.safe_globals(_OLD_CHECKPOINT_GLOBALS):
+        return torch.load(path, weights_only=True)
 
 
 def seed_everything(seed: int) -> None:
@@ -78,7 +92,7 @@ class OfflineTrainer:
         self.hooks, self.logger, self.progress = hooks, logger, progress
         self.step = 0
         self.history: list[dict] = []
-        self._unlogged: list[dict] = []  # rows waiting for the next checkpoint (see _log)
+        self._unlogged: list[dict] = []  # rows waiting for the next checkpoint (see _flush_log)
 
     def state_dict(self) -> dict:
         return dict(step=self.step, module=self.module.state_dict(), optimizer=self.optimizer.state_dict(),
@@ -99,7 +113,7 @@ class OfflineTrainer:
     def maybe_resume(self) -> bool:
         if self.checkpoint is not None and self.checkpoint.exists():
             try:
-                state = torch.load(self.checkpoint, weights_only=True)
+                state = load_checkpoint(self.checkpoint)
             except Exception as err:  # a checkpoint is written atomically; one that does not load is not ours
                 first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
                 raise RuntimeError(f"{self.checkpoint}: not a loadable checkpoint ({type(err).__name__}: "
