@@ -169,7 +169,8 @@ def collect(
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = Path(str(out) + ".parts")
     parts.mkdir(exist_ok=True)
-    config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE)
+    config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE,
+                  exact=exact)
     if exact:  # absent otherwise, so that parts written before the option existed still resume
         config["exact"] = True
     check_config(parts / "config.json", config, hint="remove it or use those settings")
@@ -250,6 +251,9 @@ def collect(
                 reward_mode=REWARD_MODE,
                 sim_backend="physx_cpu",
                 render_backend="cpu",
+                # what an --exact file was recorded with; ManiSkill's replay_trajectory makes its env with these
+                # kwargs, so it too replays every episode in a fresh scene (and then reproduces each one)
+                **(dict(reconfiguration_freq=1) if exact else {}),
             ),
         ),
         source_type="scripted",
