@@ -1,0 +1,56 @@
+"""Goal relabelling of state-play data: geometric distances inside the episode, rewards, other-episode goals."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage
+
+from torchrl_playbook.data.goals import GoalRelabel, goal_buffer
+from torchrl_playbook.data.state_play import StatePlayData
+
+
+def _data(lengths=(40, 3, 25)):
+    """Windows whose ("next", "observation") is (episode, window number): a goal names where it came from."""
+    episode = torch.cat([torch.full((n,), e) for e, n in enumerate(lengths)])
+    window = torch.cat([torch.arange(n) for n in lengths])
+    storage = LazyTensorStorage(len(episode))
+    td = TensorDict({"observation": torch.zeros(len(episode), 2), "play_index": torch.zeros(len(episode)).long(),
+                     ("next", "observation"): torch.stack([episode, window], -1).float(), "episode": episode,
+                     "task": torch.zeros_like(episode), "step_count": 10 * window}, batch_size=[len(episode)])
+    storage.set(torch.arange(len(episode)), td)
+    return StatePlayData(storage=storage, num_windows=len(episode), num_plays=1, horizon=10, tasks=["t"])
+
+
+def test_goals_follow_the_geometric_distance_and_rewards():
+    data = _data()
+    rb = goal_buffer(data, 4096, p=0.2, other_episode=0.1, generator=torch.Generator().manual_seed(0))
+    batch = torch.cat([rb.sample() for _ in range(10)])
+    ep, win = batch["episode"], batch["step_count"] // 10
+    goal_ep, goal_win = batch["goal"][:, 0].long(), batch["goal"][:, 1].long()
+    other = goal_ep != ep
+    assert abs(other.float().mean().item() - 0.1) < 0.01  # the other-episode share
+    assert (batch["next", "reward"][other] == 0).all() and (batch["goal_steps"][other] == 0).all()
+    same = ~other
+    eta = goal_win[same] - win[same] + 1
+    assert (eta >= 1).all() and torch.equal(eta, batch["goal_steps"][same])
+    last = torch.tensor([39, 2, 24])[ep[same]]
+    assert (goal_win[same] <= last).all()  # clipped to the episode's last window
+    # far from the episode's end, eta is Geometric(0.2) on {1, 2, ...}: P(1) = 0.2, mean 5
+    free = (win[same] + 30 <= last)
+    k = eta[free].float()
+    assert abs((k == 1).float().mean().item() - 0.2) < 0.02 and abs(k.mean().item() - 5.0) < 0.25
+    # reward 1 and done exactly when the goal is this window's own end
+    reached = same.clone()
+    reached[same] = goal_win[same] == win[same]
+    assert torch.equal(batch["next", "reward"].squeeze(-1) == 1, reached)
+    assert torch.equal(batch["next", "done"].squeeze(-1), reached)
+    assert torch.equal(batch["goal"], batch["next", "goal"])
+
+
+def test_goal_relabelling_refuses_overlapping_windows_and_bad_rates():
+    data = _data()
+    with pytest.raises(ValueError, match="0 < p <= 1"):
+        GoalRelabel(data, p=0.0)
+    data.stride = 5
+    with pytest.raises(ValueError, match="non-overlapping"):
+        GoalRelabel(data)
