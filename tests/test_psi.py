@@ -1,0 +1,46 @@
+"""Psi (goal-conditioned IQL over plays) on relabelled state-play data: it ranks a state one window from the goal
+above a far one."""
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage
+
+from torchrl_playbook.data import goal_buffer
+from torchrl_playbook.data.state_play import StatePlayData
+from torchrl_playbook.objectives.psi import Psi, PsiConfig
+
+
+def _chain(episodes=30, windows=12, seed=0):
+    """Episodes that walk along a line, one play per window: s_j = j / windows (+ small noise)."""
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.arange(windows).float().repeat(episodes) / windows
+    obs = torch.stack([pos, torch.zeros_like(pos)], -1) + 0.01 * torch.randn(len(pos), 2, generator=g)
+    nxt = torch.stack([pos + 1 / windows, torch.zeros_like(pos)], -1)
+    episode = torch.arange(episodes).repeat_interleave(windows)
+    td = TensorDict({"observation": obs, ("next", "observation"): nxt, "play_index": torch.zeros(len(pos)).long(),
+                     "episode": episode, "task": torch.zeros_like(episode),
+                     "step_count": torch.arange(windows).repeat(episodes) * 10}, batch_size=[len(pos)])
+    storage = LazyTensorStorage(len(pos))
+    storage.set(torch.arange(len(pos)), td)
+    return StatePlayData(storage=storage, num_windows=len(pos), num_plays=2, horizon=10, tasks=["t"])
+
+
+def test_psi_ranks_a_state_near_the_goal_above_a_far_one():
+    torch.manual_seed(0)
+    data = _chain()
+    rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
+    psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05))
+    opt = torch.optim.Adam(psi.loss.parameters(), 1e-3)
+    for _ in range(400):
+        out = psi.loss_fn(rb.sample())
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        psi.updater.step()
+    goal = torch.tensor([[0.75, 0.0]]).expand(5, 2)
+    near = torch.stack([torch.full((5,), 8 / 12), torch.zeros(5)], -1)  # one window before the goal
+    far = torch.stack([torch.full((5,), 1 / 12), torch.zeros(5)], -1)  # eight windows before it
+    v_near, v_far = psi.distance_value(near, goal), psi.distance_value(far, goal)
+    assert (v_near > v_far + 0.05).all(), (v_near, v_far)
+    logits = psi.actor.module[0].module(near, goal)
+    assert logits.shape == (5, 2)
