@@ -5,7 +5,7 @@ import json
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator, Optional
 
 import torch
 
@@ -80,22 +80,30 @@ def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = ()) -> li
     return sorted(k for k in set(old) | set(new) if not skip(k) and old.get(k, "<absent>") != new.get(k, "<absent>"))
 
 
-def check_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ...] = (), force: bool = False,
-                 hint: str = "start a new folder, or pass --force to resume under the new config") -> None:
-    """Record ``config`` at ``path`` (a ``config.json``), or check it against the one recorded there.
+def compare_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ...] = (), force: bool = False,
+                   hint: str = "start a new folder, or pass --force to resume under the new config",
+                   name_of: Callable[[str], str] = str) -> Optional[tuple[list[str], dict]]:
+    """Compare ``config`` with the one recorded at ``path`` (a ``config.json``): None when nothing is recorded,
+    else ``(changed fields, recorded config)``.
 
     Raises:
-        ConfigMismatchError: naming the fields that differ (outside ``ignore``), unless ``force``, which rewrites
-            the record instead.
+        ConfigMismatchError: naming the fields that differ (outside ``ignore``; ``name_of`` turns a dotted field
+            into the name the user knows, e.g. its flag), unless ``force``.
     """
     path = Path(path)
-    if path.exists() and not force:
-        recorded = read_json(path, "delete it (or pass --force) to record this run's config again")
-        diff = config_differences(recorded, config, ignore)
-        if diff:
-            old = flatten(recorded)
-            new = flatten(json.loads(json.dumps(config)))
-            detail = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff)
-            raise ConfigMismatchError(f"{path.parent} holds work done under another config ({detail}); {hint}")
-        return
-    write_json(config, path, indent=1)
+    if not path.exists():
+        return None
+    recorded = read_json(path, "delete it (or pass --force) to record this run's config again")
+    changed = config_differences(recorded, config, ignore)
+    if changed and not force:
+        old, new = flatten(recorded), flatten(json.loads(json.dumps(config)))
+        detail = ", ".join(f"{name_of(k)}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in changed)
+        raise ConfigMismatchError(f"{path.parent} holds work done under another config ({detail}); {hint}")
+    return changed, recorded
+
+
+def check_config(path: str | os.PathLike, config: dict, **kwargs) -> None:
+    """:func:`compare_config`, then record ``config`` at ``path`` unless the same one is recorded there."""
+    compared = compare_config(path, config, **kwargs)
+    if compared is None or compared[0]:
+        write_json(config, path, indent=1)

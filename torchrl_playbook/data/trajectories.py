@@ -95,18 +95,17 @@ def check_metadata(h5_path: str | os.PathLike, meta: dict, *, control_mode: Opti
     if is_known_task is not None and not is_known_task(task):
         raise TrajectoryFileError(f"{path}: env_info.env_id {task!r} is not a registered ManiSkill task")
     kwargs = env_info.get("env_kwargs", {})
-    recorded = kwargs.get("control_mode")
-    if control_mode is not None and recorded is not None and recorded != control_mode:
-        raise TrajectoryFileError(
-            f"{path}: env_info.env_kwargs.control_mode is {recorded!r}, but the run acts in {control_mode!r}; "
-            f"convert the file with python -m mani_skill.trajectory.replay_trajectory --traj-path {h5_path} "
-            f"-c {control_mode} -o state --save-traj, or pass --data.ignore-control-mode to train on it as it is")
-    recorded_obs = kwargs.get("obs_mode")
-    if obs_mode is not None and recorded_obs is not None and recorded_obs != obs_mode:
-        raise TrajectoryFileError(
-            f"{path}: env_info.env_kwargs.obs_mode is {recorded_obs!r}, but the run observes {obs_mode!r}; "
-            f"convert the file with python -m mani_skill.trajectory.replay_trajectory --traj-path {h5_path} "
-            f"-o {obs_mode} --save-traj")
+    for key, wanted, run_does, convert, otherwise in (
+        ("control_mode", control_mode, "acts in", f"-c {control_mode} -o state",
+         ", or pass --data.ignore-control-mode to train on it as it is"),
+        ("obs_mode", obs_mode, "observes", f"-o {obs_mode}", ""),
+    ):
+        recorded = kwargs.get(key)
+        if wanted is not None and recorded is not None and recorded != wanted:
+            raise TrajectoryFileError(
+                f"{path}: env_info.env_kwargs.{key} is {recorded!r}, but the run {run_does} {wanted!r}; convert the "
+                f"file with python -m mani_skill.trajectory.replay_trajectory --traj-path {h5_path} {convert} "
+                f"--save-traj{otherwise}")
     return task
 
 

@@ -21,7 +21,7 @@ from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_playbook.checks import flag_name
 from torchrl_playbook.config import LoggerConfig, RunConfig, to_dict
-from torchrl_playbook.io import ConfigMismatchError, config_differences, flatten, read_json, write_json
+from torchrl_playbook.io import compare_config, flatten, write_json
 from torchrl_playbook.training import seed_everything
 
 logger = logging.getLogger(__name__)
@@ -90,19 +90,14 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
         torch.set_num_threads(run.threads)
     run_dir = Path(run.run_dir or f"runs/{name}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     record = config if isinstance(config, dict) else to_dict(config)
-    recorded_path = run_dir / "config.json"
+    compared = compare_config(run_dir / "config.json", record, ignore=NOT_RESULTS, force=run.force, hint=hint,
+                              name_of=lambda field: flag_name(config, field))
     pending = record
-    if recorded_path.exists():
-        recorded = read_json(recorded_path, "delete it to record this run's config again")
-        changed = config_differences(recorded, record, NOT_RESULTS)
+    if compared is not None:
+        changed, recorded = compared
         if not changed:
             pending = None
-        elif not run.force:
-            old, new = flatten(recorded), flatten(record)
-            detail = ", ".join(f"{flag_name(config, k)}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
-                               for k in changed)
-            raise ConfigMismatchError(f"{run_dir} holds work done under another config ({detail}); {hint}")
-        else:
+        else:  # only with --force
             logger.warning("%s: resuming under a changed config (%s)", run_dir, ", ".join(changed))
             if on_force is not None:
                 on_force(run_dir, changed, flatten(recorded), flatten(record))
