@@ -21,6 +21,7 @@ from torchrl_playbook.checks import FieldError, check_range, check_tree, deferre
 from torchrl_playbook.evaluation import EPISODE_SEED_BASE, EPISODE_SEED_STRIDE
 from torchrl_playbook.modules.playbook import PlaybookConfig
 from torchrl_playbook.objectives.playbook import PlaybookLossConfig
+from torchrl_playbook.objectives.psi import PsiConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FILES = ("datasets/PushCube-v1.h5", "datasets/LiftPegUpright-v1.h5")
@@ -203,6 +204,114 @@ def check_window_stride(cfg) -> None:
     stride, H = cfg.play_bc.window_stride, cfg.playbook.horizon
     if stride is not None and not 1 <= stride <= H:
         raise FieldError(cfg, "play_bc.window_stride", f"must be in 1..--playbook.horizon={H}, got {stride}")
+
+
+@dataclass
+class PsiTrainConfig:
+    """Psi, the goal-conditioned distance over plays (sec. 5.1, Table 11), on goal-relabelled state-play data."""
+
+    model: Annotated[PsiConfig, _Flat] = field(default_factory=PsiConfig)
+    steps: int = 20_000
+    """optimization steps (the paper: 1e6)"""
+    batch_size: int = 128
+    """windows per batch"""
+    lr: float = 3e-4
+    """Adam learning rate"""
+    goal_p: float = 0.1
+    """geometric success probability of the goal distance, per window"""
+    other_episode: float = 0.1
+    """share of goals from another episode (reward 0)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size")
+        check_range(self, "lr", 0, lo_open=True)
+        check_range(self, "goal_p", 0, 1, lo_open=True)
+        check_range(self, "other_episode", 0, 1)
+
+
+@dataclass
+class GCBCTrainConfig:
+    """Playbook+GCBC (App. I): a play selector conditioned on the goal, trained on hindsight goals."""
+
+    steps: int = 5000
+    """optimization steps"""
+    batch_size: int = 256
+    """windows per batch"""
+    lr: float = 3e-4
+    """Adam learning rate"""
+    hidden: int = 256
+    """width"""
+    goal_p: float = 0.1
+    """geometric success probability of the goal distance, per window"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size", "hidden")
+        check_range(self, "lr", 0, lo_open=True)
+        check_range(self, "goal_p", 0, 1, lo_open=True)
+
+
+@dataclass
+class ScenarioConfig:
+    """The sub-task chain scenarios of ``PlayTable-v1`` (``torchrl_playbook.planning.scenarios``)."""
+
+    chains: tuple[int, ...] = (2, 3)
+    """chain lengths k (hidden sub-tasks per goal), each in 1..4"""
+    scenarios: int = 100
+    """scenarios per chain length"""
+    budget_per_subtask: int = 80
+    """steps an episode may take per goal sub-task (the scripted expert needs 11-35)"""
+    cache_dir: Optional[str] = None
+    """where the scenarios are kept (default: the run folder's scenarios/); they depend on nothing but k and n"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "scenarios", "budget_per_subtask")
+        if not self.chains or any(not 1 <= k <= 4 for k in self.chains):
+            raise FieldError(self, "chains", f"each chain length must be in 1..4, got {self.chains}")
+
+
+PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
+SELECTORS = ("psi_greedy", "gcbc")
+
+
+@dataclass
+class PlanConfig:
+    """Train a playbook on play data, convert it, train goal-conditioned selectors, evaluate sub-task chains."""
+
+    data: DataConfig = field(default_factory=lambda: DataConfig(files=PLAY_TABLE_FILES))
+    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    psi: PsiTrainConfig = field(default_factory=PsiTrainConfig)
+    gcbc: GCBCTrainConfig = field(default_factory=GCBCTrainConfig)
+    scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
+    selectors: tuple[Literal[SELECTORS], ...] = SELECTORS  # type: ignore[valid-type]
+    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), gcbc (goal-conditioned play BC)"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
+    seed: int = 0
+    """training seed"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        if not self.selectors:
+            raise FieldError(self, "selectors", "must name at least one selector")
+
+
+PLAN_PRESETS = {
+    "default": dict(),
+    "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), psi=dict(steps=50, batch_size=32),
+                  gcbc=dict(steps=50, batch_size=32), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10),
+                  data=dict(max_episodes_per_file=30)),
+}
 
 
 PLAYBOOK_BC_PRESETS = {

@@ -51,9 +51,9 @@ def _make_env(task: str, exact: bool = False):
     """The generator's env; ``exact`` rebuilds the scene at every reset (ManiSkill's ``reconfiguration_freq=1``),
     so that nothing of earlier episodes carries into the next one."""
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401
+    from torchrl_playbook.envs.maniskill import check_vulkan, register_tasks
 
-    from torchrl_playbook.envs.maniskill import check_vulkan
+    register_tasks()
 
     check_vulkan()
     return gym.make(
@@ -74,13 +74,19 @@ def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, stra
     (``replay_trajectory``) judge an episode by its last step, and an object that drifts out of the goal while
     the expert holds still would otherwise make a kept demonstration a failure there.
 
+    A play expert (one with ``finished()``, for ``PlayTable-v1``) instead stops ``hold_steps`` after its plan is
+    done, is successful when it completed every sub-task of its plan, and the attempt also records, per step,
+    which sub-tasks hold (``subtasks``, [T, n] bool, in the env's ``subtasks`` order) so that its data can be
+    relabelled.
+
     ``strategy`` forces one of the expert's strategies (default: drawn from the seed).
     """
     import torch
 
     obs, _ = env.reset(seed=seed)
     expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed), strategy=strategy)
-    obs_l, act_l, rew_l, term_l, succ_l = [obs[0].numpy()], [], [], [], []
+    play = hasattr(expert, "finished")
+    obs_l, act_l, rew_l, term_l, succ_l, flags_l = [obs[0].numpy()], [], [], [], [], []
     first = None
     for t in range(max_steps):
         action = expert.act()
@@ -90,17 +96,21 @@ def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, stra
         rew_l.append(float(reward[0]))
         term_l.append(bool(terminated[0]))
         succ_l.append(bool(info["success"][0]))
-        if succ_l[-1] and first is None:
+        if play:
+            flags_l.append([bool(info[f"{name}_now"][0]) for name in expert.subtasks])
+        done = expert.finished() if play else succ_l[-1]
+        if done and first is None:
             first = t
         if first is not None and t - first >= hold_steps:
             break
-    if first is not None:
+    if first is not None and not play:
         T = max(t for t, s in enumerate(succ_l) if s) + 1
         obs_l, act_l, rew_l, term_l, succ_l = obs_l[: T + 1], act_l[:T], rew_l[:T], term_l[:T], succ_l[:T]
     T = len(act_l)
     truncated = np.zeros(T, bool)
     truncated[-1] = True  # the episode was cut here, by the time limit or after the hold
-    return dict(
+    success = first is not None and (not play or len(expert.completed) == expert.strategy.count(">") + 1)
+    ep = dict(
         obs=np.stack(obs_l).astype(np.float32),
         actions=np.stack(act_l).astype(np.float32),
         rewards=np.asarray(rew_l, np.float32),
@@ -114,9 +124,13 @@ def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, stra
             noise=round(expert.noise, 4),
             elapsed_steps=T,
             first_success_step=first,
-            success=first is not None,
+            success=success,
         ),
     )
+    if play:
+        ep["subtasks"] = np.asarray(flags_l, bool)
+        ep["meta"]["completed"] = list(expert.completed)
+    return ep
 
 
 def _worker_init(task: str, exact: bool) -> None:
@@ -221,7 +235,8 @@ def collect(
                     control_mode=CONTROL_MODE,
                     elapsed_steps=meta["elapsed_steps"],
                     info=dict(success=meta["success"]),
-                    **{k: meta[k] for k in ("success", "strategy", "speed", "noise", "first_success_step")},
+                    **{k: meta[k] for k in ("success", "strategy", "speed", "noise", "first_success_step", "completed")
+                       if k in meta},
                 )
             )
     per_strategy: dict[str, list[bool]] = defaultdict(list)
@@ -282,7 +297,7 @@ class CollectConfig:
     seed: int = 0
     """seed of attempt 0; attempt j uses seed + j"""
     max_steps: int | None = None
-    """episode limit (default: the task's, 50)"""
+    """episode limit (default: the task's registered one)"""
     hold_steps: int = 5
     """steps recorded after the first success"""
     keep_failed: bool = False

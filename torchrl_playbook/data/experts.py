@@ -248,11 +248,151 @@ class PokeCubeExpert(ScriptedExpert):
         return action
 
 
+class PlayTableExpert(ScriptedExpert):
+    """Play on ``PlayTable-v1``: do a random subset of its sub-tasks, 2 to 4, in random order, one after another.
+
+    Each sub-task is a generator of actions that reads the scene every step: travel at a safe height, then the
+    skill (push/pull with the ``over`` or outward-``side`` approach, pick-and-place of C on A, pressing the
+    button); a sub-task ends when its condition holds (a pushed cube within 2.5 cm of its region's centre) or
+    after ``SUBTASK_STEPS``. ``plan`` forces the order (the scenarios of ``torchrl_playbook.planning`` use it);
+    the episode's strategy is the order, e.g. ``push_a>stack_c``. ``finished()`` is True once the plan is done,
+    ``completed`` lists the sub-tasks whose condition held when they ended.
+    """
+
+    strategies = ("play",)
+    SUBTASK_STEPS = 150
+    travel_z = 0.14
+
+    def __init__(self, env, rng, strategy=None, plan=None):
+        from torchrl_playbook.envs.play_table import SUBTASKS
+
+        super().__init__(env, rng, "play")
+        if plan is None:
+            plan = [SUBTASKS[i] for i in rng.permutation(len(SUBTASKS))[: rng.integers(2, len(SUBTASKS) + 1)]]
+        unknown = [p for p in plan if p not in SUBTASKS]
+        if unknown:
+            raise ValueError(f"unknown PlayTable-v1 sub-tasks {unknown}; known: {', '.join(SUBTASKS)}")
+        self.subtasks = SUBTASKS
+        self.todo = list(plan)
+        self.strategy = ">".join(plan)
+        self.noise = float(rng.uniform(0.0, 0.08))
+        self.completed: list[str] = []
+        self.sides = {name: str(rng.choice(["over", "side"])) for name in ("push_a", "pull_b")}
+        self.sweep_speed = float(rng.uniform(0.25, 0.4))
+        self._gen = None
+        self._steps = 0
+
+    def finished(self) -> bool:
+        return not self.todo and self._gen is None
+
+    def success(self) -> bool:
+        return self.finished()
+
+    def holds(self, name: str) -> bool:
+        return bool(self.env.conditions()[0, self.subtasks.index(name)])
+
+    def plan(self) -> np.ndarray:
+        while True:
+            if self._gen is None:
+                if not self.todo:
+                    return self.move(self.tcp, 1.0)
+                self._name = self.todo.pop(0)
+                self._gen, self._steps = getattr(self, "_" + self._name)(), 0
+            self._steps += 1
+            try:
+                if self._steps > self.SUBTASK_STEPS:
+                    raise StopIteration
+                return next(self._gen)
+            except StopIteration:
+                if self.holds(self._name):
+                    self.completed.append(self._name)
+                self._gen = None
+                if self.finished():
+                    return self.move(self.tcp, 1.0)
+
+    # -- skills (generators of actions) ---------------------------------------------------------------------
+    def _pos(self, actor) -> np.ndarray:
+        return actor.pose.p[0].cpu().numpy().astype(np.float64)
+
+    def _go(self, target_fn, gripper: float, tol: float = 0.012, max_steps: int = 60):
+        for _ in range(max_steps):
+            target = target_fn()
+            if self.reached(target, tol):
+                return
+            yield self.move(target, gripper)
+
+    def _travel(self, target_fn, gripper: float):
+        """Rise to the travel height, cross at it, and stop above ``target_fn()``."""
+        if self.tcp[2] < self.travel_z - 0.02:
+            up = self.tcp.copy()
+            up[2] = self.travel_z
+            yield from self._go(lambda: up, gripper, tol=0.02)
+        yield from self._go(lambda: np.r_[target_fn()[:2], self.travel_z], gripper, tol=0.015)
+
+    def _mover(self, cube, region, direction: float, side_y: float, name: str):
+        contact, low = 0.045, 0.02
+        behind = lambda: np.r_[self._pos(cube)[:2] - [direction * contact, 0.0], low]  # noqa: E731
+        if self.sides[name] == "over":
+            yield from self._travel(behind, -1.0)
+            yield from self._go(behind, -1.0)
+        else:  # come down beside the cube, on the side away from the other objects, and slide round it
+            beside = lambda: np.r_[self._pos(cube)[:2] + [0.0, side_y], low]  # noqa: E731
+            yield from self._travel(beside, -1.0)
+            yield from self._go(beside, -1.0)
+            yield from self._go(lambda: np.r_[behind()[0], self._pos(cube)[1] + side_y, low], -1.0)
+            yield from self._go(behind, -1.0)
+        for _ in range(80):  # sweep the cube onto its region's centre
+            c, g = self._pos(cube), self._pos(region)
+            if np.linalg.norm(c[:2] - g[:2]) < 0.025:
+                break
+            action = self.move(np.r_[g[0] - direction * (contact - 0.02), c[1] + 0.5 * (g[1] - c[1]), low], -1.0)
+            action[:3] = np.clip(action[:3], -self.sweep_speed, self.sweep_speed)  # a fast sweep throws the cube
+            yield action
+        back = self.tcp - [direction * 0.03, 0.0, 0.0]
+        yield from self._go(lambda: back, -1.0, max_steps=8)
+
+    def _push_a(self):
+        yield from self._mover(self.env.cube_a, self.env.region_1, 1.0, 0.075, "push_a")
+
+    def _pull_b(self):
+        yield from self._mover(self.env.cube_b, self.env.region_2, -1.0, -0.075, "pull_b")
+
+    def _stack_c(self):
+        c = lambda: self._pos(self.env.cube_c)  # noqa: E731
+        yield from self._travel(c, 1.0)
+        yield from self._go(lambda: np.r_[c()[:2], 0.02], 1.0, tol=0.008)
+        for _ in range(5):
+            yield self.move(self.tcp, -1.0)
+        up = self.tcp.copy()
+        up[2] = self.travel_z
+        yield from self._go(lambda: up, -1.0, tol=0.02)
+        a = lambda: self._pos(self.env.cube_a)  # noqa: E731
+        yield from self._go(lambda: np.r_[a()[:2], self.travel_z], -1.0, tol=0.008, max_steps=80)
+        yield from self._go(lambda: np.r_[a()[:2], a()[2] + 0.043], -1.0, tol=0.006)
+        for _ in range(4):
+            yield self.move(self.tcp, 1.0)
+        up = self.tcp.copy()
+        up[2] = self.travel_z
+        yield from self._go(lambda: up, 1.0, tol=0.02)
+
+    def _press_button(self):
+        button = lambda: self._pos(self.env.button)  # noqa: E731
+        yield from self._travel(button, -1.0)
+        for _ in range(40):
+            if self.holds("press_button"):
+                break
+            yield self.move(np.r_[button()[:2], 0.01], -1.0)
+        up = self.tcp.copy()
+        up[2] = self.travel_z
+        yield from self._go(lambda: up, -1.0, tol=0.02, max_steps=15)
+
+
 EXPERTS: dict[str, type[ScriptedExpert]] = {
     "PokeCube-v1": PokeCubeExpert,
     "PushCube-v1": PushCubeExpert,
     "PullCube-v1": PullCubeExpert,
     "LiftPegUpright-v1": LiftPegUprightExpert,
+    "PlayTable-v1": PlayTableExpert,
 }
 
 #: task -> its experts' strategies

@@ -37,10 +37,23 @@ class GoalRelabel:
         if data.stride not in (None, data.horizon):
             raise ValueError(f"goal relabelling needs non-overlapping windows; this data was converted with "
                              f"stride={data.stride} < horizon={data.horizon}")
+        self._setup(data.storage, data.num_windows, p, other_episode, generator)
+
+    @classmethod
+    def over_steps(cls, storage, num_steps: int, p: float = 0.01, other_episode: float = 0.1,
+                   generator: Optional[torch.Generator] = None) -> "GoalRelabel":
+        """The same relabelling over single transitions (a demonstrations storage, rows in episode order): the
+        goal is the state ``eta ~ Geometric(p)`` steps ahead, reached (reward 1, done) at the next state. The
+        default p = 0.01 per step matches p = 0.1 per 10-step window in expected distance."""
+        self = cls.__new__(cls)
+        self._setup(storage, num_steps, p, other_episode, generator)
+        return self
+
+    def _setup(self, storage, n: int, p: float, other_episode: float, generator) -> None:
         if not 0 < p <= 1 or not 0 <= other_episode <= 1:
             raise ValueError(f"need 0 < p <= 1 and 0 <= other_episode <= 1, got p={p}, other_episode={other_episode}")
         self.p, self.other_episode, self.generator = p, other_episode, generator
-        self.storage, self.n = data.storage, data.num_windows
+        self.storage, self.n = storage, n
         episode = self.storage[: self.n]["episode"]
         _, counts = torch.unique_consecutive(episode, return_counts=True)
         starts = torch.cumsum(counts, 0) - counts

@@ -53,6 +53,8 @@ def write_episode(h5: h5py.File, episode_id: int, ep: dict[str, np.ndarray], com
     group.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32))
     for key in ("terminated", "truncated", "success"):
         group.create_dataset(key, data=np.asarray(ep[key], bool))
+    if "subtasks" in ep:  # PlayTable-v1: which sub-tasks hold after each step
+        group.create_dataset("subtasks", data=np.asarray(ep["subtasks"], bool), **opts)
 
 
 def create_file(path: str | os.PathLike) -> h5py.File:

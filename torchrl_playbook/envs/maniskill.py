@@ -23,7 +23,7 @@ from torchrl.envs import EnvBase
 logger = logging.getLogger(__name__)
 
 #: Tasks this project has experts and defaults for; any other registered ManiSkill task may still be built.
-TASKS = ("PushCube-v1", "LiftPegUpright-v1", "PullCube-v1", "PokeCube-v1")
+TASKS = ("PushCube-v1", "LiftPegUpright-v1", "PullCube-v1", "PokeCube-v1", "PlayTable-v1")
 
 _VULKAN_HELP = (
     "SAPIEN (the ManiSkill3 simulator) needs a Vulkan device even for state observations, and none was found. "
@@ -62,10 +62,16 @@ CONTROL_MODE = "pd_ee_delta_pose"
 """the controller every env, expert and policy of this project uses (7-D end-effector deltas in [-1, 1])"""
 
 
+def register_tasks() -> None:
+    """Register ManiSkill's tasks and this project's own (``PlayTable-v1``) with gymnasium."""
+    import mani_skill.envs  # noqa: F401
+    import torchrl_playbook.envs.play_table  # noqa: F401
+
+
 def is_registered(task: str) -> bool:
     """Whether ManiSkill (or anything registered with gymnasium beside it) knows ``task``."""
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    register_tasks()
 
     return task in gym.registry
 
@@ -73,7 +79,7 @@ def is_registered(task: str) -> bool:
 def max_episode_steps(task: str) -> int:
     """The episode length a ManiSkill task was registered with (50 for the four tasks of this project)."""
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    register_tasks()
 
     spec = gym.spec(task)
     if spec.max_episode_steps is None:
@@ -119,7 +125,7 @@ class ManiSkillEnv(EnvBase):
         **maniskill_kwargs,
     ):
         import gymnasium as gym
-        import mani_skill.envs  # noqa: F401
+        register_tasks()
 
         check_vulkan()
         default_sim, default_render = default_backends()

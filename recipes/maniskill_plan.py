@@ -1,0 +1,78 @@
+"""Goal-conditioned play selection on PlayTable-v1 (sec. 5.1, 6.2): train a playbook on play data, convert it,
+train Psi (TorchRL's DiscreteIQLLoss over plays) and Playbook+GCBC, and evaluate both on sub-task chains.
+
+    python recipes/maniskill_plan.py                        # shipped datasets/PlayTable-v1.h5, chains of 2 and 3
+    python recipes/maniskill_plan.py --preset smoke         # a minute, end to end
+    python recipes/maniskill_plan.py --selectors psi_greedy --scenarios.chains 1 2 3 --scenarios.scenarios 200
+
+Everything lands in the run folder (``torchrl_playbook.pipeline.run``): started again with the same ``--run-dir``
+it resumes every stage and refuses a changed config unless ``--force``. Scenarios are described in
+``torchrl_playbook.planning.scenarios``; ``results.md`` holds the Table-2 layout of this seed.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+from torchrl_playbook.config import PLAN_PRESETS, PlanConfig, cli
+from torchrl_playbook.data import TrajectoryFileError
+from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError
+from torchrl_playbook.pipeline import (
+    convert, load_data, open_run, selector_policy, train_gcbc, train_playbook, train_psi,
+)
+from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs
+from torchrl_playbook.planning import PsiGreedy, chain_table, evaluate_scenarios, make_scenarios
+
+
+def main(cfg: PlanConfig) -> dict:
+    start = time.time()
+    run = open_run(cfg, "plan", cfg.seed, cfg.run, cfg.logger, on_force=remove_stale_plan_outputs)
+    with run.stage("load"):
+        demos = load_data(cfg.data, run, cfg.playbook.horizon)
+    run.record_config()
+    with run.stage("playbook"):
+        playbook = train_playbook(cfg.playbook, demos, run)
+    with run.stage("convert"):
+        state_play = convert(playbook, demos, run)
+    selectors = {}
+    if "psi_greedy" in cfg.selectors:
+        with run.stage("psi"):
+            selectors["psi_greedy"] = PsiGreedy(train_psi(cfg.psi, state_play, playbook, run))
+    if "gcbc" in cfg.selectors:
+        with run.stage("gcbc"):
+            selectors["gcbc"] = train_gcbc(cfg.gcbc, state_play, playbook, run)
+    cache = Path(cfg.scenarios.cache_dir or run.dir / "scenarios")
+    with run.stage("scenarios"):
+        sets = {k: make_scenarios(k, cfg.scenarios.scenarios, path=cache / f"k{k}_n{cfg.scenarios.scenarios}.pt",
+                                  progress=run.progress) for k in cfg.scenarios.chains}
+    summaries = {}
+    with run.stage("eval"):
+        for name, selector in selectors.items():
+            for k, scenarios in sets.items():
+                out = run.dir / "eval" / f"{name}_k{k}.json"
+                cached = out.exists()
+                summaries[name, k] = evaluate_scenarios(
+                    lambda env, s=selector: selector_policy(playbook, s, env.action_spec), scenarios,
+                    cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos.obs_dim, progress=run.progress,
+                    name=name)
+                if not cached:
+                    run.log(f"eval/{name}/k{k}/avg_length", summaries[name, k]["avg_length"])
+    table = "\n\n".join(chain_table({name: [summaries[name, k]] for name in selectors}, k) for k in sets)
+    (run.dir / "results.md").write_text(table + "\n")
+    run.write_timings(time.time() - start)
+    return dict(summaries=summaries, table=table, timings=run.timings, run_dir=str(run.dir))
+
+
+if __name__ == "__main__":
+    config = cli(PlanConfig, PLAN_PRESETS, description=__doc__)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    try:
+        out = main(config)
+    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:  # bad input: one line, status 2
+        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
+    t = out["timings"]
+    print(f"\nPlaybook goal-conditioned selection, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total "
+          f"{t['total_s']:.0f} s (" + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items() if k != "total_s") + ")")

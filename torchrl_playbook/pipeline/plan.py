@@ -1,0 +1,154 @@
+"""The stages of goal-conditioned play selection on ``PlayTable-v1`` (sec. 5.1, App. C, I), after
+:func:`~torchrl_playbook.pipeline.train_playbook` and :func:`~torchrl_playbook.pipeline.convert`:
+
+1. :func:`train_psi`: Psi, TorchRL's ``DiscreteIQLLoss`` over plays on goal-relabelled state-play windows
+   (``checkpoints/psi.pt``);
+2. :func:`train_gcbc`: Playbook+GCBC, play BC with the goal as an input, on hindsight goals
+   (``checkpoints/gcbc.pt``);
+3. :func:`selector_policy`: the playbook acting with one of them, a TorchRL policy reading ``observation`` and
+   ``goal``, for :func:`torchrl_playbook.planning.evaluate_scenarios` or a collector;
+4. :func:`train_gc_baseline` / :func:`gc_baseline_policy`: the raw-action goal-conditioned baselines (GCBC,
+   GC-IQL, GC-CQL from TorchRL's ``BCLoss``, ``IQLLoss``, ``CQLLoss``) on goal-relabelled transitions: the goal is
+   concatenated to the state, the reward is 1 where the next state is the goal.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import RandomSampler
+
+from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, make_actor, make_baseline
+from torchrl_playbook.config import GCBCTrainConfig, PsiTrainConfig
+from torchrl_playbook.data import Demonstrations
+from torchrl_playbook.data.goals import GoalRelabel, GoalReplayBuffer, goal_buffer
+from torchrl_playbook.data.state_play import StatePlayData
+from torchrl_playbook.modules import Playbook
+from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
+from torchrl_playbook.objectives import PlayBCLoss, Psi
+from torchrl_playbook.pipeline.run import Run
+from torchrl_playbook.planning.selectors import PsiGreedy
+from torchrl_playbook.training import OfflineTrainer
+
+
+def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run) -> Psi:
+    """Stage 1: Psi on ``state_play`` with relabelled goals; returned in eval mode."""
+    psi = Psi(playbook.config.obs_dim, state_play.num_plays, cfg.model, normalizer=playbook.normalizer)
+    rb = goal_buffer(state_play, cfg.batch_size, p=cfg.goal_p, other_episode=cfg.other_episode)
+    trainer = OfflineTrainer("psi", psi, psi.loss_fn, torch.optim.Adam(psi.loss.parameters(), cfg.lr), rb.sample,
+                             cfg.steps, checkpoint=run.dir / "checkpoints" / "psi.pt",
+                             hooks=(lambda step, batch, td: psi.updater.step(),), logger=run.logger,
+                             progress=run.progress, checkpoint_every=max(1, min(1000, cfg.steps // 10)))
+    trainer.run()
+    return psi.eval()
+
+
+def train_gcbc(cfg: GCBCTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run) -> PlayBC:
+    """Stage 2: a play selector of (state, goal), trained on the play each window used toward a goal drawn from
+    the same episode's future (hindsight relabelling; no other-episode goals: they say nothing of the play)."""
+    D = playbook.config.obs_dim
+    bc = PlayBC(D, state_play.num_plays, goal_dim=D, hidden=cfg.hidden, normalizer=playbook.normalizer)
+    rb = goal_buffer(state_play, cfg.batch_size, p=cfg.goal_p, other_episode=0.0)
+    trainer = OfflineTrainer("gcbc", bc, PlayBCLoss(bc.td_module()), torch.optim.Adam(bc.net.parameters(), cfg.lr),
+                             rb.sample, cfg.steps, checkpoint=run.dir / "checkpoints" / "gcbc.pt", logger=run.logger,
+                             progress=run.progress)
+    trainer.run()
+    return bc.eval()
+
+
+def selector_policy(playbook: Playbook, selector, spec, replan_every=None):
+    """Stage 3: the playbook acting with a goal-conditioned ``selector`` (:class:`~torchrl_playbook.planning.
+    PsiGreedy`, a goal-conditioned :class:`PlayBC`, or a module already under the selector contract)."""
+    module = selector.td_module() if isinstance(selector, (PsiGreedy, PlayBC)) else selector
+    return make_playbook_policy(playbook, module, spec=spec, replan_every=replan_every)
+
+
+# -- raw-action goal-conditioned baselines -------------------------------------------------------------------
+class _GoalConcat:
+    """Relabelled transitions -> the baselines' view: ``observation`` := [state, goal] (also under ``next``)."""
+
+    def __init__(self, relabel: GoalRelabel):
+        self.relabel = relabel
+
+    def __call__(self, td: TensorDictBase, rows) -> TensorDictBase:
+        td = self.relabel(td, rows)
+        goal = td.get("goal")
+        td.set("observation", torch.cat([td.get("observation"), goal], -1))
+        td.set(("next", "observation"), torch.cat([td.get(("next", "observation")), goal], -1))
+        return td
+
+
+def _goal_view(demos: Demonstrations) -> Demonstrations:
+    """``demos`` as the baselines see them: twice the state size, the normalization repeated for the goal."""
+    return dataclasses.replace(demos, obs_dim=2 * demos.obs_dim, obs_loc=demos.obs_loc.repeat(2),
+                               obs_scale=demos.obs_scale.repeat(2))
+
+
+def train_gc_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run: Run, goal_p: float = 0.01,
+                      other_episode: float = 0.1, match_params: int | None = None) -> Baseline:
+    """Stage 4: ``method`` (``bc``, ``iql`` or ``cql``) on goal-relabelled transitions of ``demos`` (goal ``eta ~
+    Geometric(goal_p)`` steps ahead; reward 1 and done at the goal); returned with its actor in eval mode."""
+    view = _goal_view(demos)
+    baseline = make_baseline(method, cfg, view, action_spec(demos.action_dim), match_params=match_params)
+    relabel = _GoalConcat(GoalRelabel.over_steps(demos.storage, demos.num_steps, goal_p, other_episode))
+    rb = GoalReplayBuffer(storage=demos.storage, sampler=RandomSampler(), batch_size=cfg.batch_size, relabel=relabel)
+    optimizer = torch.optim.Adam(baseline.loss.parameters(), cfg.lr)
+    trainer = OfflineTrainer(f"gc_{method}", baseline.loss, baseline.loss_fn(), optimizer, rb.sample, cfg.steps,
+                             checkpoint=run.dir / "checkpoints" / f"gc_{method}.pt", hooks=(baseline.hook(),),
+                             logger=run.logger, progress=run.progress, checkpoint_every=max(1, cfg.steps // 10))
+    trainer.run()
+    baseline.actor.eval()
+    return baseline
+
+
+class GoalConditionedActor(TensorDictModuleBase):
+    """An actor over [state, goal] as a policy of ``observation`` and ``goal`` (writes ``action``)."""
+
+    def __init__(self, actor):
+        super().__init__()
+        self.actor = actor
+        self.in_keys = ["observation", "goal"]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        view = tensordict.select("observation", "goal").clone(False)
+        view.set("observation", torch.cat([view.get("observation"), view.get("goal")], -1))
+        tensordict.set("action", self.actor(view).get("action"))
+        return tensordict
+
+
+def gc_baseline_policy(baseline: Baseline, demos: Demonstrations, spec) -> GoalConditionedActor:
+    """The trained actor of a :func:`train_gc_baseline` baseline, rebuilt with ``spec`` (an env's action spec)."""
+    view = _goal_view(demos)
+    actor = make_actor(view.obs_dim, demos.action_dim, baseline.hidden, baseline.cfg.depth, spec, view.obs_loc,
+                       view.obs_scale, tanh=baseline.tanh)
+    actor.load_state_dict(baseline.actor.state_dict())
+    return GoalConditionedActor(actor.eval())
+
+
+# what each stage of recipes/maniskill_plan.py leaves in its run folder, and what a changed field makes stale
+PLAN_OUTPUTS = dict(playbook=("checkpoints/playbook.pt",), psi=("checkpoints/psi.pt",), gcbc=("checkpoints/gcbc.pt",),
+                    eval=("eval",))
+
+
+def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
+    """What ``--force`` does to a planning run folder: a changed playbook field makes everything stale, a Psi or
+    GCBC field that selector and the evaluation, any other field the evaluation only."""
+    import shutil
+
+    stale = {"eval"}
+    for f in changed:
+        head = f.split(".")[0]
+        if head in ("playbook", "data", "seed", "run"):
+            stale |= set(PLAN_OUTPUTS)
+        elif head in ("psi", "gcbc"):
+            stale.add(head)
+    removed = []
+    for stage in stale:
+        for pattern in PLAN_OUTPUTS[stage]:
+            for path in run_dir.glob(pattern):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+                removed.append(path)
+    return removed

@@ -1,0 +1,218 @@
+"""Sub-task chain scenarios on ``PlayTable-v1`` (sec. 6.2 of the paper, our version of CALVIN's chains).
+
+A scenario is an initial state and k hidden sub-tasks. Its goal observation is what the scripted expert
+(:class:`~torchrl_playbook.data.experts.PlayTableExpert`) reaches by doing those sub-tasks, in an order the
+table allows (``push_a`` before ``stack_c``), from that exact initial state. The agent sees only its own
+observation and the goal observation; an episode ends when every goal sub-task holds or when the budget of
+``budget_per_subtask * k`` steps is spent.
+
+Scenario ``j`` of chain length ``k`` is drawn from ManiSkill seed ``SCENARIO_SEED_BASE + 10**6 k + j`` (far from
+the data's seeds, which start at 0): its sub-tasks, their order and the initial state all follow from the seed,
+so the same seed gives the same scenario (tested). A seed whose expert run fails to reach its goal is skipped
+(counted in ``ScenarioSet.skipped``). Every scenario runs in a freshly built scene (ManiSkill's
+``reconfiguration_freq=1``), so nothing carries from one scenario into the next.
+
+Metrics (:func:`chain_metrics`), the layout of the paper's Table 2: the share of scenarios with at least i of
+their k goal sub-tasks holding at the end (i = 1..k) and the average length (the mean number holding). The agent
+is told no order, so sub-tasks are counted in any order, not as prefixes of the expert's.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+
+from torchrl_playbook.io import atomic_save, read_json, write_json
+from torchrl_playbook.progress import Progress
+
+logger = logging.getLogger(__name__)
+
+TASK = "PlayTable-v1"
+SCENARIO_SEED_BASE = 2 * 10**9
+"""scenario seeds start here: above the data's (from 0) and the evaluation episodes' (from 10**9)"""
+
+
+@dataclass
+class Scenario:
+    seed: int
+    subtasks: list[str]
+    """the goal's sub-tasks, in the order the expert did them"""
+    initial_state: dict
+    """ManiSkill ``get_state_dict()`` at the start"""
+    goal: torch.Tensor
+    """[D] the goal observation"""
+    expert_steps: int
+
+
+@dataclass
+class ScenarioSet:
+    k: int
+    scenarios: list[Scenario]
+    skipped: list[int] = field(default_factory=list)
+    """seeds whose expert run missed its goal"""
+
+
+def _order(subtasks: list[str]) -> list[str]:
+    from torchrl_playbook.envs.play_table import ORDER
+
+    out = list(subtasks)
+    for first, then in ORDER:
+        if first in out and then in out and out.index(first) > out.index(then):
+            i, j = out.index(then), out.index(first)
+            out[i], out[j] = out[j], out[i]
+    return out
+
+
+def scenario_env(obs_pad_to: Optional[int] = None, render_size: int = 64):
+    """The ``PlayTable-v1`` env scenarios run in (a fresh scene at every reset)."""
+    from torchrl_playbook.envs import ManiSkillEnv
+
+    return ManiSkillEnv(TASK, obs_pad_to=obs_pad_to, render_size=render_size, reconfiguration_freq=1,
+                        max_episode_steps=10**6)
+
+
+def make_scenario(env, seed: int, k: int) -> Optional[Scenario]:
+    """Scenario of ``seed`` with ``k`` sub-tasks, or None when the expert misses its goal from that state."""
+    from torchrl_playbook.data.experts import PlayTableExpert
+    from torchrl_playbook.envs.play_table import SUBTASKS
+
+    rng = np.random.default_rng(seed)
+    subtasks = _order([SUBTASKS[i] for i in rng.permutation(len(SUBTASKS))[:k]])
+    env.set_seed(seed)
+    td = env.reset()
+    u = env.unwrapped
+    initial = _clone(u.get_state_dict())
+    expert = PlayTableExpert(u, rng, plan=subtasks)
+    steps = 0
+    while not expert.finished() and steps < 150 * k:
+        td["action"] = torch.from_numpy(expert.act())[None]
+        td = step_mdp(env.step(td))
+        steps += 1
+    held = u.conditions()[0]
+    if not all(bool(held[SUBTASKS.index(s)]) for s in subtasks):
+        return None
+    return Scenario(seed, subtasks, initial, td["observation"][0].clone(), steps)
+
+
+def _clone(state):
+    if isinstance(state, dict):
+        return {k: _clone(v) for k, v in state.items()}
+    return state.clone() if torch.is_tensor(state) else state
+
+
+def make_scenarios(k: int, n: int, env=None, path: Optional[Path] = None, progress: bool = True) -> ScenarioSet:
+    """``n`` scenarios of ``k`` sub-tasks (cached in ``path``, a ``.pt`` file, when given)."""
+    if path is not None and Path(path).exists():
+        saved = torch.load(path, weights_only=True)
+        if saved["k"] == k and len(saved["scenarios"]) >= n:
+            return ScenarioSet(k, [Scenario(**s) for s in saved["scenarios"][:n]], saved["skipped"])
+    own = env is None
+    env = env or scenario_env()
+    out, skipped = [], []
+    bar = Progress(n, f"scenarios k={k}", unit="scenario", enabled=progress)
+    j = 0
+    try:
+        while len(out) < n:
+            seed = SCENARIO_SEED_BASE + 10**6 * k + j
+            j += 1
+            s = make_scenario(env, seed, k)
+            if s is None:
+                skipped.append(seed)
+                continue
+            out.append(s)
+            bar.update(1)
+    finally:
+        bar.close()
+        if own:
+            env.close()
+    if path is not None:
+        atomic_save(dict(k=k, skipped=skipped, scenarios=[s.__dict__ for s in out]), path)
+    return ScenarioSet(k, out, skipped)
+
+
+def run_scenario(policy: Callable, env, scenario: Scenario, budget_per_subtask: int) -> dict:
+    """Run ``policy`` (a TensorDict module reading ``observation`` and ``goal``) on ``scenario``; returns which goal
+    sub-tasks hold at the end, the steps used and whether the whole goal was reached."""
+    from torchrl_playbook.envs.play_table import SUBTASKS, goal_mask
+
+    env.set_seed(scenario.seed)
+    td = env.reset()
+    u = env.unwrapped
+    u.set_state_dict(scenario.initial_state)
+    u.goal_mask[:] = goal_mask(scenario.subtasks).to(u.goal_mask.device)
+    td["observation"] = env._obs(u.get_obs())
+    goal = env._obs(scenario.goal[None])  # padded as the env's observations are
+    td["goal"] = goal
+    budget = budget_per_subtask * len(scenario.subtasks)
+    steps, reached = 0, False
+    with torch.no_grad():
+        while steps < budget:
+            td = env.step(policy(td))
+            steps += 1
+            if bool(td["next", "success"].all()):
+                reached = True
+                break
+            td = step_mdp(td)
+            td["goal"] = goal
+    held = u.conditions()[0]
+    done = {s: bool(held[SUBTASKS.index(s)]) for s in scenario.subtasks}
+    return dict(seed=scenario.seed, subtasks=scenario.subtasks, done=done, steps=steps, reached=reached)
+
+
+def chain_metrics(results: list[dict], k: int) -> dict:
+    """Share of scenarios with >= i goal sub-tasks done (``at_least_{i}``, i = 1..k) and ``avg_length``."""
+    counts = np.array([sum(r["done"].values()) for r in results])
+    out = {f"at_least_{i}": float((counts >= i).mean()) for i in range(1, k + 1)}
+    out["avg_length"] = float(counts.mean())
+    out["scenarios"] = len(results)
+    return out
+
+
+def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
+                       out: Optional[Path] = None, obs_pad_to: Optional[int] = None, progress: bool = True,
+                       name: str = "") -> dict:
+    """Run ``make_policy(env)`` on every scenario (one episode each); the summary (:func:`chain_metrics` plus every
+    scenario's outcome) is cached as ``out`` (JSON) and read back from there when it exists."""
+    if out is not None and Path(out).exists():
+        return read_json(out, "delete it to evaluate again")
+    env = scenario_env(obs_pad_to)
+    try:
+        policy = make_policy(env)
+        results = []
+        bar = Progress(len(scenarios.scenarios), f"{name or 'policy'} k={scenarios.k}", unit="scenario",
+                       enabled=progress)
+        for s in scenarios.scenarios:
+            results.append(run_scenario(policy, env, s, budget_per_subtask))
+            bar.update(1)
+        bar.close()
+    finally:
+        env.close()
+    summary = dict(chain_metrics(results, scenarios.k), k=scenarios.k, budget_per_subtask=budget_per_subtask,
+                   results=results)
+    if out is not None:
+        write_json(summary, out)
+    return summary
+
+
+def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
+    """The layout of the paper's Table 2 for chains of ``k``: rows "i of k done" and the average length, one
+    column per method; a cell is the mean ± std over the method's summaries (one per training seed)."""
+    methods = list(summaries)
+    lines = [f"| k = {k} | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    rows = [(f"≥ {i} of {k} done", f"at_least_{i}") for i in range(1, k + 1)] + [("average length", "avg_length")]
+    for label, key in rows:
+        cells = []
+        for m in methods:
+            v = [s[key] for s in summaries[m]]
+            cells.append(f"{np.mean(v):.3f} ± {np.std(v):.3f}" if len(v) > 1 else f"{v[0]:.3f}" if v else "-")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    n = sorted({s["scenarios"] for m in methods for s in summaries[m]})
+    seeds = sorted({len(summaries[m]) for m in methods})
+    lines.append(f"\n{'/'.join(map(str, n))} scenarios per seed, {'/'.join(map(str, seeds))} training seed(s)")
+    return "\n".join(lines)

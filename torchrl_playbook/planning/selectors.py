@@ -1,0 +1,34 @@
+"""Goal-conditioned play selectors (sec. 5, App. I) under the selector contract of
+:class:`~torchrl_playbook.modules.policy.PlayScheduler`: each reads ``observation`` and ``goal`` and writes
+``play_index`` or ``play_logits``.
+
+* :class:`PsiGreedy`: the play with the highest Q(s, g, play) of Psi;
+* Playbook+GCBC: :class:`~torchrl_playbook.modules.policy.PlayBC` with ``goal_dim`` set, trained by
+  :func:`torchrl_playbook.pipeline.plan.train_gcbc`.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_playbook.modules.policy import PLAY_INDEX
+from torchrl_playbook.objectives.psi import Psi
+
+
+class PsiGreedy(nn.Module):
+    """argmax over plays of Psi's Q(s, g, .)."""
+
+    def __init__(self, psi: Psi):
+        super().__init__()
+        self.psi = psi
+
+    def q_values(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.psi.qvalue.module(observation, goal)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.q_values(observation, goal).argmax(-1)
+
+    def td_module(self) -> TensorDictModule:
+        """``observation``, ``goal`` -> ``play_index``."""
+        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])
