@@ -54,3 +54,23 @@ def test_goal_relabelling_refuses_overlapping_windows_and_bad_rates():
     data.stride = 5
     with pytest.raises(ValueError, match="non-overlapping"):
         GoalRelabel(data)
+
+
+def test_step_relabelling_and_the_goal_conditioned_baselines_view():
+    """GoalRelabel.over_steps on transitions, and _GoalConcat's [state, goal] observations under both keys."""
+    from torchrl_playbook.pipeline.plan import _GoalConcat
+
+    data = _data()
+    data.storage._storage.set_("observation", data.storage._storage["next", "observation"] - torch.tensor([0., 1.]))
+    relabel = GoalRelabel.over_steps(data.storage, data.num_windows, p=0.5, other_episode=0.0,
+                                     generator=torch.Generator().manual_seed(0))
+    rows = torch.arange(data.num_windows).repeat(20)
+    td = _GoalConcat(relabel)(data.storage[rows], rows)
+    state, goal = td["observation"][:, :2], td["observation"][:, 2:]
+    assert torch.equal(goal, td["next", "observation"][:, 2:]) and torch.equal(goal, td["goal"])
+    assert (goal[:, 0] == state[:, 0]).all()  # other_episode=0: always this episode
+    reached = td["next", "reward"].squeeze(-1) == 1
+    # reward 1 exactly where the goal is the next state, and then done
+    assert torch.equal(reached, (goal == td["next", "observation"][:, :2]).all(-1))
+    assert torch.equal(reached, td["next", "done"].squeeze(-1))
+    assert 0.4 < reached.float().mean() < 0.65  # P(eta = 1) = 0.5, plus the rows at their episode's end

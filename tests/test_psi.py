@@ -44,3 +44,41 @@ def test_psi_ranks_a_state_near_the_goal_above_a_far_one():
     assert (v_near > v_far + 0.05).all(), (v_near, v_far)
     logits = psi.actor.module[0].module(near, goal)
     assert logits.shape == (5, 2)
+
+
+def test_psi_greedy_picks_the_play_that_moves_toward_the_goal():
+    """Play 1 advances one cell along a line, play 0 stays; Psi-greedy must choose play 1 toward a goal ahead."""
+    from torchrl_playbook.planning import PsiGreedy
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(3)
+    episodes, windows = 60, 12
+    rows = []
+    for e in range(episodes):
+        pos = 0
+        for w in range(windows):
+            play = int(torch.rand((), generator=g) < 0.6)
+            rows.append((e, w, pos, play, pos + play))
+            pos += play
+    e, w, pos, play, nxt = (torch.tensor(c) for c in zip(*rows))
+    obs = torch.stack([pos.float() / 10, torch.zeros(len(pos))], -1)
+    td = TensorDict({"observation": obs, ("next", "observation"): torch.stack([nxt.float() / 10, torch.zeros(len(pos))], -1),
+                     "play_index": play, "episode": e, "task": torch.zeros_like(e), "step_count": w * 10},
+                    batch_size=[len(rows)])
+    storage = LazyTensorStorage(len(rows))
+    storage.set(torch.arange(len(rows)), td)
+    data = StatePlayData(storage=storage, num_windows=len(rows), num_plays=2, horizon=10, tasks=["t"])
+    rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
+    psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05))
+    opt = torch.optim.Adam(psi.loss.parameters(), 1e-3)
+    for _ in range(600):
+        out = psi.loss_fn(rb.sample())
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        psi.updater.step()
+    here = torch.tensor([[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
+    goal = here + torch.tensor([0.1, 0.0])  # one cell ahead
+    chosen = PsiGreedy(psi.eval()).td_module()(TensorDict(observation=here, goal=goal, batch_size=[3]))["play_index"]
+    assert chosen.tolist() == [1, 1, 1]

@@ -1,0 +1,152 @@
+"""The paper's Table 2 on PlayTable-v1: sub-task chains of k = 2 and 3, Playbook's goal-conditioned selectors
+against raw-action goal-conditioned baselines, mean ± std over training seeds.
+
+    python benchmarks/play_table.py                                   # 3 seeds, 100 scenarios per k
+    python benchmarks/play_table.py --seeds 0 --threads 1 --methods psi_greedy gcbc gc_bc
+    python benchmarks/play_table.py --report-only                     # the table from finished cells
+
+Per seed, Playbook's columns come from one ``recipes/maniskill_plan.py`` run (``OUT/runs/seed{k}``); the
+baselines (GCBC, GC-IQL, GC-CQL: TorchRL's ``BCLoss``, ``IQLLoss``, ``CQLLoss`` on [state, goal] with relabelled
+goals, reward 1 at the goal) train on the same data with their parameters matched to the playbook's, as in
+Table 18, and run on the same scenarios (``OUT/scenarios``) with the same step budget. Writes
+``OUT/table2.md`` and ``OUT/table2.png``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_playbook.baselines import BaselineConfig
+from torchrl_playbook.checks import FieldError, run_checks
+from torchrl_playbook.config import PlanConfig, RunConfig, cli, replace
+from torchrl_playbook.io import read_json
+from torchrl_playbook.pipeline import build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline
+from torchrl_playbook.planning import chain_table, evaluate_scenarios, make_scenarios
+
+PLAYBOOK_METHODS = ("psi_greedy", "gcbc")
+BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql"}
+LABELS = dict(psi_greedy="Playbook (Psi-greedy)", gcbc="Playbook+GCBC", gc_bc="GCBC", gc_iql="GC-IQL",
+              gc_cql="GC-CQL")
+
+
+@dataclass
+class Table2Config:
+    """Table 2 on PlayTable-v1."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """training seeds"""
+    methods: tuple[str, ...] = PLAYBOOK_METHODS + tuple(BASELINES)
+    """columns: psi_greedy, gcbc (Playbook), gc_bc, gc_iql, gc_cql (raw actions)"""
+    out: str = "results/play_table"
+    """output folder"""
+    threads: int | None = None
+    """torch threads"""
+    report_only: bool = False
+    """train and evaluate nothing: the table from finished cells"""
+    plan: PlanConfig = field(default_factory=PlanConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        unknown = [m for m in self.methods if m not in LABELS]
+        if unknown:
+            raise FieldError(self, "methods", f"unknown {unknown}; known: {', '.join(LABELS)}")
+
+
+def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
+    out = Path(cfg.out)
+    selectors = tuple(m for m in cfg.methods if m in PLAYBOOK_METHODS)
+    plan = replace(cfg.plan, dict(seed=seed, scenarios=dict(cache_dir=str(out / "scenarios"))))
+    plan = dataclasses.replace(plan, run=RunConfig(run_dir=str(out / "runs" / f"seed{seed}"), threads=cfg.threads,
+                                                   progress=cfg.plan.run.progress))
+    if selectors:
+        plan_main(dataclasses.replace(plan, selectors=selectors))
+    baselines = [m for m in cfg.methods if m in BASELINES]
+    if not baselines:
+        return
+    sc = plan.scenarios
+    sets = {k: make_scenarios(k, sc.scenarios, path=out / "scenarios" / f"k{k}_n{sc.scenarios}.pt")
+            for k in sc.chains}
+    for m in baselines:
+        run = open_run(dict(plan=dataclasses.asdict(plan), baseline=dataclasses.asdict(cfg.baseline), method=m), m,
+                       seed, RunConfig(run_dir=str(out / "runs" / f"seed{seed}_{m}"), threads=cfg.threads,
+                                       progress=plan.run.progress))
+        demos = load_data(plan.data, run, plan.playbook.horizon)
+        run.record_config()
+        playbook = build_playbook(plan.playbook, demos)
+        match = sum(p.numel() for p in playbook.parameters() if p.requires_grad)
+        baseline = train_gc_baseline(BASELINES[m], cfg.baseline, demos, run, match_params=match)
+        for k, scenarios in sets.items():
+            evaluate_scenarios(lambda env: gc_baseline_policy(baseline, demos, env.action_spec), scenarios,
+                               sc.budget_per_subtask, out=run.dir / "eval" / f"{m}_k{k}.json",
+                               obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m)
+
+
+def report(cfg: Table2Config) -> str:
+    out = Path(cfg.out)
+    tables = []
+    for k in cfg.plan.scenarios.chains:
+        cols = {}
+        for m in cfg.methods:
+            found = []
+            for seed in cfg.seeds:
+                folder = out / "runs" / (f"seed{seed}" if m in PLAYBOOK_METHODS else f"seed{seed}_{m}")
+                f = folder / "eval" / f"{m}_k{k}.json"
+                if f.exists():
+                    found.append(read_json(f))
+            if found:
+                cols[LABELS[m]] = found
+        if cols:
+            tables.append(chain_table(cols, k))
+    table = "\n\n".join(tables)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table2.md").write_text(table + "\n")
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        ks = list(cfg.plan.scenarios.chains)
+        fig, axes = plt.subplots(1, len(ks), figsize=(4.5 * len(ks), 3.5), squeeze=False)
+        for ax, k in zip(axes[0], ks):
+            names, means, stds = [], [], []
+            for m in cfg.methods:
+                v = []
+                for seed in cfg.seeds:
+                    folder = out / "runs" / (f"seed{seed}" if m in PLAYBOOK_METHODS else f"seed{seed}_{m}")
+                    f = folder / "eval" / f"{m}_k{k}.json"
+                    if f.exists():
+                        v.append(read_json(f)["avg_length"])
+                if v:
+                    names.append(LABELS[m]), means.append(np.mean(v)), stds.append(np.std(v))
+            ax.bar(range(len(names)), means, yerr=stds, capsize=3)
+            ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+            ax.set_title(f"chains of {k}: average length"), ax.set_ylim(0, k)
+        fig.tight_layout()
+        fig.savefig(out / "table2.png", dpi=120)
+    except ImportError:
+        pass
+    return table
+
+
+def main(argv=None) -> None:
+    cfg = cli(Table2Config, argv=argv, description=__doc__)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    if not cfg.report_only:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+        from maniskill_plan import main as plan_main
+
+        for seed in cfg.seeds:
+            run_seed(cfg, seed, plan_main)
+    print(report(cfg))
+
+
+if __name__ == "__main__":
+    main()

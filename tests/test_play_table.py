@@ -1,0 +1,161 @@
+"""PlayTable-v1, its play expert, play data and the sub-task chain scenarios, on ManiSkill's CPU simulator."""
+import h5py
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_playbook.data.experts import PlayTableExpert
+from torchrl_playbook.envs import ManiSkillEnv
+from torchrl_playbook.envs.play_table import SUBTASKS
+from torchrl_playbook.planning import chain_metrics, make_scenario, run_scenario, scenario_env
+from torchrl_playbook.planning.scenarios import SCENARIO_SEED_BASE
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = ManiSkillEnv("PlayTable-v1", max_episode_steps=400, reconfiguration_freq=1)
+    yield e
+    e.close()
+
+
+def _run_expert(env, seed, plan, steps=300, goal=None):
+    env.set_seed(seed)
+    td = env.reset()
+    u = env.unwrapped
+    if goal is not None:
+        u.goal_mask[:] = goal
+    expert = PlayTableExpert(u, np.random.default_rng(seed), plan=plan)
+    for _ in range(steps):
+        if expert.finished():
+            break
+        td["action"] = torch.from_numpy(expert.act())[None]
+        td = env.step(td)["next"].clone()
+    return expert, u.conditions()[0], u.evaluate()
+
+
+@pytest.mark.parametrize("name", SUBTASKS)
+def test_each_subtask_check_fires_for_the_expert(env, name):
+    for seed in (0, 1):
+        expert, now, info = _run_expert(env, seed, [name])
+        assert expert.completed == [name]
+        assert now.tolist() == [s == name for s in SUBTASKS]  # its own condition only
+        assert bool(info[name]) and bool(info[f"{name}_now"])
+
+
+def test_no_subtask_fires_for_a_random_policy(env):
+    torch.manual_seed(0)
+    env.set_seed(5)
+    rollout = env.rollout(60, break_when_any_done=False)
+    assert rollout.batch_size == (1, 60)
+    info = env.unwrapped.evaluate()
+    assert not any(bool(info[name]) for name in SUBTASKS)  # latched: never held in 60 random steps
+
+
+def test_goal_success_and_latching(env):
+    # push A into its region, then stack C on it: with the goal {push_a, stack_c} the episode succeeds
+    goal = torch.tensor([True, False, True, False])
+    expert, now, info = _run_expert(env, 3, ["push_a", "stack_c"], goal=goal)
+    assert now[0] and now[2] and bool(info["success"])
+    expert, now, info = _run_expert(env, 3, ["push_a"], goal=goal)
+    assert now[0] and not bool(info["success"])
+    # the lamp stays lit once pressed, and the latched flag with it; a state set afterwards restarts the flags
+    u = env.unwrapped
+    env.set_seed(4)
+    env.reset()
+    start = u.get_state().clone()
+    expert, now, info = _run_expert(env, 4, ["press_button"])
+    assert bool(info["press_button"]) and bool(u.lamp_lit[0])
+    u.set_state(start)
+    assert not bool(u.lamp_lit[0]) and not bool(u.evaluate()["press_button"])
+
+
+def test_play_episodes_record_subtask_flags(tmp_path):
+    from torchrl_playbook.data.collect import collect
+    from torchrl_playbook.data.trajectories import read_metadata
+
+    out = tmp_path / "PlayTable-v1.h5"
+    collect("PlayTable-v1", 2, out, workers=1, seed=7)
+    meta = read_metadata(out)
+    with h5py.File(out) as f:
+        for ep in meta["episodes"]:
+            flags = f[f"traj_{ep['episode_id']}/subtasks"][()]
+            T = f[f"traj_{ep['episode_id']}/actions"].shape[0]
+            assert flags.shape == (T, len(SUBTASKS))
+            plan = ep["strategy"].split(">")
+            assert ep["completed"] == plan and 2 <= len(plan) <= 4
+            # every planned sub-task held at some step, none that was not planned ever did
+            ever = flags.any(0)
+            assert all(ever[SUBTASKS.index(s)] for s in plan)
+            assert not any(ever[i] for i, s in enumerate(SUBTASKS) if s not in plan)
+
+
+class _ExpertPolicy(TensorDictModuleBase):
+    """The scripted expert as a policy (it reads the simulator, so it can only stand in to test the plumbing)."""
+
+    in_keys, out_keys = ["observation", "goal"], ["action"]
+
+    def __init__(self, env, plan):
+        super().__init__()
+        self.env, self.plan, self.expert = env, plan, None
+
+    def forward(self, td):
+        if self.expert is None:
+            self.expert = PlayTableExpert(self.env.unwrapped, np.random.default_rng(0), plan=self.plan)
+        td["action"] = torch.from_numpy(self.expert.act())[None]
+        return td
+
+
+def test_scenario_is_reproduced_from_its_seed_and_evaluated():
+    env = scenario_env()
+    try:
+        seed = SCENARIO_SEED_BASE + 2 * 10**6
+        a, b = make_scenario(env, seed, 2), make_scenario(env, seed, 2)
+        assert a is not None and a.subtasks == b.subtasks and len(a.subtasks) == 2
+        assert torch.equal(a.goal, b.goal)
+        if "push_a" in a.subtasks and "stack_c" in a.subtasks:
+            assert a.subtasks.index("push_a") < a.subtasks.index("stack_c")
+        # the expert run from the scenario's initial state reaches the goal; standing still reaches nothing
+        done = run_scenario(_ExpertPolicy(env, a.subtasks), env, a, budget_per_subtask=80)
+        assert done["reached"] and all(done["done"].values()) and done["steps"] <= a.expert_steps + 1
+
+        class Still(TensorDictModuleBase):
+            in_keys, out_keys = ["observation"], ["action"]
+
+            def forward(self, td):
+                td["action"] = torch.zeros(1, 7)
+                return td
+
+        still = run_scenario(Still(), env, a, budget_per_subtask=5)
+        assert not still["reached"] and still["steps"] == 10 and not any(still["done"].values())
+        m = chain_metrics([done, still], 2)
+        assert m == dict(at_least_1=0.5, at_least_2=0.5, avg_length=1.0, scenarios=2)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_plan_recipe_smoke_and_resume(tmp_path):
+    """recipes/maniskill_plan.py end to end on the shipped play data (smoke sizes), then resumed unchanged."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(root / "recipes" / "maniskill_plan.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+           "--no-progress", "--threads", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for name in ("psi_greedy", "gcbc"):
+        summary = json.loads((run_dir / "eval" / f"{name}_k1.json").read_text())
+        assert summary["scenarios"] == 2 and len(summary["results"]) == 2
+        assert all(r["steps"] <= 10 for r in summary["results"])  # budget 10 per sub-task, k = 1
+    for ckpt in ("playbook", "psi", "gcbc"):
+        assert (run_dir / "checkpoints" / f"{ckpt}.pt").exists()
+    assert "| ≥ 1 of 1 done |" in out.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "resumed" in again.stderr
+    table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
+    assert table(again.stdout) == table(out.stdout)
