@@ -22,6 +22,8 @@ from torchrl_playbook.evaluation import EPISODE_SEED_BASE, EPISODE_SEED_STRIDE
 from torchrl_playbook.modules.playbook import PlaybookConfig
 from torchrl_playbook.objectives.playbook import PlaybookLossConfig
 from torchrl_playbook.objectives.psi import PsiConfig
+from torchrl_playbook.planning.beam import BeamConfig
+from torchrl_playbook.planning.delta import DeltaConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FILES = ("datasets/PushCube-v1.h5", "datasets/LiftPegUpright-v1.h5")
@@ -278,8 +280,28 @@ class ScenarioConfig:
             raise FieldError(self, "chains", f"each chain length must be in 1..4, got {self.chains}")
 
 
+@dataclass
+class DeltaTrainConfig:
+    """Delta, the trajectory transformer over state-play sequences (sec. 5.2, App. D)."""
+
+    model: Annotated[DeltaConfig, _Flat] = field(default_factory=DeltaConfig)
+    steps: int = 3000
+    """optimization steps"""
+    batch_size: int = 32
+    """sequences per batch"""
+    lr: float = 6e-4
+    """AdamW learning rate"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size")
+        check_range(self, "lr", 0, lo_open=True)
+
+
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
-SELECTORS = ("psi_greedy", "gcbc")
+SELECTORS = ("psi_greedy", "gcbc", "beam")
 
 
 @dataclass
@@ -290,9 +312,12 @@ class PlanConfig:
     playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
     psi: PsiTrainConfig = field(default_factory=PsiTrainConfig)
     gcbc: GCBCTrainConfig = field(default_factory=GCBCTrainConfig)
+    delta: DeltaTrainConfig = field(default_factory=DeltaTrainConfig)
+    beam: BeamConfig = field(default_factory=BeamConfig)
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
-    selectors: tuple[Literal[SELECTORS], ...] = SELECTORS  # type: ignore[valid-type]
-    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), gcbc (goal-conditioned play BC)"""
+    selectors: tuple[Literal[SELECTORS], ...] = ("psi_greedy", "gcbc")  # type: ignore[valid-type]
+    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), gcbc (goal-conditioned play BC), beam (beam
+    search with Delta and Psi)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
     seed: int = 0
@@ -309,7 +334,8 @@ class PlanConfig:
 PLAN_PRESETS = {
     "default": dict(),
     "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), psi=dict(steps=50, batch_size=32),
-                  gcbc=dict(steps=50, batch_size=32), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10),
+                  gcbc=dict(steps=50, batch_size=32), delta=dict(steps=20, batch_size=4),
+                  beam=dict(width=4, horizon=2), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10),
                   data=dict(max_episodes_per_file=30)),
 }
 

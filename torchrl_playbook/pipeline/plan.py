@@ -59,9 +59,10 @@ def train_gcbc(cfg: GCBCTrainConfig, state_play: StatePlayData, playbook: Playbo
 
 
 def selector_policy(playbook: Playbook, selector, spec, replan_every=None):
-    """Stage 3: the playbook acting with a goal-conditioned ``selector`` (:class:`~torchrl_playbook.planning.
-    PsiGreedy`, a goal-conditioned :class:`PlayBC`, or a module already under the selector contract)."""
-    module = selector.td_module() if isinstance(selector, (PsiGreedy, PlayBC)) else selector
+    """Stage 3: the playbook acting with a goal-conditioned ``selector``: a TensorDict module under the selector
+    contract, or anything with ``td_module()`` giving one (:class:`~torchrl_playbook.planning.PsiGreedy`,
+    :class:`~torchrl_playbook.planning.beam.BeamSearchPlanner`, a goal-conditioned :class:`PlayBC`)."""
+    module = selector if isinstance(selector, TensorDictModuleBase) else selector.td_module()
     return make_playbook_policy(playbook, module, spec=spec, replan_every=replan_every)
 
 
@@ -130,7 +131,7 @@ def gc_baseline_policy(baseline: Baseline, demos: Demonstrations, spec) -> GoalC
 
 # what each stage of recipes/maniskill_plan.py leaves in its run folder, and what a changed field makes stale
 PLAN_OUTPUTS = dict(playbook=("checkpoints/playbook.pt",), psi=("checkpoints/psi.pt",), gcbc=("checkpoints/gcbc.pt",),
-                    eval=("eval",))
+                    delta=("checkpoints/delta.pt",), eval=("eval",))
 
 
 def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
@@ -143,7 +144,7 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
         head = f.split(".")[0]
         if head in ("playbook", "data", "seed", "run"):
             stale |= set(PLAN_OUTPUTS)
-        elif head in ("psi", "gcbc"):
+        elif head in ("psi", "gcbc", "delta"):
             stale.add(head)
     removed = []
     for stage in stale:
@@ -152,3 +153,26 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
                 shutil.rmtree(path) if path.is_dir() else path.unlink()
                 removed.append(path)
     return removed
+
+
+def train_delta(cfg, state_play: StatePlayData, run: Run):
+    """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (``checkpoints/delta.pt``);
+    the discretizer is fitted on every stored window state. Returned in eval mode."""
+    from torchrl_playbook.planning.delta import Delta
+
+    L = cfg.model.transitions
+    states = state_play.storage[: state_play.num_windows]["observation"]
+    delta = Delta.fit(states, state_play.num_plays, cfg.model)
+    rb = state_play.sequence_buffer(L, cfg.batch_size)
+
+    def loss_fn(batch):
+        batch = batch.reshape(-1, L)
+        from tensordict import TensorDict
+
+        return TensorDict(loss_nll=delta.loss(batch["observation"], batch["play_index"]))
+
+    trainer = OfflineTrainer("delta", delta, loss_fn, torch.optim.AdamW(delta.gpt.parameters(), cfg.lr, weight_decay=0.1),
+                             rb.sample, cfg.steps, checkpoint=run.dir / "checkpoints" / "delta.pt", logger=run.logger,
+                             progress=run.progress, checkpoint_every=max(1, min(500, cfg.steps // 10)))
+    trainer.run()
+    return delta.eval()

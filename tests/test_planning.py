@@ -1,0 +1,120 @@
+"""Delta (the trajectory transformer over plays) and beam search."""
+import itertools
+
+import torch
+
+from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer
+
+
+def test_quantile_bins_hold_equal_counts_and_decode_inside_their_bin():
+    torch.manual_seed(0)
+    x = torch.cat([torch.randn(4000, 1), torch.rand(4000, 1) ** 3], 1)
+    disc = QuantileDiscretizer(x, bins=10)
+    tok = disc.encode(x)
+    for d in range(2):
+        counts = torch.bincount(tok[:, d], minlength=10)
+        assert (counts - 400).abs().max() <= 2
+    back = disc.decode(tok)
+    for d in range(2):  # a decoded value lies within the range of its bin's members
+        for b in range(10):
+            members = x[tok[:, d] == b, d]
+            assert members.min() - 1e-6 <= back[tok[:, d] == b, d][0] <= members.max() + 1e-6
+
+
+def _delta(obs_dim=3, plays=4, transitions=3, seed=0):
+    torch.manual_seed(seed)
+    states = torch.rand(500, obs_dim)
+    return Delta.fit(states, plays, DeltaConfig(layers=2, heads=2, embed=32, bins=8, transitions=transitions))
+
+
+def test_kv_cache_gives_the_logits_of_full_recomputation():
+    delta = _delta().eval()
+    states, plays = torch.rand(5, 3, 3), torch.randint(0, 4, (5, 3))
+    tok = delta.sequence_tokens(states, plays)
+    full, _ = delta.gpt(tok)
+    logits, cache = delta.gpt(tok[:, :4])  # a prefix, then one token at a time
+    steps = [logits]
+    for t in range(4, tok.shape[1]):
+        logits, cache = delta.gpt(tok[:, t:t + 1], cache)
+        steps.append(logits)
+    assert torch.allclose(torch.cat(steps, 1), full, atol=1e-5)
+    # and the sampling API walks the same positions: the play logits after a state equal the full pass's
+    play_logits, cache = delta.start(tok[:, :3])
+    ref = delta._masked(full[:, 2:3], 3)[:, 0]
+    assert torch.allclose(play_logits, ref, atol=1e-5)
+    assert torch.isinf(play_logits[:, : 3 * 8]).all()  # only play ids after a state
+
+
+def test_delta_overfits_a_tiny_sequence_set():
+    delta = _delta()
+    states = torch.rand(4, 3, 3)
+    plays = torch.tensor([[0, 1, 2], [3, 2, 1], [1, 1, 0], [2, 0, 3]])
+    opt = torch.optim.Adam(delta.gpt.parameters(), 3e-3)
+    first = float(delta.loss(states, plays).detach())
+    for _ in range(300):
+        loss = delta.loss(states, plays)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss.detach()) < 0.05 < first
+    # greedy decoding from each sequence's first state and play reproduces its next state's tokens
+    delta.eval()
+    tok = delta.sequence_tokens(states, plays)
+    logits, cache = delta.start(tok[:, :3])
+    assert torch.equal(logits.argmax(-1), tok[:, 3])
+    logits, cache = delta.step(tok[:, 3], cache, 3)
+    assert torch.equal(logits.argmax(-1), tok[:, 4])
+
+
+class _ToyDelta:
+    """A deterministic stand-in with Delta's sampling interface: a 1-D state on a grid of 16 cells, and play p
+    moves it by MOVES[p] cells (every sequence of plays can be enumerated)."""
+
+    MOVES = torch.tensor([-1, 1, 3])
+    num_plays, obs_dim = 3, 1
+
+    def max_transitions(self):
+        return 10
+
+    def state_tokens(self, s):
+        return s.round().long().clamp(0, 15)
+
+    def decode_state(self, tok):
+        return tok.float()
+
+    def play_token(self, play):
+        return play
+
+    def _play_logits(self, n):
+        return torch.zeros(n, self.num_plays)  # uniform over plays
+
+    def start(self, tokens):
+        return self._play_logits(len(tokens)), [(tokens[:, -1:].float(), tokens[:, -1:].float())]
+
+    def step(self, token, cache, position):
+        return token, [(cache[0][0], token[:, None].float())]  # remember the play
+
+    def sample_state(self, play, cache, position, generator=None):
+        state = (cache[0][0][:, 0].long() + self.MOVES[play]).clamp(0, 15)
+        return state[:, None], self._play_logits(len(state)), [(state[:, None].float(), state[:, None].float())]
+
+
+def test_beam_search_returns_the_best_enumerable_sequence():
+    toy = _ToyDelta()
+    goal = torch.tensor([9.0])
+    q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731  Q(s, g, p): distance after play p
+    planner = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, score="last"))
+    start = torch.tensor([2.0])
+    first, plays, states = planner.plan(start, goal)
+    # brute force: the sequence whose last state is nearest the goal (by the same score)
+    best = max(itertools.product(range(3), repeat=3),
+               key=lambda seq: float(q(torch.tensor([[min(15, max(0, 2 + sum(int(toy.MOVES[p]) for p in seq)))]]).float(),
+                                       goal[None]).max()))
+    end = lambda seq: float(2 + sum(int(toy.MOVES[p]) for p in seq))  # noqa: E731
+    assert float(q(states[-1:], goal[None]).max()) == float(q(torch.tensor([[end(best)]]), goal[None]).max())
+    assert states[0].item() == 2.0 and states.shape == (4, 1) and len(plays) == 3
+    assert states[-1].item() == end(plays.tolist())
+    # with one beam and one play per expansion the search is a single random rollout, not a search
+    narrow = BeamSearchPlanner(toy, q, BeamConfig(width=1, expansion=1, horizon=3))
+    assert len(narrow.plan(start, goal)[1]) == 3

@@ -1,0 +1,110 @@
+"""Beam search over plays (sec. 5.2, App. D.1): imagine state-play futures with Delta, score them with Psi,
+execute the first play of the best one.
+
+From the current state, every beam samples ``expansion`` plays from Delta, then Delta samples the next state of
+each candidate; candidates are scored by Psi at their newest state and the best ``width`` are kept; after
+``horizon`` plays the best sequence's first play is returned. All beams run as one batch through the
+transformer, with its key-value cache reordered as beams are pruned. Scores (``score``):
+
+* ``"last"``: max over plays of Q(s_last, g, .) at the last imagined state (the paper's text: the distance between
+  a plan's last state and the goal);
+* ``"max"``: the best such value along the imagined sequence;
+* ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code).
+
+Context: the current state only (a longer context needs the history of earlier windows in the tensordict).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_playbook.checks import positive, run_checks
+from torchrl_playbook.modules.policy import PLAY_INDEX
+from torchrl_playbook.planning.delta import Delta, reorder_cache
+
+
+@dataclass
+class BeamConfig:
+    """Beam search settings (App. D.1: 64 beams, 8 plays ahead in the paper; the issue's 5 here)."""
+
+    width: int = 64
+    expansion: int = 2
+    horizon: int = 5
+    """plays imagined ahead"""
+    score: Literal["last", "max", "first"] = "last"
+    """how a sequence is scored by Psi (module docstring)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "width", "expansion", "horizon")
+
+
+class BeamSearchPlanner(nn.Module):
+    """A play selector (``observation``, ``goal`` -> ``play_index``) planning with ``delta`` and ``q_values``.
+
+    ``q_values(states [B, D], goals [B, D]) -> [B, N]`` is Psi's Q (:meth:`PsiGreedy.q_values`).
+    """
+
+    def __init__(self, delta: Delta, q_values, cfg: Optional[BeamConfig] = None, generator=None):
+        super().__init__()
+        self.delta, self.q_values, self.cfg, self.generator = delta, q_values, cfg or BeamConfig(), generator
+        if self.cfg.horizon + 1 > delta.max_transitions():
+            raise ValueError(f"a horizon of {self.cfg.horizon} plays needs {self.cfg.horizon + 1} transitions; Delta "
+                             f"attends to {delta.max_transitions()}")
+
+    @torch.no_grad()
+    def plan(self, state: torch.Tensor, goal: torch.Tensor) -> tuple[int, torch.Tensor, torch.Tensor]:
+        """Plan from one state [D] toward one goal [D]; returns the first play, the best sequence's plays [P] and
+        its imagined states [P + 1, D]."""
+        cfg, delta, D = self.cfg, self.delta, self.delta.obs_dim
+        tokens = delta.state_tokens(state[None])
+        logits, cache = delta.start(tokens)
+        pos = D  # position of the next token (a play)
+        states = state[None, None]  # [beams, t, D]
+        plays = torch.zeros(1, 0, dtype=torch.long)
+        best_along = torch.full((1,), -float("inf"))
+        first_score = None
+        for p in range(cfg.horizon):
+            beams = logits.shape[0]
+            probs = torch.softmax(logits, -1)[:, -delta.num_plays:]  # the play ids are the last ones
+            k = min(cfg.expansion, delta.num_plays)
+            chosen = torch.multinomial(probs, k, replacement=False, generator=self.generator)  # [beams, k]
+            parent = torch.arange(beams).repeat_interleave(k)
+            play = chosen.reshape(-1)
+            cache = reorder_cache(cache, parent)
+            plays = torch.cat([plays[parent], play[:, None]], 1)
+            states, best_along = states[parent], best_along[parent]
+            if p == 0:
+                q0 = self.q_values(state[None].expand(len(play), D), goal[None].expand(len(play), D))
+                first_score = q0.gather(1, play[:, None])[:, 0]
+            elif first_score is not None:
+                first_score = first_score[parent]
+            logits, cache = delta.step(delta.play_token(play), cache, pos)
+            tok, logits, cache = delta.sample_state(logits, cache, pos + 1, self.generator)
+            pos += 1 + D
+            new_state = delta.decode_state(tok)
+            states = torch.cat([states, new_state[:, None]], 1)
+            value = self.q_values(new_state, goal[None].expand(len(new_state), D)).max(-1).values
+            best_along = torch.maximum(best_along, value)
+            score = {"last": value, "max": best_along, "first": first_score}[cfg.score]
+            keep = torch.topk(score, min(cfg.width, len(score))).indices
+            cache, logits = reorder_cache(cache, keep), logits[keep]
+            plays, states, best_along, first_score = plays[keep], states[keep], best_along[keep], first_score[keep]
+            final = score[keep]
+        best = int(final.argmax())
+        return int(plays[best, 0]), plays[best], states[best]
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        flat_obs, flat_goal = observation.reshape(-1, observation.shape[-1]), goal.reshape(-1, goal.shape[-1])
+        out = [self.plan(o[: self.delta.obs_dim], g[: self.delta.obs_dim])[0] for o, g in zip(flat_obs, flat_goal)]
+        return torch.tensor(out, dtype=torch.long, device=observation.device).reshape(observation.shape[:-1])
+
+    def td_module(self) -> TensorDictModule:
+        """``observation``, ``goal`` -> ``play_index``."""
+        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])

@@ -1,0 +1,229 @@
+"""Delta (sec. 5.2, App. D): a trajectory transformer over state-play sequences, for planning with plays.
+
+A state-play sequence (s_0, play_0, s_1, play_1, ...) is taken every H steps from the converted buffer. Each
+state dimension is discretized into equal-count bins (:class:`QuantileDiscretizer`, the trajectory
+transformer's discretizer) and the play is one token of its own, so a transition is ``D + 1`` tokens; token ids
+are offset per position (dimension d uses ids ``d * bins ..``, plays the last ``num_plays`` ids) and the logits
+of a position are restricted to its own ids. The model is a small GPT (:class:`GPT`, nanoGPT's layout:
+pre-norm blocks, causal self-attention, learned positions) with a key-value cache, so that imagined futures are
+sampled one token at a time for a whole batch of sequences at once (:meth:`Delta.sample_state`,
+:meth:`Delta.play_logits`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from torchrl_playbook.checks import positive, run_checks
+
+
+@dataclass
+class DeltaConfig:
+    """Delta's size (Table 12 of the paper: 4 layers, 4 heads, 128 embedding) and discretization."""
+
+    layers: int = 4
+    heads: int = 4
+    embed: int = 128
+    bins: int = 100
+    """bins per state dimension"""
+    transitions: int = 7
+    """transitions per training sequence, and the most the model attends to (context + planning horizon)"""
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "layers", "heads", "embed", "bins", "transitions")
+
+
+class QuantileDiscretizer(nn.Module):
+    """Equal-count bins per dimension, fitted on data [N, D]; decodes a bin to the mean of its training values."""
+
+    def __init__(self, data: torch.Tensor, bins: int):
+        super().__init__()
+        data = data.float()
+        q = torch.linspace(0, 1, bins + 1)
+        edges = torch.quantile(data, q, dim=0).T.contiguous()  # [D, bins + 1]
+        self.bins = bins
+        self.register_buffer("inner", edges[:, 1:-1].contiguous())  # [D, bins - 1]
+        tokens = self._bucket(data)
+        sums = torch.zeros(data.shape[1], bins).scatter_add_(1, tokens.T, data.T)
+        counts = torch.zeros(data.shape[1], bins).scatter_add_(1, tokens.T, torch.ones_like(data.T))
+        mid = 0.5 * (edges[:, 1:] + edges[:, :-1])
+        self.register_buffer("centres", torch.where(counts > 0, sums / counts.clamp_min(1), mid))
+
+    def _bucket(self, x: torch.Tensor) -> torch.Tensor:
+        flat = x.reshape(-1, x.shape[-1]).T.contiguous()  # [D, M]
+        return torch.searchsorted(self.inner, flat, right=True).T.reshape(x.shape)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., D] floats -> [..., D] bin indices in 0..bins-1."""
+        return self._bucket(x.float())
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """[..., D] bin indices -> [..., D] floats."""
+        d = torch.arange(tokens.shape[-1], device=tokens.device).expand_as(tokens)
+        return self.centres[d, tokens]
+
+
+class _Block(nn.Module):
+    def __init__(self, embed: int, heads: int, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.ln1, self.ln2 = nn.LayerNorm(embed), nn.LayerNorm(embed)
+        self.qkv = nn.Linear(embed, 3 * embed)
+        self.proj = nn.Linear(embed, embed)
+        self.mlp = nn.Sequential(nn.Linear(embed, 4 * embed), nn.GELU(), nn.Linear(4 * embed, embed))
+        self.dropout = dropout
+
+    def forward(self, x: torch.Tensor, cache: Optional[tuple] = None) -> tuple[torch.Tensor, tuple]:
+        B, T, C = x.shape
+        q, k, v = self.qkv(self.ln1(x)).split(C, dim=2)
+        shape = lambda t: t.view(B, T, self.heads, C // self.heads).transpose(1, 2)  # noqa: E731
+        q, k, v = shape(q), shape(k), shape(v)
+        if cache is not None:
+            k, v = torch.cat([cache[0], k], 2), torch.cat([cache[1], v], 2)
+        past = k.shape[2] - T
+        if past == 0:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0)
+        else:  # new queries see every cached key and the new keys up to their own position
+            mask = torch.ones(T, past + T, dtype=torch.bool, device=x.device).tril(past)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        x = x + self.proj(y.transpose(1, 2).reshape(B, T, C))
+        return x + self.mlp(self.ln2(x)), (k, v)
+
+
+class GPT(nn.Module):
+    """A causal transformer over token ids, with an optional key-value cache (a list of per-layer (k, v))."""
+
+    def __init__(self, vocab: int, block: int, cfg: DeltaConfig):
+        super().__init__()
+        self.block = block
+        self.tok = nn.Embedding(vocab, cfg.embed)
+        self.pos = nn.Embedding(block, cfg.embed)
+        self.blocks = nn.ModuleList(_Block(cfg.embed, cfg.heads, cfg.dropout) for _ in range(cfg.layers))
+        self.ln = nn.LayerNorm(cfg.embed)
+        self.head = nn.Linear(cfg.embed, vocab, bias=False)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, 0.0, 0.02)
+            if isinstance(m, nn.Linear) and m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    def forward(self, idx: torch.Tensor, cache: Optional[list] = None) -> tuple[torch.Tensor, list]:
+        past = 0 if cache is None else cache[0][0].shape[2]
+        T = idx.shape[1]
+        if past + T > self.block:
+            raise ValueError(f"sequence of {past + T} tokens exceeds the model's block of {self.block}")
+        x = self.tok(idx) + self.pos(torch.arange(past, past + T, device=idx.device))
+        new = []
+        for i, blk in enumerate(self.blocks):
+            x, kv = blk(x, None if cache is None else cache[i])
+            new.append(kv)
+        return self.head(self.ln(x)), new
+
+
+def reorder_cache(cache: list, index: torch.Tensor) -> list:
+    """The cache of the sequences ``index`` (beam pruning and expansion)."""
+    return [(k[index], v[index]) for k, v in cache]
+
+
+class Delta(nn.Module):
+    """Delta: the discretizer and the GPT over (state tokens, play token) transitions."""
+
+    def __init__(self, discretizer: QuantileDiscretizer, num_plays: int, cfg: Optional[DeltaConfig] = None):
+        super().__init__()
+        cfg = cfg or DeltaConfig()
+        self.cfg, self.discretizer, self.num_plays = cfg, discretizer, num_plays
+        self.obs_dim = discretizer.inner.shape[0]
+        self.stride = self.obs_dim + 1  # tokens per transition
+        self.vocab = self.obs_dim * cfg.bins + num_plays
+        self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg)
+        # the ids each position may take: dimension d -> [d * bins, (d + 1) * bins), the play -> the last ids
+        allowed = torch.zeros(self.stride, self.vocab, dtype=torch.bool)
+        for d in range(self.obs_dim):
+            allowed[d, d * cfg.bins:(d + 1) * cfg.bins] = True
+        allowed[self.obs_dim, self.obs_dim * cfg.bins:] = True
+        self.register_buffer("allowed", allowed)
+
+    @classmethod
+    def fit(cls, states: torch.Tensor, num_plays: int, cfg: Optional[DeltaConfig] = None) -> "Delta":
+        cfg = cfg or DeltaConfig()
+        return cls(QuantileDiscretizer(states, cfg.bins), num_plays, cfg)
+
+    # -- tokens ---------------------------------------------------------------------------------------------
+    def state_tokens(self, states: torch.Tensor) -> torch.Tensor:
+        """[..., D] -> [..., D] token ids."""
+        offsets = torch.arange(self.obs_dim, device=states.device) * self.cfg.bins
+        return self.discretizer.encode(states) + offsets
+
+    def play_token(self, play: torch.Tensor) -> torch.Tensor:
+        return play.long() + self.obs_dim * self.cfg.bins
+
+    def decode_state(self, tokens: torch.Tensor) -> torch.Tensor:
+        offsets = torch.arange(self.obs_dim, device=tokens.device) * self.cfg.bins
+        return self.discretizer.decode(tokens - offsets)
+
+    def sequence_tokens(self, states: torch.Tensor, plays: torch.Tensor) -> torch.Tensor:
+        """[B, L, D] states, [B, L] plays -> [B, L * (D + 1)] ids."""
+        tok = torch.cat([self.state_tokens(states), self.play_token(plays).unsqueeze(-1)], -1)
+        return tok.reshape(tok.shape[0], -1)
+
+    def _masked(self, logits: torch.Tensor, start: int) -> torch.Tensor:
+        """Logits of positions start, start + 1, ... restricted to each position's ids."""
+        pos = (torch.arange(logits.shape[1], device=logits.device) + start) % self.stride
+        return logits.masked_fill(~self.allowed[pos], float("-inf"))
+
+    # -- training -------------------------------------------------------------------------------------------
+    def loss(self, states: torch.Tensor, plays: torch.Tensor) -> torch.Tensor:
+        """Next-token cross-entropy of the sequences ([B, L, D], [B, L])."""
+        tok = self.sequence_tokens(states, plays)
+        logits, _ = self.gpt(tok[:, :-1])
+        logits = self._masked(logits, 1)
+        return F.cross_entropy(logits.reshape(-1, self.vocab), tok[:, 1:].reshape(-1))
+
+    # -- sampling -------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def start(self, tokens: torch.Tensor) -> tuple[torch.Tensor, list]:
+        """Run a prefix [B, T] that ends with a state's tokens; returns the logits of the next (play) token and the
+        cache."""
+        logits, cache = self.gpt(tokens)
+        return self._masked(logits[:, -1:], tokens.shape[1])[:, 0], cache
+
+    @torch.no_grad()
+    def step(self, token: torch.Tensor, cache: list, position: int) -> tuple[torch.Tensor, list]:
+        """Feed one token [B] at sequence ``position``; the logits of the token after it, and the cache."""
+        logits, cache = self.gpt(token[:, None], cache)
+        return self._masked(logits, position + 1)[:, 0], cache
+
+    @torch.no_grad()
+    def sample_state(self, logits: torch.Tensor, cache: list, position: int, generator=None
+                     ) -> tuple[torch.Tensor, torch.Tensor, list]:
+        """Sample the D tokens of the next state, starting from ``logits`` (those after a play token at
+        ``position - 1``); returns the state's token ids [B, D], the logits of the play after it and the cache."""
+        out = []
+        for d in range(self.obs_dim):
+            probs = torch.softmax(logits, -1)
+            tok = torch.multinomial(probs, 1, generator=generator)[:, 0]
+            out.append(tok)
+            logits, cache = self.step(tok, cache, position + d)
+        return torch.stack(out, -1), logits, cache
+
+    def tokens_per_transition(self) -> int:
+        return self.stride
+
+    def max_transitions(self) -> int:
+        return self.cfg.transitions
+
+
+def perplexity(delta: Delta, states: torch.Tensor, plays: torch.Tensor) -> float:
+    return math.exp(float(delta.loss(states, plays)))
