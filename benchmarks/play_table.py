@@ -28,9 +28,10 @@ from torchrl_playbook.io import read_json
 from torchrl_playbook.pipeline import build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline
 from torchrl_playbook.planning import chain_table, evaluate_scenarios, make_scenarios
 
-PLAYBOOK_METHODS = ("psi_greedy", "gcbc")
+PLAYBOOK_METHODS = ("psi_greedy", "gcbc", "beam", "mcts")
 BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql"}
-LABELS = dict(psi_greedy="Playbook (Psi-greedy)", gcbc="Playbook+GCBC", gc_bc="GCBC", gc_iql="GC-IQL",
+LABELS = dict(psi_greedy="Playbook (Psi-greedy)", gcbc="Playbook+GCBC", beam="Playbook (beam)",
+              mcts="Playbook (MCTS)", gc_bc="GCBC", gc_iql="GC-IQL",
               gc_cql="GC-CQL")
 
 
@@ -41,7 +42,7 @@ class Table2Config:
     seeds: tuple[int, ...] = (0, 1, 2)
     """training seeds"""
     methods: tuple[str, ...] = PLAYBOOK_METHODS + tuple(BASELINES)
-    """columns: psi_greedy, gcbc (Playbook), gc_bc, gc_iql, gc_cql (raw actions)"""
+    """columns: psi_greedy, gcbc, beam, mcts (Playbook), gc_bc, gc_iql, gc_cql (raw actions)"""
     out: str = "results/play_table"
     """output folder"""
     threads: int | None = None

@@ -1,11 +1,11 @@
 """Goal-conditioned play selection on PlayTable-v1 (sec. 5.1, 6.2): train a playbook on play data, convert it,
-train Psi (TorchRL's DiscreteIQLLoss over plays), Playbook+GCBC and (for beam search) Delta, and evaluate the
-selectors on sub-task chains.
+train Psi (TorchRL's DiscreteIQLLoss over plays), Playbook+GCBC and (for the planners, beam search and MCTS) Delta,
+and evaluate the selectors on sub-task chains.
 
     python recipes/maniskill_plan.py                        # shipped datasets/PlayTable-v1.h5, chains of 2 and 3
     python recipes/maniskill_plan.py --preset smoke         # a minute, end to end
     python recipes/maniskill_plan.py --selectors psi_greedy --scenarios.chains 1 2 3 --scenarios.scenarios 200
-    python recipes/maniskill_plan.py --selectors psi_greedy gcbc beam     # and beam search with Delta
+    python recipes/maniskill_plan.py --selectors psi_greedy gcbc beam mcts   # and the planners with Delta
 
 Everything lands in the run folder (``torchrl_playbook.pipeline.run``): started again with the same ``--run-dir``
 it resumes every stage and refuses a changed config unless ``--force``. Scenarios are described in
@@ -26,6 +26,7 @@ from torchrl_playbook.pipeline import (
 )
 from torchrl_playbook.pipeline.plan import train_delta
 from torchrl_playbook.planning.beam import BeamSearchPlanner
+from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
 from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs
 from torchrl_playbook.planning import PsiGreedy, chain_table, evaluate_scenarios, make_scenarios
 
@@ -41,7 +42,7 @@ def main(cfg: PlanConfig) -> dict:
     with run.stage("convert"):
         state_play = convert(playbook, demos, run)
     selectors = {}
-    if {"psi_greedy", "beam"} & set(cfg.selectors):
+    if {"psi_greedy", "beam", "mcts"} & set(cfg.selectors):
         with run.stage("psi"):
             greedy = PsiGreedy(train_psi(cfg.psi, state_play, playbook, run))
         if "psi_greedy" in cfg.selectors:
@@ -49,10 +50,13 @@ def main(cfg: PlanConfig) -> dict:
     if "gcbc" in cfg.selectors:
         with run.stage("gcbc"):
             selectors["gcbc"] = train_gcbc(cfg.gcbc, state_play, playbook, run)
-    if "beam" in cfg.selectors:
+    if {"beam", "mcts"} & set(cfg.selectors):
         with run.stage("delta"):
             delta = train_delta(cfg.delta, state_play, run)
-        selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam)
+        if "beam" in cfg.selectors:
+            selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam)
+        if "mcts" in cfg.selectors:
+            selectors["mcts"] = MCTSPlanner([PlanningSet(delta, greedy.q_values)], cfg.mcts)
     cache = Path(cfg.scenarios.cache_dir or run.dir / "scenarios")
     with run.stage("scenarios"):
         sets = {k: make_scenarios(k, cfg.scenarios.scenarios, path=cache / f"k{k}_n{cfg.scenarios.scenarios}.pt",

@@ -118,3 +118,95 @@ def test_beam_search_returns_the_best_enumerable_sequence():
     # with one beam and one play per expansion the search is a single random rollout, not a search
     narrow = BeamSearchPlanner(toy, q, BeamConfig(width=1, expansion=1, horizon=3))
     assert len(narrow.plan(start, goal)[1]) == 3
+
+
+class _GridDelta:
+    """A deterministic 2-D stand-in with Delta's interface: play p moves the state by MOVES[p] on a 0..5 grid."""
+
+    obs_dim = 2
+
+    def __init__(self, moves):
+        self.moves = torch.tensor(moves, dtype=torch.long)
+        self.num_plays = len(moves)
+
+    def state_tokens(self, s):
+        return s.round().long()
+
+    def decode_state(self, tok):
+        return tok.float()
+
+    def play_token(self, play):
+        return play
+
+    def start(self, tokens):
+        return torch.zeros(len(tokens), self.num_plays), {"state": tokens}
+
+    def step(self, token, cache, position):
+        return token, dict(cache, play=token)
+
+    def sample_state(self, logits, cache, position, generator=None):
+        state = (cache["state"] + self.moves[cache["play"]]).clamp(0, 5)
+        return state, torch.zeros(len(state), self.num_plays), {"state": state}
+
+
+def test_mcts_mixes_two_planning_sets_when_only_the_mix_reaches_the_goal():
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+    goal = torch.tensor([2.0, 1.0])
+    dist = lambda s, g: -(s - g).abs().sum(-1, keepdim=True)  # noqa: E731  the value of being at s
+    along_x = _GridDelta([[1, 0], [2, 0]])  # set 0: plays 0, 1 move along x
+    along_y = _GridDelta([[0, 1], [0, 2]])  # set 1: plays 2, 3 (offset 2) move along y
+    # Psi_i: Q(s, g, play) = the value after the set's own play
+    q_x = lambda s, g: torch.cat([dist(s + m.float(), g) for m in along_x.moves], -1)  # noqa: E731
+    q_y = lambda s, g: torch.cat([dist(s + m.float(), g) for m in along_y.moves], -1)  # noqa: E731
+    start = torch.tensor([0.0, 0.0])
+    both = MCTSPlanner([PlanningSet(along_x, q_x, 0), PlanningSet(along_y, q_y, 2)], MCTSConfig(iterations=40, depth=3))
+    steps, states = both.plan(start, goal)
+    reached = [bool((s == goal).all()) for s in states]
+    assert any(reached), (steps, states)
+    used = {i for i, _ in steps[: reached.index(True)]}
+    assert used == {0, 1}  # the plan to the goal takes plays of both sets
+    assert int(both(start[None], goal[None])) in (0, 1, 2, 3)
+    only_x = MCTSPlanner([PlanningSet(along_x, q_x, 0)], MCTSConfig(iterations=40, depth=3))
+    _, states = only_x.plan(start, goal)
+    assert not any(bool((s == goal).all()) for s in states)  # one set alone cannot reach it
+
+
+def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
+    """Psi-greedy, Playbook+GCBC, beam search and MCTS (small untrained models) act in PlayTable-v1 through a
+    SyncDataCollector, the goal supplied by SetGoal; each holds its play for H steps."""
+    try:  # torchrl >= 0.11 names it Collector
+        from torchrl.collectors import Collector as SyncDataCollector
+    except ImportError:
+        from torchrl.collectors import SyncDataCollector
+    from torchrl.envs import Compose, TransformedEnv
+
+    from torchrl_playbook.envs import ManiSkillEnv
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.modules.policy import PlayBC
+    from torchrl_playbook.objectives.psi import Psi, PsiConfig
+    from torchrl_playbook.pipeline import selector_policy
+    from torchrl_playbook.planning import PsiGreedy, SetGoal
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+    torch.manual_seed(0)
+    base = ManiSkillEnv("PlayTable-v1", max_episode_steps=8)
+    D, H, N = base.obs_dim, 3, 4
+    pb = Playbook(PlaybookConfig(obs_dim=D, action_dim=7, horizon=H, num_plays=N, num_primitives=2)).eval()
+    greedy = PsiGreedy(Psi(D, N, PsiConfig(hidden=16, depth=1)).eval())
+    delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=3)).eval()
+    selectors = dict(psi_greedy=greedy, gcbc=PlayBC(D, N, goal_dim=D, hidden=16).eval(),
+                     beam=BeamSearchPlanner(delta, greedy.q_values, BeamConfig(width=4, expansion=2, horizon=2)),
+                     mcts=MCTSPlanner([PlanningSet(delta, greedy.q_values)], MCTSConfig(iterations=3, depth=2)))
+    goal = torch.zeros(D)
+    base.close()
+    for name, selector in selectors.items():
+        base = ManiSkillEnv("PlayTable-v1", max_episode_steps=8)  # a collector closes its env when shut down
+        policy = selector_policy(pb, selector, base.action_spec)
+        env = TransformedEnv(base, Compose(SetGoal(goal), policy.make_tensordict_primer()))
+        collector = SyncDataCollector(env, policy, frames_per_batch=8, total_frames=8)
+        batch = next(iter(collector)).reshape(-1)
+        collector.shutdown()
+        assert batch["action"].shape == (8, 7) and torch.equal(batch["goal"], goal.expand(8, D)), name
+        plays = batch["play_index"]
+        assert (plays[:3] == plays[0]).all() and (plays[3:6] == plays[3]).all(), (name, plays)

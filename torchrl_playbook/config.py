@@ -24,6 +24,7 @@ from torchrl_playbook.objectives.playbook import PlaybookLossConfig
 from torchrl_playbook.objectives.psi import PsiConfig
 from torchrl_playbook.planning.beam import BeamConfig
 from torchrl_playbook.planning.delta import DeltaConfig
+from torchrl_playbook.planning.mcts import MCTSConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FILES = ("datasets/PushCube-v1.h5", "datasets/LiftPegUpright-v1.h5")
@@ -301,7 +302,7 @@ class DeltaTrainConfig:
 
 
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
-SELECTORS = ("psi_greedy", "gcbc", "beam")
+SELECTORS = ("psi_greedy", "gcbc", "beam", "mcts")
 
 
 @dataclass
@@ -314,10 +315,11 @@ class PlanConfig:
     gcbc: GCBCTrainConfig = field(default_factory=GCBCTrainConfig)
     delta: DeltaTrainConfig = field(default_factory=DeltaTrainConfig)
     beam: BeamConfig = field(default_factory=BeamConfig)
+    mcts: MCTSConfig = field(default_factory=MCTSConfig)
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     selectors: tuple[Literal[SELECTORS], ...] = ("psi_greedy", "gcbc")  # type: ignore[valid-type]
     """play selectors to evaluate: psi_greedy (argmax of Psi's Q), gcbc (goal-conditioned play BC), beam (beam
-    search with Delta and Psi)"""
+    search with Delta and Psi), mcts (MCTS with the one planning set {Delta, Psi})"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
     seed: int = 0
@@ -335,7 +337,7 @@ PLAN_PRESETS = {
     "default": dict(),
     "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), psi=dict(steps=50, batch_size=32),
                   gcbc=dict(steps=50, batch_size=32), delta=dict(steps=20, batch_size=4),
-                  beam=dict(width=4, horizon=2), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10),
+                  beam=dict(width=4, horizon=2), mcts=dict(iterations=3, depth=2), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10),
                   data=dict(max_episodes_per_file=30)),
 }
 

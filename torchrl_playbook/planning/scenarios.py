@@ -25,7 +25,8 @@ from typing import Callable, Optional
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from torchrl.data import Unbounded
+from torchrl.envs import Transform
 from torchrl.envs.utils import step_mdp
 
 from torchrl_playbook.io import atomic_save, read_json, write_json
@@ -216,3 +217,27 @@ def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
     seeds = sorted({len(summaries[m]) for m in methods})
     lines.append(f"\n{'/'.join(map(str, n))} scenarios per seed, {'/'.join(map(str, seeds))} training seed(s)")
     return "\n".join(lines)
+
+
+class SetGoal(Transform):
+    """A TorchRL transform that puts a fixed ``goal`` observation beside every ``observation`` (at reset and after
+    every step), so that goal-conditioned policies and planners run in any TorchRL env and collector."""
+
+    def __init__(self, goal: torch.Tensor):
+        super().__init__(in_keys=[], out_keys=["goal"])
+        self.register_buffer("goal", goal.float())
+
+    def _with_goal(self, td):
+        td.set("goal", self.goal.expand(*td.batch_size, self.goal.shape[-1]).to(td.device))
+        return td
+
+    def _call(self, tensordict):
+        return self._with_goal(tensordict)
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._with_goal(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        shape = (*observation_spec.shape, self.goal.shape[-1])
+        observation_spec["goal"] = Unbounded(shape=shape, dtype=torch.float32, device=observation_spec.device)
+        return observation_spec

@@ -1,0 +1,159 @@
+"""MCTS over one or more planning sets {Delta_i, Psi_i} (sec. 5.2, App. E): mixed play plans for an extended
+playbook.
+
+Each tree search walks from the root: at every node it picks a planning set (the least tried first, then by UCB
+on the mean value below it), then a play of that set by PUCT with Delta_i's play probabilities at the node's
+state as the prior; an unexpanded (set, play) is expanded by sampling the next state from Delta_i, and the
+walk stops there or at ``depth``. The leaf's value is Psi_i's distance to the goal, max over plays of
+Q_i(s_leaf, g, .), backed up along the path. After ``iterations`` searches the plan follows, from the root, the
+child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
+from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_playbook.checks import positive, run_checks
+from torchrl_playbook.modules.policy import PLAY_INDEX
+
+
+@dataclass
+class MCTSConfig:
+    """MCTS settings (the official code: 16 tree searches of depth 3)."""
+
+    iterations: int = 16
+    depth: int = 3
+    c_puct: float = 1.0
+    """weight of the prior term of PUCT"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "iterations", "depth")
+
+
+@dataclass
+class PlanningSet:
+    """One {Delta, Psi} pair: ``q_values(states, goals) -> [B, N_i]`` over its own plays, numbered from ``offset``
+    in the playbook."""
+
+    delta: object
+    q_values: Callable
+    offset: int = 0
+
+
+@dataclass
+class _Node:
+    state: torch.Tensor
+    visits: int = 0
+    value_sum: float = 0.0
+    children: dict = field(default_factory=dict)  # (set, play) -> _Node
+    priors: dict = field(default_factory=dict)  # set -> [N_i] play probabilities
+    set_visits: dict = field(default_factory=dict)
+    set_values: dict = field(default_factory=dict)
+
+    @property
+    def value(self) -> float:
+        return self.value_sum / self.visits if self.visits else -math.inf
+
+
+class MCTSPlanner(nn.Module):
+    """A play selector (``observation``, ``goal`` -> ``play_index``) searching over ``sets``."""
+
+    def __init__(self, sets: Sequence[PlanningSet], cfg: Optional[MCTSConfig] = None, generator=None):
+        super().__init__()
+        if not sets:
+            raise ValueError("MCTS needs at least one planning set")
+        self.sets, self.cfg, self.generator = list(sets), cfg or MCTSConfig(), generator
+
+    def _prior(self, node: _Node, i: int) -> torch.Tensor:
+        if i not in node.priors:
+            delta = self.sets[i].delta
+            logits, _ = delta.start(delta.state_tokens(node.state[None]))
+            node.priors[i] = torch.softmax(logits, -1)[0, -delta.num_plays:]
+        return node.priors[i]
+
+    def _expand(self, node: _Node, i: int, play: int) -> _Node:
+        delta = self.sets[i].delta
+        D = node.state.shape[-1]
+        _, cache = delta.start(delta.state_tokens(node.state[None]))
+        logits, cache = delta.step(delta.play_token(torch.tensor([play])), cache, D)
+        tok, _, _ = delta.sample_state(logits, cache, D + 1, self.generator)
+        return _Node(delta.decode_state(tok)[0])
+
+    def _choose_set(self, node: _Node) -> int:
+        untried = [i for i in range(len(self.sets)) if node.set_visits.get(i, 0) == 0]
+        if untried:
+            return untried[0]
+        total = sum(node.set_visits.values())
+        return max(range(len(self.sets)), key=lambda i: node.set_values[i] / node.set_visits[i]
+                   + math.sqrt(2 * math.log(total) / node.set_visits[i]))
+
+    def _choose_play(self, node: _Node, i: int) -> int:
+        prior = self._prior(node, i)
+        q = torch.full_like(prior, 0.0)
+        n = torch.zeros_like(prior)
+        for (s, a), child in node.children.items():
+            if s == i:
+                q[a], n[a] = child.value, child.visits
+        # PUCT; an unvisited play's value is the parent's (first-play urgency)
+        q = torch.where(n > 0, q, torch.full_like(q, node.value if node.visits else 0.0))
+        score = q + self.cfg.c_puct * prior * math.sqrt(max(1, node.visits)) / (1 + n)
+        return int(score.argmax())
+
+    @torch.no_grad()
+    def search(self, state: torch.Tensor, goal: torch.Tensor) -> _Node:
+        root = _Node(state)
+        for _ in range(self.cfg.iterations):
+            node, path, sets = root, [root], []
+            for _ in range(self.cfg.depth):
+                i = self._choose_set(node)
+                a = self._choose_play(node, i)
+                sets.append(i)
+                child = node.children.get((i, a))
+                new = child is None
+                if new:
+                    child = node.children[(i, a)] = self._expand(node, i, a)
+                path.append(child)
+                node = child
+                if new:
+                    break
+            leaf_set = self.sets[sets[-1]]
+            value = float(leaf_set.q_values(node.state[None], goal[None]).max())
+            for depth, n in enumerate(path):
+                n.visits += 1
+                n.value_sum += value
+                if depth < len(sets):
+                    n.set_visits[sets[depth]] = n.set_visits.get(sets[depth], 0) + 1
+                    n.set_values[sets[depth]] = n.set_values.get(sets[depth], 0.0) + value
+        return root
+
+    def plan(self, state: torch.Tensor, goal: torch.Tensor) -> tuple[list[tuple[int, int]], list[torch.Tensor]]:
+        """The best plan from ``state`` [D] toward ``goal`` [D]: its (set, play) steps and imagined states."""
+        node = self.search(state, goal)
+        steps, states = [], [state]
+        while node.children:
+            (i, a), node = max(node.children.items(), key=lambda kv: kv[1].value)
+            steps.append((i, a))
+            states.append(node.state)
+        return steps, states
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        flat_obs, flat_goal = observation.reshape(-1, observation.shape[-1]), goal.reshape(-1, goal.shape[-1])
+        out = []
+        for o, g in zip(flat_obs, flat_goal):
+            steps, _ = self.plan(o, g)
+            i, a = steps[0]
+            out.append(self.sets[i].offset + a)
+        return torch.tensor(out, dtype=torch.long, device=observation.device).reshape(observation.shape[:-1])
+
+    def td_module(self) -> TensorDictModule:
+        """``observation``, ``goal`` -> ``play_index``."""
+        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])
