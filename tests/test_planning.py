@@ -43,7 +43,7 @@ def test_kv_cache_gives_the_logits_of_full_recomputation():
     play_logits, cache = delta.start(tok[:, :3])
     ref = delta._masked(full[:, 2:3], 3)[:, 0]
     assert torch.allclose(play_logits, ref, atol=1e-5)
-    assert torch.isinf(play_logits[:, : 3 * 8]).all()  # only play ids after a state
+    assert torch.isinf(play_logits[:, 4:]).all() and torch.isfinite(play_logits[:, :4]).all()  # 4 plays of 8 ids
 
 
 def test_delta_overfits_a_tiny_sequence_set():
@@ -62,9 +62,9 @@ def test_delta_overfits_a_tiny_sequence_set():
     delta.eval()
     tok = delta.sequence_tokens(states, plays)
     logits, cache = delta.start(tok[:, :3])
-    assert torch.equal(logits.argmax(-1), tok[:, 3])
+    assert torch.equal(delta.to_global(logits.argmax(-1), 3), tok[:, 3])
     logits, cache = delta.step(tok[:, 3], cache, 3)
-    assert torch.equal(logits.argmax(-1), tok[:, 4])
+    assert torch.equal(delta.to_global(logits.argmax(-1), 4), tok[:, 4])
 
 
 class _ToyDelta:

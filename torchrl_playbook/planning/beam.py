@@ -72,7 +72,7 @@ class BeamSearchPlanner(nn.Module):
         first_score = None
         for p in range(cfg.horizon):
             beams = logits.shape[0]
-            probs = torch.softmax(logits, -1)[:, -delta.num_plays:]  # the play ids are the last ones
+            probs = torch.softmax(logits, -1)[:, :delta.num_plays]
             k = min(cfg.expansion, delta.num_plays)
             chosen = torch.multinomial(probs, k, replacement=False, generator=self.generator)  # [beams, k]
             parent = torch.arange(beams).repeat_interleave(k)

@@ -24,15 +24,18 @@ from torchrl_playbook.checks import positive, run_checks
 
 @dataclass
 class DeltaConfig:
-    """Delta's size (Table 12 of the paper: 4 layers, 4 heads, 128 embedding) and discretization."""
+    """Delta's size and discretization. The defaults are sized for a CPU: the paper's model (Table 12: 4 layers,
+    4 heads, 128 embedding; ``--preset paper`` of ``recipes/maniskill_plan.py``) costs about 5x more per training
+    step and per planning call (``benchmarks/planning_speed.py``)."""
 
-    layers: int = 4
-    heads: int = 4
-    embed: int = 128
+    layers: int = 2
+    heads: int = 2
+    embed: int = 64
     bins: int = 100
     """bins per state dimension"""
-    transitions: int = 7
-    """transitions per training sequence, and the most the model attends to (context + planning horizon)"""
+    transitions: int = 6
+    """transitions per training sequence, and the most the model attends to (the current state + the planning
+    horizon)"""
     dropout: float = 0.0
 
     def __post_init__(self):
@@ -100,16 +103,22 @@ class _Block(nn.Module):
 
 
 class GPT(nn.Module):
-    """A causal transformer over token ids, with an optional key-value cache (a list of per-layer (k, v))."""
+    """A causal transformer over token ids, with an optional key-value cache (a list of per-layer (k, v)).
 
-    def __init__(self, vocab: int, block: int, cfg: DeltaConfig):
+    The output at position t predicts the token at t + 1; with ``stride`` positions per transition, position t
+    has its own head (``heads[(t + 1) % stride]``, as the trajectory transformer's per-dimension heads) over the
+    ``width`` ids its next token may take, so no output is spent on the ids of other positions.
+    """
+
+    def __init__(self, vocab: int, block: int, cfg: DeltaConfig, stride: int = 1, width: Optional[int] = None):
         super().__init__()
-        self.block = block
+        self.block, self.stride = block, stride
+        width = width or vocab
         self.tok = nn.Embedding(vocab, cfg.embed)
         self.pos = nn.Embedding(block, cfg.embed)
         self.blocks = nn.ModuleList(_Block(cfg.embed, cfg.heads, cfg.dropout) for _ in range(cfg.layers))
         self.ln = nn.LayerNorm(cfg.embed)
-        self.head = nn.Linear(cfg.embed, vocab, bias=False)
+        self.head = nn.Parameter(torch.randn(stride, cfg.embed, width) * 0.02)
         self.apply(self._init)
 
     @staticmethod
@@ -129,7 +138,8 @@ class GPT(nn.Module):
         for i, blk in enumerate(self.blocks):
             x, kv = blk(x, None if cache is None else cache[i])
             new.append(kv)
-        return self.head(self.ln(x)), new
+        heads = self.head[(torch.arange(past, past + T, device=idx.device) + 1) % self.stride]  # [T, C, width]
+        return torch.einsum("btc,tcw->btw", self.ln(x), heads), new
 
 
 def reorder_cache(cache: list, index: torch.Tensor) -> list:
@@ -147,13 +157,15 @@ class Delta(nn.Module):
         self.obs_dim = discretizer.inner.shape[0]
         self.stride = self.obs_dim + 1  # tokens per transition
         self.vocab = self.obs_dim * cfg.bins + num_plays
-        self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg)
-        # the ids each position may take: dimension d -> [d * bins, (d + 1) * bins), the play -> the last ids
-        allowed = torch.zeros(self.stride, self.vocab, dtype=torch.bool)
-        for d in range(self.obs_dim):
-            allowed[d, d * cfg.bins:(d + 1) * cfg.bins] = True
-        allowed[self.obs_dim, self.obs_dim * cfg.bins:] = True
+        self.width = max(cfg.bins, num_plays)
+        self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg, self.stride, self.width)
+        # position d < D takes a bin of dimension d (ids d * bins + b), position D a play (ids D * bins + p); the
+        # heads' outputs are local: bin b or play p, masked past a position's own count
+        allowed = torch.zeros(self.stride, self.width, dtype=torch.bool)
+        allowed[: self.obs_dim, : cfg.bins] = True
+        allowed[self.obs_dim, :num_plays] = True
         self.register_buffer("allowed", allowed)
+        self.register_buffer("offset", torch.arange(self.stride) * cfg.bins)  # local -> global id
 
     @classmethod
     def fit(cls, states: torch.Tensor, num_plays: int, cfg: Optional[DeltaConfig] = None) -> "Delta":
@@ -179,9 +191,14 @@ class Delta(nn.Module):
         return tok.reshape(tok.shape[0], -1)
 
     def _masked(self, logits: torch.Tensor, start: int) -> torch.Tensor:
-        """Logits of positions start, start + 1, ... restricted to each position's ids."""
+        """Local logits (bins or plays) predicting positions start, start + 1, ..., past each position's count
+        masked."""
         pos = (torch.arange(logits.shape[1], device=logits.device) + start) % self.stride
         return logits.masked_fill(~self.allowed[pos], float("-inf"))
+
+    def to_global(self, local: torch.Tensor, position: int) -> torch.Tensor:
+        """A sampled local id (bin or play) at ``position`` -> its token id."""
+        return local + self.offset[position % self.stride]
 
     # -- training -------------------------------------------------------------------------------------------
     def loss(self, states: torch.Tensor, plays: torch.Tensor) -> torch.Tensor:
@@ -189,13 +206,15 @@ class Delta(nn.Module):
         tok = self.sequence_tokens(states, plays)
         logits, _ = self.gpt(tok[:, :-1])
         logits = self._masked(logits, 1)
-        return F.cross_entropy(logits.reshape(-1, self.vocab), tok[:, 1:].reshape(-1))
+        pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
+        target = tok[:, 1:] - self.offset[pos]
+        return F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1))
 
     # -- sampling -------------------------------------------------------------------------------------------
     @torch.no_grad()
     def start(self, tokens: torch.Tensor) -> tuple[torch.Tensor, list]:
-        """Run a prefix [B, T] that ends with a state's tokens; returns the logits of the next (play) token and the
-        cache."""
+        """Run a prefix [B, T] that ends with a state's tokens; returns the logits over the plays of the next token
+        ([B, width], past ``num_plays`` masked) and the cache."""
         logits, cache = self.gpt(tokens)
         return self._masked(logits[:, -1:], tokens.shape[1])[:, 0], cache
 
@@ -213,7 +232,7 @@ class Delta(nn.Module):
         out = []
         for d in range(self.obs_dim):
             probs = torch.softmax(logits, -1)
-            tok = torch.multinomial(probs, 1, generator=generator)[:, 0]
+            tok = self.to_global(torch.multinomial(probs, 1, generator=generator)[:, 0], position + d)
             out.append(tok)
             logits, cache = self.step(tok, cache, position + d)
         return torch.stack(out, -1), logits, cache

@@ -77,7 +77,7 @@ class MCTSPlanner(nn.Module):
         if i not in node.priors:
             delta = self.sets[i].delta
             logits, _ = delta.start(delta.state_tokens(node.state[None]))
-            node.priors[i] = torch.softmax(logits, -1)[0, -delta.num_plays:]
+            node.priors[i] = torch.softmax(logits, -1)[0, :delta.num_plays]
         return node.priors[i]
 
     def _expand(self, node: _Node, i: int, play: int) -> _Node:

@@ -1,0 +1,114 @@
+"""Speed of Delta and the planners on the CPU: a training step, a planning call (beam search, MCTS), the beams'
+batched sampling against a loop over beams, and the key-value cache against recomputing the prefix.
+
+    python benchmarks/planning_speed.py --threads 1
+    python benchmarks/planning_speed.py --obs-dim 53 --plays 32 --repeats 3
+
+Untrained models of PlayTable-v1's sizes (53-D states, 32 plays): the cost of a call does not depend on the
+weights. Prints one table; ratios are measured in the same run.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from torchrl_playbook.config import cli
+from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
+from torchrl_playbook.planning.delta import Delta, DeltaConfig
+from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+
+@dataclass
+class SpeedConfig:
+    """What to time."""
+
+    obs_dim: int = 53
+    plays: int = 32
+    repeats: int = 3
+    """timed repetitions (the median is printed)"""
+    threads: Optional[int] = None
+    """torch threads"""
+
+
+def _median_s(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return sorted(times)[len(times) // 2]
+
+
+def main(argv=None) -> None:
+    cfg = cli(SpeedConfig, argv=argv, description=__doc__)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(0)
+    D, N = cfg.obs_dim, cfg.plays
+    q = lambda s, g: -(s[:, :1] - g[:, :1]).abs().expand(-1, N)  # noqa: E731  a stand-in Psi (cost ~0)
+    rows = []
+    sizes = {"default (2 layers, 64)": DeltaConfig(),
+             "paper (4 layers, 128)": DeltaConfig(layers=4, heads=4, embed=128, transitions=9)}
+    for label, dcfg in sizes.items():
+        delta = Delta.fit(torch.randn(4000, D), N, dcfg)
+        x, p = torch.randn(32, dcfg.transitions, D), torch.randint(0, N, (32, dcfg.transitions))
+        opt = torch.optim.AdamW(delta.gpt.parameters(), 6e-4)
+
+        def train_step():
+            loss = delta.loss(x, p)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        rows.append((label, "training step (32 sequences)", _median_s(train_step, cfg.repeats)))
+        delta.eval()
+        s0, g0 = torch.randn(D), torch.randn(D)
+        horizon = dcfg.transitions - 1
+        for width in (64, 16):
+            planner = BeamSearchPlanner(delta, q, BeamConfig(width=width, expansion=2, horizon=horizon))
+            rows.append((label, f"beam search call ({width} beams, {horizon} plays)",
+                         _median_s(lambda: planner.plan(s0, g0), cfg.repeats)))
+        mcts = MCTSPlanner([PlanningSet(delta, q)], MCTSConfig())
+        rows.append((label, "MCTS call (16 searches, depth 3)", _median_s(lambda: mcts.plan(s0, g0), cfg.repeats)))
+
+        # one imagined transition for 128 sequences: batched, a loop over them, and without the KV cache
+        tokens = delta.state_tokens(torch.randn(128, D))
+        play = delta.play_token(torch.randint(0, N, (128,)))
+
+        def batched():
+            logits, cache = delta.start(tokens)
+            logits, cache = delta.step(play, cache, D)
+            delta.sample_state(logits, cache, D + 1)
+
+        def looped():
+            for b in range(16):  # 16 of the 128, scaled below
+                logits, cache = delta.start(tokens[b:b + 1])
+                logits, cache = delta.step(play[b:b + 1], cache, D)
+                delta.sample_state(logits, cache, D + 1)
+
+        @torch.no_grad()
+        def recompute():
+            seq = torch.cat([tokens, play[:, None]], 1)
+            for d in range(D):
+                logits, _ = delta.gpt(seq)
+                local = torch.multinomial(torch.softmax(delta._masked(logits[:, -1:], seq.shape[1])[:, 0], -1), 1)
+                seq = torch.cat([seq, delta.to_global(local, seq.shape[1])], 1)
+
+        t_b = _median_s(batched, cfg.repeats)
+        t_l = _median_s(looped, cfg.repeats) * 128 / 16
+        t_r = _median_s(recompute, cfg.repeats)
+        rows += [(label, "one transition, 128 sequences batched (KV cache)", t_b),
+                 (label, "one transition, 128 sequences one by one", t_l),
+                 (label, "one transition, 128 sequences batched, prefix recomputed per token", t_r)]
+    print(f"threads: {torch.get_num_threads()}\n")
+    print("| Delta | what | seconds |\n|---|---|---|")
+    for label, what, s in rows:
+        print(f"| {label} | {what} | {s:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
