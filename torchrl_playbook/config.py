@@ -301,6 +301,36 @@ class DeltaTrainConfig:
         check_range(self, "lr", 0, lo_open=True)
 
 
+@dataclass
+class ExtensionConfig:
+    """One continual play learning step (sec. 4, Table 13 of the paper: 4 plays and 2 primitives per step)."""
+
+    new_plays: int = 8
+    """plays added per step"""
+    new_primitives: int = 4
+    """primitives added per step"""
+    steps: int = 5000
+    """optimization steps per step"""
+    batch_size: int = 128
+    """windows per batch (new data and kept old data together)"""
+    lr: float = 3e-4
+    """Adam learning rate"""
+    keep_old: float = 0.01
+    """share of every earlier task's episodes kept for later steps"""
+    distill_steps: int = 0
+    """compression after each step: steps distilling the summed embedding into one (0: no compression)"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "new_plays", "steps", "batch_size")
+        check_range(self, "new_primitives", 0, integer=True)
+        check_range(self, "distill_steps", 0, integer=True)
+        check_range(self, "lr", 0, lo_open=True)
+        check_range(self, "keep_old", 0, 1, lo_open=True)
+
+
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
 SELECTORS = ("psi_greedy", "gcbc", "beam", "mcts")
 

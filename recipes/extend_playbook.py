@@ -1,0 +1,185 @@
+"""Continual play learning on ManiSkill tasks (sec. 4, App. H): a base playbook on the first task, then one task
+added per step by extension (everything trained so far frozen; new plays, primitives and embedding branch),
+Playbook+BC evaluated on every task learned so far after every step (Table 3's layout).
+
+    python recipes/extend_playbook.py --tasks PushCube-v1 PullCube-v1 LiftPegUpright-v1 PokeCube-v1
+    python recipes/extend_playbook.py --finetune          # reference: the same growth, every parameter trained
+    python recipes/extend_playbook.py --extension.distill-steps 2000    # compress the embedding after each step
+    python recipes/extend_playbook.py --preset smoke
+
+Data: ``{data_dir}/{task}.h5`` per task (``python -m torchrl_playbook.data.collect --task T --out ...``); every
+step trains on the new task's file plus the first ``keep_old`` share of each earlier file's episodes. States are
+zero-padded to the largest task's. An earlier task keeps the play BC it was trained with, acting with the grown
+playbook (the new plays get no probability), so with freezing its behaviour is the one it had. Writes
+``results.md`` (Table 3's layout) and ``continual_usage.json`` (Figure 6: the share of old and new plays in the
+conversion of each task's data, per step). Resumes every stage in the same ``--run-dir``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import h5py
+import torch
+
+from torchrl_playbook.checks import FieldError, run_checks
+from torchrl_playbook.config import (
+    DataConfig, EvalConfig, ExtensionConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, _Flat,
+    cli,
+)
+from torchrl_playbook.data import TrajectoryFileError
+from torchrl_playbook.evaluation import evaluate_task
+from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, atomic_save, write_json
+from torchrl_playbook.pipeline import convert, load_data, open_run, playbook_bc_policy, train_play_bc, train_playbook
+from torchrl_playbook.pipeline.extend import MixedSampler, PaddedSelector, distill_embedding, train_extension
+from torchrl_playbook.modules.policy import make_playbook_policy
+
+
+@dataclass
+class ExtendConfig:
+    """Continual play learning, one task per step."""
+
+    tasks: tuple[str, ...] = ("PushCube-v1", "LiftPegUpright-v1")
+    """tasks in the order they are learned (the first trains the base playbook)"""
+    data_dir: str = "datasets"
+    """folder of {task}.h5 demonstration files"""
+    finetune: bool = False
+    """reference without freezing: every parameter trained at every step (forgetting)"""
+    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    extension: ExtensionConfig = field(default_factory=ExtensionConfig)
+    play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    max_episodes_per_file: int | None = None
+    """read at most this many episodes per task"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
+    seed: int = 0
+    """training seed"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        if len(self.tasks) < 2 or len(set(self.tasks)) != len(self.tasks):
+            raise FieldError(self, "tasks", f"must name two or more different tasks, got {self.tasks}")
+
+
+PRESETS = {
+    "default": dict(),
+    "smoke": dict(playbook=dict(steps=40, batch_size=32, reseed_every=20),
+                  extension=dict(steps=30, batch_size=32, new_plays=2, new_primitives=1, keep_old=0.2),
+                  play_bc=dict(steps=30, batch_size=64), eval=dict(episodes=2, max_episode_steps=8, video=False),
+                  max_episodes_per_file=30),
+}
+
+
+def _obs_dim(path: Path) -> int:
+    with h5py.File(path) as f:
+        return int(f["traj_0/obs"].shape[-1])
+
+
+def main(cfg: ExtendConfig) -> dict:
+    start = time.time()
+    files = [Path(cfg.data_dir) / f"{t}.h5" for t in cfg.tasks]
+    missing = [str(f) for f in files if not f.exists()]
+    if missing:  # before any work
+        raise TrajectoryFileError(f"no demonstrations at {', '.join(missing)}: make them with python -m "
+                                  "torchrl_playbook.data.collect --task TASK --out FILE")
+    pad = max(_obs_dim(f) for f in files)
+    run = open_run(cfg, "extend" if not cfg.finetune else "finetune", cfg.seed, cfg.run, cfg.logger)
+    data = lambda f, n=cfg.max_episodes_per_file: DataConfig(files=(str(f),), obs_pad_to=pad,  # noqa: E731
+                                                             max_episodes_per_file=n)
+    with run.stage("load"):
+        demos = [load_data(data(f), run, cfg.playbook.horizon) for f in files]
+    run.record_config()
+    with run.stage("playbook"):
+        playbook = train_playbook(cfg.playbook, demos[0], run)
+    selectors, rows, usage, distilled = {}, [], {}, {}
+    sizes = [playbook.plays.num_plays]
+    for step, task in enumerate(cfg.tasks):
+        if step:
+            kept = []
+            for f, d in zip(files[:step], demos[:step]):
+                n = max(1, math.ceil(cfg.extension.keep_old * d.num_episodes))
+                kept.append(load_data(data(f, n), run, cfg.playbook.horizon))
+            with run.stage(f"extend_{step}"):
+                train_extension(cfg.extension, playbook, demos[step], kept, run, f"step{step}",
+                                cfg.playbook.loss, finetune=cfg.finetune)
+            if cfg.extension.distill_steps:
+                path = run.dir / "checkpoints" / f"step{step}_distilled.pt"
+                if path.exists():
+                    state = torch.load(path, weights_only=True)
+                    playbook.embedding.branches = torch.nn.ModuleList()
+                    _resize_projection(playbook, state["model"])
+                    playbook.load_state_dict(state["model"])
+                    distilled[step] = state["fit"]
+                else:
+                    sampler = MixedSampler([demos[step], *kept], playbook.horizon, cfg.extension.batch_size)
+                    distilled[step] = distill_embedding(playbook, sampler.sample, cfg.extension.distill_steps)
+                    atomic_save(dict(model=playbook.state_dict(), fit=distilled[step]), path)
+            sizes.append(playbook.plays.num_plays)
+        with run.stage(f"play_bc_{step}"):
+            state_play = convert(playbook, demos[step], run)
+            selectors[task] = train_play_bc(cfg.play_bc, state_play, playbook, run)[task]
+        row = {}
+        for t_id, t in enumerate(cfg.tasks[: step + 1]):
+            bc = selectors[t]
+            # an earlier task's selector over the plays that existed when it was trained
+            def policy(env, bc=bc):
+                sel = bc.td_module()
+                if bc.net[-1].out_features < playbook.plays.num_plays:
+                    sel = PaddedSelector(sel, playbook.plays.num_plays)
+                return make_playbook_policy(playbook, sel, spec=env.action_spec)
+            summary = evaluate_task(policy, t, pad, cfg.eval, run.dir / "eval" / f"step{step}", run.progress)
+            row[t] = summary["success_once"]
+            hist = convert_share(playbook, demos[t_id], run, sizes)
+            usage.setdefault(f"step{step}", {})[t] = hist
+        rows.append(row)
+    table = _table(cfg.tasks, rows)
+    (run.dir / "results.md").write_text(table + "\n")
+    write_json(dict(usage=usage, plays_per_step=sizes, distilled=distilled), run.dir / "continual_usage.json",
+               indent=1)
+    run.write_timings(time.time() - start)
+    return dict(rows=rows, table=table, usage=usage, run_dir=str(run.dir), timings=run.timings)
+
+
+def _resize_projection(playbook, state: dict) -> None:
+    """Give the embedding's last projection layer the width a distilled checkpoint has."""
+    proj = playbook.embedding.projection
+    out = state[f"embedding.projection.{len(proj) - 1}.weight"].shape[0]
+    if out != proj[-1].out_features:
+        proj[-1] = torch.nn.Linear(proj[-1].in_features, out)
+
+
+def convert_share(playbook, demos, run, sizes) -> list[float]:
+    """Share of a task's windows the current playbook puts on each step's plays (Figure 6)."""
+    from torchrl_playbook.data.state_play import convert as convert_demonstrations
+
+    sp = convert_demonstrations(playbook, demos, scratch_dir=run.dir / "buffers" / "usage")
+    hist = sp.play_histogram().float()
+    edges = [0, *sizes]
+    return [float(hist[a:b].sum() / hist.sum()) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _table(tasks, rows) -> str:
+    lines = ["| after | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for step, row in enumerate(rows):
+        label = "init" if step == 0 else f"step {step} (+{tasks[step]})"
+        lines.append(f"| {label} | " + " | ".join(f"{row[t]:.2f}" if t in row else "—" for t in tasks) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    config = cli(ExtendConfig, PRESETS, description=__doc__)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    try:
+        out = main(config)
+    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:
+        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
+    print(f"\nContinual play learning, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time {out['timings']['total_s']:.0f} s")

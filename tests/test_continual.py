@@ -1,0 +1,113 @@
+"""Continual play learning stages on real (small) ManiSkill demonstrations: training an extension leaves every
+frozen tensor and every old play's action distribution as it was; fine-tuning does not; old selectors ignore new
+plays; distillation folds the branches into one projection."""
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_playbook.config import DataConfig, ExtensionConfig, PlaybookTrainConfig
+from torchrl_playbook.modules.policy import PLAY_LOGITS
+from torchrl_playbook.objectives import PlaybookLossConfig
+from torchrl_playbook.pipeline import Run, load_data, train_playbook
+from torchrl_playbook.pipeline.extend import (
+    MixedSampler, PaddedSelector, distill_embedding, summed_logits, train_extension,
+)
+
+from conftest import ROOT
+
+
+def _setup(tmp_path, push_demos):
+    run = Run(dir=tmp_path, progress=False)
+    cfg = PlaybookTrainConfig(steps=30, batch_size=16)
+    cfg = PlaybookTrainConfig(model=type(cfg.model)(horizon=4, num_plays=6, num_primitives=4, hidden=32,
+                                                    primitive_hidden=16, ib_hidden=16, action_latent_dim=4,
+                                                    state_latent_dim=4), steps=30, batch_size=16, reseed_every=0)
+    demos = load_data(DataConfig(files=(str(push_demos),)), run, 4)
+    torch.manual_seed(0)
+    return run, cfg, demos, train_playbook(cfg, demos, run)
+
+
+def _composites(pb, plays, obs):
+    S = obs.shape[0]
+    index = torch.arange(plays)[:, None].expand(plays, S)
+    td = TensorDict(observation=obs.expand(plays, S, obs.shape[-1]), play_weights=pb.plays.weights_from_index(index),
+                    batch_size=[plays, S])
+    with torch.no_grad():
+        pb.composite_actor().get_dist(td)
+    return td["loc"].clone(), td["scale"].clone()
+
+
+@pytest.mark.parametrize("finetune", [False, True])
+def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, finetune):
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    obs = demos.storage[:20]["observation"]
+    before = {n: p.detach().clone() for n, p in pb.named_parameters()}
+    loc0, scale0 = _composites(pb, 6, obs)
+    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=25, batch_size=16)
+    train_extension(ext, pb, demos, [demos], run, "step1", PlaybookLossConfig(), finetune=finetune)
+    after = dict(pb.named_parameters())
+    changed = {n for n in before if not torch.equal(before[n], after[n].detach())}
+    if finetune:
+        assert changed  # the forgetting reference moves what was learned
+        assert not torch.equal(_composites(pb, 6, obs)[0], loc0)
+    else:
+        assert not changed  # every tensor that existed is bit for bit what it was
+        loc, scale = _composites(pb, 6, obs)
+        assert torch.equal(loc, loc0) and torch.equal(scale, scale0)  # the old plays act as before
+        new = [n for n in after if n not in before]
+        assert new and pb.plays.num_plays == 8 and pb.primitives.num_primitives == 5
+
+
+def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4)
+    sampler = MixedSampler([demos, small], 4, 60)
+    batch = sampler.sample()
+    expected_small = int(60 * small.num_steps / (demos.num_steps + small.num_steps))
+    assert batch.batch_size == (60,) and sampler.parts[1][1] == expected_small
+
+
+def test_an_old_selector_never_picks_a_new_play():
+    from tensordict.nn import TensorDictModule
+
+    sel = TensorDictModule(torch.nn.Linear(3, 4), in_keys=["observation"], out_keys=[PLAY_LOGITS])
+    padded = PaddedSelector(sel, 7)
+    td = padded(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))
+    logits = td[PLAY_LOGITS]
+    assert logits.shape == (5, 7) and torch.isinf(logits[:, 4:]).all()
+    assert torch.equal(logits[:, :4], sel(TensorDict(observation=td["observation"], batch_size=[5]))[PLAY_LOGITS])
+    assert (torch.distributions.Categorical(logits=logits).sample((50,)) < 4).all()
+
+
+def test_distillation_folds_the_branches_into_one_projection(tmp_path, push_demos):
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=25, batch_size=16)
+    train_extension(ext, pb, demos, [], run, "step1", PlaybookLossConfig())
+    rb = demos.window_buffer(4, 64)
+    batch = rb.sample()
+    teacher = summed_logits(pb, batch["observation"], batch["action"]).detach()
+    plays_before = {n: p.clone() for n, p in pb.named_parameters() if n.startswith(("plays", "primitives"))}
+    fit = distill_embedding(pb, rb.sample, steps=200, lr=3e-3)
+    assert len(pb.embedding.branches) == 0 and pb.embedding.num_outputs == 5
+    student = summed_logits(pb, batch["observation"], batch["action"]).detach()
+    assert torch.nn.functional.mse_loss(student, teacher) < 0.5 * teacher.var()
+    assert 0 <= fit["same_play"] <= 1
+    assert all(torch.equal(p, plays_before[n]) for n, p in pb.named_parameters() if n in plays_before)
+
+
+@pytest.mark.slow
+def test_extend_recipe_smoke_and_resume(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "recipes" / "extend_playbook.py"), "--preset", "smoke", "--run-dir",
+           str(run_dir), "--no-progress", "--threads", "1", "--extension.distill-steps", "10"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "| step 1 (+LiftPegUpright-v1) |" in out.stdout and "| init | " in out.stdout
+    usage = json.loads((run_dir / "continual_usage.json").read_text())
+    assert usage["plays_per_step"] == [32, 34] and abs(sum(usage["usage"]["step1"]["PushCube-v1"]) - 1) < 1e-6
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and again.stdout.splitlines()[-5:-1] == out.stdout.splitlines()[-5:-1]

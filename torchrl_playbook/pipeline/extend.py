@@ -1,0 +1,129 @@
+"""The stages of continual play learning (sec. 4, App. H) on ManiSkill tasks: one task added per step.
+
+1. :func:`train_extension`: :meth:`Playbook.extend` (every existing parameter frozen; new plays, primitives and an
+   embedding branch), then loss (3) on the new task's windows mixed with the windows of the kept share of every
+   earlier task's data (``checkpoints/{name}.pt``). ``finetune=True`` is the forgetting reference: the same
+   growth, every parameter trained;
+2. :func:`distill_embedding`: compression, the summed embedding models distilled into the original model's
+   projection (grown to the new M), so the embedding stays one model while plays and primitives grow;
+3. :class:`PaddedSelector`: an earlier task's play BC (over the plays that existed then) acting with the grown
+   playbook: the plays added since get no probability.
+"""
+from __future__ import annotations
+
+import copy
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from torchrl_playbook.config import ExtensionConfig
+from torchrl_playbook.data import Demonstrations
+from torchrl_playbook.modules import Playbook
+from torchrl_playbook.modules.policy import PLAY_LOGITS
+from torchrl_playbook.objectives import PlaybookLoss
+from torchrl_playbook.pipeline.run import Run
+from torchrl_playbook.training import OfflineTrainer
+
+
+class MixedSampler:
+    """Batches of H-step windows from several demonstration sets, each set's share of a batch proportional to its
+    number of steps (the new task's data and the kept old shares, sampled as one dataset)."""
+
+    def __init__(self, demos: list[Demonstrations], horizon: int, batch_size: int):
+        steps = torch.tensor([float(d.num_steps) for d in demos])
+        counts = torch.floor(steps / steps.sum() * batch_size).long()
+        counts[0] += batch_size - int(counts.sum())
+        self.parts = [(d.window_buffer(horizon, int(c)), int(c)) for d, c in zip(demos, counts) if c > 0]
+
+    def sample(self):
+        return torch.cat([rb.sample() for rb, _ in self.parts])
+
+
+def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstrations, kept: list[Demonstrations],
+                    run: Run, name: str, loss_cfg, finetune: bool = False) -> Playbook:
+    """Grow ``playbook`` (in place) by ``cfg.new_plays`` / ``cfg.new_primitives`` and train the growth on ``new``
+    plus the ``kept`` old data. Resumes from ``checkpoints/{name}.pt``; returned in eval mode."""
+    path = run.dir / "checkpoints" / f"{name}.pt"
+    params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune)
+    if finetune:
+        params = [p for p in playbook.parameters() if p.requires_grad]
+    # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
+    loss = PlaybookLoss(playbook, loss_cfg, **({} if finetune else dict(c3=0.0, c4=0.0)))
+    sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
+    trainer = OfflineTrainer(name, playbook, loss, torch.optim.Adam(params, cfg.lr), sampler.sample, cfg.steps,
+                             checkpoint=path, logger=run.logger, progress=run.progress,
+                             checkpoint_every=max(1, min(1000, cfg.steps // 10)))
+    trainer.run()
+    return playbook.eval()
+
+
+def summed_logits(playbook: Playbook, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The extended embedding's logits [..., M] (the original projection's, zero-padded, plus every branch's)."""
+    emb = playbook.embedding
+    obs = playbook.normalizer(observation)
+    z_loc, _ = emb.action_encoder(action.flatten(-2))
+    logits = emb.projection(torch.cat([emb.state_encoder(obs), z_loc], -1))
+    total = nn.functional.pad(logits, (0, emb.num_outputs - logits.shape[-1]))
+    for b in emb.branches:
+        out = b(obs, action)
+        total = total + nn.functional.pad(out, (0, emb.num_outputs - out.shape[-1]))
+    return total
+
+
+def distill_embedding(playbook: Playbook, sample, steps: int, lr: float = 1e-3) -> dict:
+    """Replace the extended embedding's branches by one projection over the original encoders' features, fitted
+    to the summed logits (mean squared error) on ``sample()`` batches of windows; returns the fit's figures on a
+    last batch: the logits' error and how often both pick the same play."""
+    emb = playbook.embedding
+    teacher = copy.deepcopy(playbook).eval()
+    M = emb.num_outputs
+    old = emb.projection
+    student = nn.Sequential(*[copy.deepcopy(m) for m in old])
+    last_old = old[-1]
+    last = nn.Linear(last_old.in_features, M)
+    with torch.no_grad():  # start from the original projection on its dimensions, zero on the new ones
+        last.weight.zero_(), last.bias.zero_()
+        last.weight[: last_old.out_features] = last_old.weight
+        last.bias[: last_old.out_features] = last_old.bias
+    student[-1] = last
+    opt = torch.optim.Adam(student.parameters(), lr)
+
+    def features(batch):
+        obs = playbook.normalizer(batch["observation"])
+        z_loc, _ = emb.action_encoder(batch["action"].flatten(-2))
+        return torch.cat([emb.state_encoder(obs), z_loc], -1).detach()
+
+    for _ in range(steps):
+        batch = sample()
+        with torch.no_grad():
+            target = summed_logits(teacher, batch["observation"], batch["action"])
+        loss = nn.functional.mse_loss(student(features(batch)), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    emb.projection = student.requires_grad_(False)
+    emb.branches = nn.ModuleList()
+    batch = sample()
+    with torch.no_grad():
+        t_w = torch.sigmoid(summed_logits(teacher, batch["observation"], batch["action"]))
+        s_w = torch.sigmoid(summed_logits(playbook, batch["observation"], batch["action"]))
+        _, t_play, _ = teacher.plays(t_w)
+        _, s_play, _ = playbook.plays(s_w)
+    return dict(mse=float(nn.functional.mse_loss(s_w.logit(1e-6), t_w.logit(1e-6))),
+                same_play=float((t_play == s_play).float().mean()))
+
+
+class PaddedSelector(TensorDictModuleBase):
+    """An earlier step's play selector (``play_logits`` over its N plays) for a playbook grown to ``num_plays``:
+    the plays added since get logit -inf."""
+
+    def __init__(self, selector: TensorDictModuleBase, num_plays: int):
+        super().__init__()
+        self.selector, self.num_plays = selector, num_plays
+        self.in_keys, self.out_keys = list(selector.in_keys), [PLAY_LOGITS]
+
+    def forward(self, td):
+        logits = self.selector(td.clone(False)).get(PLAY_LOGITS)
+        pad = logits.new_full((*logits.shape[:-1], self.num_plays - logits.shape[-1]), float("-inf"))
+        td.set(PLAY_LOGITS, torch.cat([logits, pad], -1))
+        return td
