@@ -250,15 +250,16 @@ def test_exact_file_does_not_depend_on_worker_count(tmp_path):
         np.testing.assert_array_equal(a.actions, b.actions)
 
 
-SHIPPED = ["PushCube-v1", "LiftPegUpright-v1"]
+SHIPPED = ["PushCube-v1", "LiftPegUpright-v1"]  # the main job's files
+EPISODES = {"PushCube-v1": 1000, "LiftPegUpright-v1": 1000, "PullCube-v1": 500, "PokeCube-v1": 500}
 
 
-@pytest.mark.parametrize("task", SHIPPED)
+@pytest.mark.parametrize("task", list(EPISODES))
 def test_shipped_data(task, tmp_path):
     path = ROOT / "datasets" / f"{task}.h5"
     meta = json.loads(path.with_suffix(".json").read_text())
     data = load_demonstrations(path, min_length=10, action_dim=7, scratch_dir=tmp_path)
-    assert data.num_episodes == len(meta["episodes"]) >= 900
+    assert data.num_episodes == len(meta["episodes"]) == EPISODES[task] and meta["generator"]["exact"]
     recorded = np.mean([e["info"]["success"] for e in meta["episodes"]])
     assert data.success_rate() == pytest.approx(recorded, abs=1e-6)
     assert data.success_rate() >= 0.95
@@ -362,7 +363,7 @@ def test_window_longer_than_every_episode_says_so(tmp_path, caplog):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["PushCube-v1", "LiftPegUpright-v1"])
+@pytest.mark.parametrize("task", list(EPISODES))
 def test_shipped_data_replays_in_maniskill(task, tmp_path):
     """ManiSkill's own replay tool reproduces the recorded success of the shipped episodes (a sample: the first
     20), so a user converting them to another control or observation mode with it keeps them all."""
