@@ -68,7 +68,7 @@ def main(cfg: PlanConfig) -> dict:
                 out = run.dir / "eval" / f"{name}_k{k}.json"
                 cached = out.exists()
                 summaries[name, k] = evaluate_scenarios(
-                    lambda env, s=selector: selector_policy(playbook, s, env.action_spec), scenarios,
+                    lambda env, s=selector: selector_policy(playbook, s, env.action_spec, cfg.replan_every), scenarios,
                     cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos.obs_dim, progress=run.progress,
                     name=name)
                 if not cached:

@@ -350,6 +350,8 @@ class PlanConfig:
     selectors: tuple[Literal[SELECTORS], ...] = ("psi_greedy", "gcbc")  # type: ignore[valid-type]
     """play selectors to evaluate: psi_greedy (argmax of Psi's Q), gcbc (goal-conditioned play BC), beam (beam
     search with Delta and Psi), mcts (MCTS with the one planning set {Delta, Psi})"""
+    replan_every: Optional[int] = None
+    """steps a chosen play is held before the selector chooses again (default: the playbook's window H)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
     seed: int = 0
@@ -361,6 +363,7 @@ class PlanConfig:
     def check(self) -> None:
         if not self.selectors:
             raise FieldError(self, "selectors", "must name at least one selector")
+        positive(self, "replan_every", optional=True)
 
 
 PLAN_PRESETS = {
