@@ -144,6 +144,7 @@ def main(cfg: ExtendConfig) -> dict:
     (run.dir / "results.md").write_text(table + "\n")
     write_json(dict(usage=usage, plays_per_step=sizes, distilled=distilled), run.dir / "continual_usage.json",
                indent=1)
+    _plot_usage(usage, cfg.tasks, run.dir / "continual_usage.png")
     run.write_timings(time.time() - start)
     return dict(rows=rows, table=table, usage=usage, run_dir=str(run.dir), timings=run.timings)
 
@@ -164,6 +165,32 @@ def convert_share(playbook, demos, run, sizes) -> list[float]:
     hist = sp.play_histogram().float()
     edges = [0, *sizes]
     return [float(hist[a:b].sum() / hist.sum()) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _plot_usage(usage: dict, tasks, path: Path) -> None:
+    """Figure 6's question as a chart: per step, each learned task's windows split by the step their play came
+    from."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    steps = list(usage)
+    fig, axes = plt.subplots(1, len(steps), figsize=(3.2 * len(steps), 3), squeeze=False, sharey=True)
+    for ax, step in zip(axes[0], steps):
+        names = list(usage[step])
+        bottom = [0.0] * len(names)
+        for origin in range(len(next(iter(usage[step].values())))):
+            share = [usage[step][t][origin] for t in names]
+            ax.bar(range(len(names)), share, bottom=bottom, label="base plays" if origin == 0 else f"step {origin}")
+            bottom = [b + v for b, v in zip(bottom, share)]
+        ax.set_xticks(range(len(names)), [t.replace("-v1", "") for t in names], rotation=30, ha="right", fontsize=8)
+        ax.set_title(f"after {step}", fontsize=9)
+    axes[0][0].set_ylabel("share of the task's windows")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def _table(tasks, rows) -> str:
