@@ -1,5 +1,6 @@
 """Psi (goal-conditioned IQL over plays) on relabelled state-play data: it ranks a state one window from the goal
 above a far one."""
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage
@@ -82,3 +83,43 @@ def test_psi_greedy_picks_the_play_that_moves_toward_the_goal():
     goal = here + torch.tensor([0.1, 0.0])  # one cell ahead
     chosen = PsiGreedy(psi.eval()).td_module()(TensorDict(observation=here, goal=goal, batch_size=[3]))["play_index"]
     assert chosen.tolist() == [1, 1, 1]
+
+
+@pytest.mark.slow
+def test_psi_ranks_near_states_above_far_ones_on_real_play_data(tmp_path):
+    """On converted PlayTable-v1 play data (the shipped file's first 60 episodes, a small untrained playbook: the
+    plays need not mean anything for the distance), V(s, g) of the last window before the goal exceeds that of
+    the episode's first window for most episodes."""
+    from pathlib import Path
+
+    from torchrl_playbook.config import DataConfig, PlaybookTrainConfig
+    from torchrl_playbook.modules import PlaybookConfig
+    from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
+
+    root = Path(__file__).resolve().parents[1]
+    run = Run(dir=tmp_path, progress=False)
+    demos = load_data(DataConfig(files=(str(root / "datasets" / "PlayTable-v1.h5"),), max_episodes_per_file=60),
+                      run, 10)
+    torch.manual_seed(0)
+    pb = build_playbook(PlaybookTrainConfig(model=PlaybookConfig(num_plays=8, num_primitives=4, hidden=32)), demos)
+    data = convert(pb.eval(), demos, run)
+    rb = goal_buffer(data, 256, p=0.2, other_episode=0.1, generator=torch.Generator().manual_seed(1))
+    psi = Psi(demos.obs_dim, data.num_plays, PsiConfig(hidden=128, tau=0.05), normalizer=pb.normalizer)
+    opt = torch.optim.Adam(psi.loss.parameters(), 1e-3)
+    for _ in range(800):
+        out = psi.loss_fn(rb.sample())
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        psi.updater.step()
+    rows = data.storage[: data.num_windows]
+    wins = []
+    for e in rows["episode"].unique():
+        ep = rows[rows["episode"] == e]
+        if len(ep) < 6:
+            continue
+        goal = ep["next", "observation"][-1:]
+        near, far = psi.distance_value(ep["observation"][-1:], goal), psi.distance_value(ep["observation"][:1], goal)
+        wins.append(bool(near > far))
+    assert len(wins) >= 30 and sum(wins) / len(wins) >= 0.8, (sum(wins), len(wins))
