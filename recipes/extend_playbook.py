@@ -95,7 +95,7 @@ def main(cfg: ExtendConfig) -> dict:
     data = lambda f, n=cfg.max_episodes_per_file: DataConfig(files=(str(f),), obs_pad_to=pad,  # noqa: E731
                                                              max_episodes_per_file=n)
     with run.stage("load"):
-        demos = [load_data(data(f), run, cfg.playbook.horizon) for f in files]
+        demos = [load_data(data(f), run, cfg.playbook.horizon, buffer=f"demos_{t}") for f, t in zip(files, cfg.tasks)]
     run.record_config()
     with run.stage("playbook"):
         playbook = train_playbook(cfg.playbook, demos[0], run)
@@ -104,9 +104,9 @@ def main(cfg: ExtendConfig) -> dict:
     for step, task in enumerate(cfg.tasks):
         if step:
             kept = []
-            for f, d in zip(files[:step], demos[:step]):
+            for f, d, t in zip(files[:step], demos[:step], cfg.tasks):
                 n = max(1, math.ceil(cfg.extension.keep_old * d.num_episodes))
-                kept.append(load_data(data(f, n), run, cfg.playbook.horizon))
+                kept.append(load_data(data(f, n), run, cfg.playbook.horizon, buffer=f"kept_{t}_step{step}"))
             with run.stage(f"extend_{step}"):
                 train_extension(cfg.extension, playbook, demos[step], kept, run, f"step{step}",
                                 cfg.playbook.loss, finetune=cfg.finetune)
@@ -124,7 +124,7 @@ def main(cfg: ExtendConfig) -> dict:
                     atomic_save(dict(model=playbook.state_dict(), fit=distilled[step]), path)
             sizes.append(playbook.plays.num_plays)
         with run.stage(f"play_bc_{step}"):
-            state_play = convert(playbook, demos[step], run)
+            state_play = convert(playbook, demos[step], run)  # (its buffer is rewritten at each step)
             selectors[task] = train_play_bc(cfg.play_bc, state_play, playbook, run)[task]
         row = {}
         for t_id, t in enumerate(cfg.tasks[: step + 1]):

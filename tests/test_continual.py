@@ -64,11 +64,13 @@ def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, fi
 
 def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
-    small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4)
+    small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4, buffer="small")
     sampler = MixedSampler([demos, small], 4, 60)
     batch = sampler.sample()
     expected_small = int(60 * small.num_steps / (demos.num_steps + small.num_steps))
     assert batch.batch_size == (60,) and sampler.parts[1][1] == expected_small
+    assert demos.num_episodes > small.num_episodes == 1  # two stores side by side, neither overwriting the other
+    assert demos.storage[: demos.num_steps]["episode"].max() == demos.num_episodes - 1
 
 
 def test_an_old_selector_never_picks_a_new_play():

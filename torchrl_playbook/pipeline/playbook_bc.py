@@ -33,12 +33,14 @@ logger = logging.getLogger(__name__)
 ACTION_DIM = 7  # of CONTROL_MODE
 
 
-def load_data(cfg: DataConfig, run: Run, horizon: int) -> Demonstrations:
+def load_data(cfg: DataConfig, run: Run, horizon: int, buffer: str = "demos") -> Demonstrations:
     """Stage 1: the demonstrations, with episodes shorter than ``horizon`` dropped; every file's JSON must name a
     registered ManiSkill task, state observations and ManiSkill's ``pd_ee_delta_pose`` control mode (unless
-    ``cfg.ignore_control_mode``), checked before any episode is read."""
+    ``cfg.ignore_control_mode``), checked before any episode is read. They are stored in ``buffers/{buffer}``:
+    give each set of demonstrations a run keeps at once its own name (a second load into the same folder
+    overwrites the first's storage)."""
     demos = load_demonstrations(resolve_files(cfg.files), obs_pad_to=cfg.obs_pad_to, action_dim=ACTION_DIM,
-                                min_length=horizon, drop_short=True, scratch_dir=run.dir / "buffers" / "demos",
+                                min_length=horizon, drop_short=True, scratch_dir=run.dir / "buffers" / buffer,
                                 max_episodes_per_file=cfg.max_episodes_per_file, require_metadata=True,
                                 control_mode=None if cfg.ignore_control_mode else CONTROL_MODE, obs_mode="state",
                                 is_known_task=is_registered)
