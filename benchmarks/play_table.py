@@ -26,7 +26,7 @@ from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import PlanConfig, RunConfig, cli, replace
 from torchrl_playbook.io import read_json
 from torchrl_playbook.pipeline import build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline
-from torchrl_playbook.planning import chain_table, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 
 PLAYBOOK_METHODS = ("psi_greedy", "gcbc", "beam", "mcts")
 BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql"}
@@ -49,6 +49,8 @@ class Table2Config:
     """torch threads"""
     report_only: bool = False
     """train and evaluate nothing: the table from finished cells"""
+    first: int | None = None
+    """report on the first this many scenarios of each chain length only (to compare with runs on fewer)"""
     plan: PlanConfig = field(default_factory=PlanConfig)
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
 
@@ -90,47 +92,50 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
                                obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m)
 
 
+def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:
+    """The finished evaluations of method ``m`` on chains of ``k``, one per seed (a planners-only run, such as
+    ``recipes/maniskill_plan.py --selectors beam mcts --run-dir OUT/runs/seed0_planners``, counts too)."""
+    out = []
+    for seed in cfg.seeds:
+        names = [f"seed{seed}", f"seed{seed}_planners"] if m in PLAYBOOK_METHODS else [f"seed{seed}_{m}"]
+        for name in names:
+            f = Path(cfg.out) / "runs" / name / "eval" / f"{m}_k{k}.json"
+            if f.exists():
+                s = read_json(f)
+                if cfg.first is not None:
+                    if len(s["results"]) < cfg.first:
+                        break
+                    s = dict(s, **chain_metrics(s["results"][: cfg.first], k))
+                out.append(s)
+                break
+    return out
+
+
 def report(cfg: Table2Config) -> str:
     out = Path(cfg.out)
-    tables = []
+    tables, bars = [], {}
     for k in cfg.plan.scenarios.chains:
-        cols = {}
-        for m in cfg.methods:
-            found = []
-            for seed in cfg.seeds:
-                folder = out / "runs" / (f"seed{seed}" if m in PLAYBOOK_METHODS else f"seed{seed}_{m}")
-                f = folder / "eval" / f"{m}_k{k}.json"
-                if f.exists():
-                    found.append(read_json(f))
-            if found:
-                cols[LABELS[m]] = found
+        cols = {LABELS[m]: v for m in cfg.methods if (v := _summaries(cfg, m, k))}
         if cols:
             tables.append(chain_table(cols, k))
+            bars[k] = {name: [s["avg_length"] for s in v] for name, v in cols.items()}
     table = "\n\n".join(tables)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table2.md").write_text(table + "\n")
+    suffix = f"_first{cfg.first}" if cfg.first else ""
+    (out / f"table2{suffix}.md").write_text(table + "\n")
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        ks = list(cfg.plan.scenarios.chains)
-        fig, axes = plt.subplots(1, len(ks), figsize=(4.5 * len(ks), 3.5), squeeze=False)
-        for ax, k in zip(axes[0], ks):
-            names, means, stds = [], [], []
-            for m in cfg.methods:
-                v = []
-                for seed in cfg.seeds:
-                    folder = out / "runs" / (f"seed{seed}" if m in PLAYBOOK_METHODS else f"seed{seed}_{m}")
-                    f = folder / "eval" / f"{m}_k{k}.json"
-                    if f.exists():
-                        v.append(read_json(f)["avg_length"])
-                if v:
-                    names.append(LABELS[m]), means.append(np.mean(v)), stds.append(np.std(v))
-            ax.bar(range(len(names)), means, yerr=stds, capsize=3)
+        fig, axes = plt.subplots(1, len(bars), figsize=(4.5 * len(bars), 3.5), squeeze=False)
+        for ax, (k, cols) in zip(axes[0], bars.items()):
+            names = list(cols)
+            ax.bar(range(len(names)), [np.mean(v) for v in cols.values()], yerr=[np.std(v) for v in cols.values()],
+                   capsize=3)
             ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
             ax.set_title(f"chains of {k}: average length"), ax.set_ylim(0, k)
         fig.tight_layout()
-        fig.savefig(out / "table2.png", dpi=120)
+        fig.savefig(out / f"table2{suffix}.png", dpi=120)
     except ImportError:
         pass
     return table
