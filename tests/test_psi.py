@@ -10,6 +10,18 @@ from torchrl_playbook.data.state_play import StatePlayData
 from torchrl_playbook.objectives.psi import Psi, PsiConfig
 
 
+def _train(psi, rb, steps, lr=1e-3):
+    """Adam on Psi's three losses, the target networks soft-updated after every step."""
+    opt = torch.optim.Adam(psi.loss.parameters(), lr)
+    for _ in range(steps):
+        out = psi.loss_fn(rb.sample())
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        psi.updater.step()
+
+
 def _chain(episodes=30, windows=12, seed=0):
     """Episodes that walk along a line, one play per window: s_j = j / windows (+ small noise)."""
     g = torch.Generator().manual_seed(seed)
@@ -30,14 +42,7 @@ def test_psi_ranks_a_state_near_the_goal_above_a_far_one():
     data = _chain()
     rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
     psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05))
-    opt = torch.optim.Adam(psi.loss.parameters(), 1e-3)
-    for _ in range(400):
-        out = psi.loss_fn(rb.sample())
-        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        psi.updater.step()
+    _train(psi, rb, 400)
     goal = torch.tensor([[0.75, 0.0]]).expand(5, 2)
     near = torch.stack([torch.full((5,), 8 / 12), torch.zeros(5)], -1)  # one window before the goal
     far = torch.stack([torch.full((5,), 1 / 12), torch.zeros(5)], -1)  # eight windows before it
@@ -71,14 +76,7 @@ def test_psi_greedy_picks_the_play_that_moves_toward_the_goal():
     data = StatePlayData(storage=storage, num_windows=len(rows), num_plays=2, horizon=10, tasks=["t"])
     rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
     psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05))
-    opt = torch.optim.Adam(psi.loss.parameters(), 1e-3)
-    for _ in range(600):
-        out = psi.loss_fn(rb.sample())
-        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        psi.updater.step()
+    _train(psi, rb, 600)
     here = torch.tensor([[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
     goal = here + torch.tensor([0.1, 0.0])  # one cell ahead
     chosen = PsiGreedy(psi.eval()).td_module()(TensorDict(observation=here, goal=goal, batch_size=[3]))["play_index"]
@@ -105,14 +103,7 @@ def test_psi_ranks_near_states_above_far_ones_on_real_play_data(tmp_path):
     data = convert(pb.eval(), demos, run)
     rb = goal_buffer(data, 256, p=0.2, other_episode=0.1, generator=torch.Generator().manual_seed(1))
     psi = Psi(demos.obs_dim, data.num_plays, PsiConfig(hidden=128, tau=0.05), normalizer=pb.normalizer)
-    opt = torch.optim.Adam(psi.loss.parameters(), 1e-3)
-    for _ in range(800):
-        out = psi.loss_fn(rb.sample())
-        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        psi.updater.step()
+    _train(psi, rb, 800)
     rows = data.storage[: data.num_windows]
     wins = []
     for e in rows["episode"].unique():

@@ -11,7 +11,6 @@ sampled one token at a time for a whole batch of sequences at once (:meth:`Delta
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -237,12 +236,6 @@ class Delta(nn.Module):
             logits, cache = self.step(tok, cache, position + d)
         return torch.stack(out, -1), logits, cache
 
-    def tokens_per_transition(self) -> int:
-        return self.stride
-
     def max_transitions(self) -> int:
         return self.cfg.transitions
 
-
-def perplexity(delta: Delta, states: torch.Tensor, plays: torch.Tensor) -> float:
-    return math.exp(float(delta.loss(states, plays)))
