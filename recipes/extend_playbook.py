@@ -37,6 +37,7 @@ from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, atomic_save, write_json
 from torchrl_playbook.pipeline import convert, load_data, open_run, playbook_bc_policy, train_play_bc, train_playbook
 from torchrl_playbook.pipeline.extend import MixedSampler, PaddedSelector, distill_embedding, train_extension
+from torchrl_playbook.modules.playbook import Normalizer
 from torchrl_playbook.modules.policy import make_playbook_policy
 
 
@@ -125,7 +126,11 @@ def main(cfg: ExtendConfig) -> dict:
             sizes.append(playbook.plays.num_plays)
         with run.stage(f"play_bc_{step}"):
             state_play = convert(playbook, demos[step], run)  # (its buffer is rewritten at each step)
-            selectors[task] = train_play_bc(cfg.play_bc, state_play, playbook, run)[task]
+            norm = None
+            if cfg.extension.own_statistics:  # the task's own statistics (at step 0 the playbook's)
+                norm = Normalizer(pad)
+                norm.set(demos[step].obs_loc, demos[step].obs_scale)
+            selectors[task] = train_play_bc(cfg.play_bc, state_play, playbook, run, normalizer=norm)[task]
         row = {}
         for t_id, t in enumerate(cfg.tasks[: step + 1]):
             bc = selectors[t]

@@ -62,6 +62,29 @@ def test_old_plays_composite_is_bit_identical_after_extend():
     assert not torch.equal(_old_play_composites(pb, N + 3, obs)[0][N:], loc0[:3])
 
 
+def test_additions_standardize_states_with_their_own_statistics():
+    """The first task's statistics put these states ~500 std out; the growth sees them with its data's own."""
+    pb = _trained()
+    pb.set_normalization(torch.zeros(D), torch.full((D,), 0.01))
+    obs = 3 + 5 * torch.rand(50, D, generator=torch.Generator().manual_seed(9))
+    loc0, scale0, _, _ = _old_play_composites(pb, 6, obs)
+    stats = obs.mean(0), obs.std(0)
+    extend(pb, 3, 2, obs_stats=stats)
+    loc1, scale1, _, _ = _old_play_composites(pb, 6, obs)
+    assert torch.equal(loc1, loc0) and torch.equal(scale1, scale0)  # the old networks keep the old statistics
+    x = pb.normalizer(obs)
+    assert x.abs().max() > 250
+    expected = (obs - stats[0]) / stats[1]
+    for r in (pb.primitives.extra[0].restandardize, pb.embedding.branches[0].restandardize):
+        torch.testing.assert_close(r(x), expected, rtol=1e-4, atol=1e-4)
+    fresh = Playbook(PlaybookConfig(**pb.config_dict()))
+    fresh.load_state_dict(pb.state_dict())
+    torch.testing.assert_close(fresh.primitives.extra[0].restandardize(x), expected, rtol=1e-4, atol=1e-4)
+    # without statistics the additions see what the old networks see
+    extend(pb, 1, 1)
+    assert torch.equal(pb.primitives.extra[1].restandardize(x), x)
+
+
 def test_fixed_one_hot_old_plays_unchanged():
     pb = _trained(num_plays=4, fixed_one_hot=True)
     obs = torch.rand(20, D, generator=torch.Generator().manual_seed(8))

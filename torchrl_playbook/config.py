@@ -319,6 +319,9 @@ class ExtensionConfig:
     """share of every earlier task's episodes kept for later steps"""
     distill_steps: int = 0
     """compression after each step: steps distilling the summed embedding into one (0: no compression)"""
+    own_statistics: bool = True
+    """the additions (and the new task's play BC) standardize states with the statistics of the data they train on,
+    not with the first task's"""
 
     def __post_init__(self):
         run_checks(self)

@@ -59,6 +59,15 @@ class _RunningMoments:
         return torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
 
 
+def observation_moments(demos: list["Demonstrations"]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std of the observations of every step of ``demos`` pooled (constant dimensions get std 1, as a
+    file's own statistics do)."""
+    m = _RunningMoments(demos[0].obs_dim)
+    for d in demos:
+        m.update(d.storage[: d.num_steps]["observation"].numpy())
+    return m.result()
+
+
 def windows(batch: TensorDictBase, horizon: int) -> TensorDictBase:
     """Reshape a ``SliceSampler`` batch of [B * H] steps into [B] windows (keys in the module docstring)."""
     seq = batch.reshape(-1, horizon)

@@ -43,17 +43,43 @@ def kl_to_standard_normal(loc: torch.Tensor, scale: torch.Tensor) -> torch.Tenso
     return 0.5 * (loc.pow(2) + scale.pow(2) - 1.0 - 2.0 * scale.log()).sum(-1)
 
 
+class Restandardize(nn.Module):
+    """``x * gain + shift``, fixed: inputs standardized with one set of statistics (the playbook's normalizer),
+    re-standardized to another's. Identity until :meth:`set`.
+
+    Continual play learning gives each growth's networks the statistics of the data they train on: under the first
+    task's statistics a later task's states can lie thousands of standard deviations out (a dimension nearly
+    constant in the first task), which saturates any network fed with them.
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("gain", torch.ones(dim))
+        self.register_buffer("shift", torch.zeros(dim))
+
+    @torch.no_grad()
+    def set(self, old_loc: torch.Tensor, old_scale: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        """From inputs ``(s - old_loc) / old_scale`` to ``(s - loc) / scale``."""
+        self.gain.copy_(old_scale / scale)
+        self.shift.copy_((old_loc - loc) / scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.gain + self.shift
+
+
 class EmbeddingBranch(nn.Module):
     """A new embedding model of continual play learning: (s_t, a_{t:t+H}) -> raw play logits [..., M'].
 
     Shaped like :class:`StateActionEmbedding` (state encoder, action encoder, projection) but deterministic: its
     action encoder is a plain MLP, as the IB terms and the action latent z^a stay those of the original model.
-    The projection's last layer starts at zero, so a new branch adds exactly 0 to the logits it extends.
+    The projection's last layer starts at zero, so a new branch adds exactly 0 to the logits it extends. Its
+    states pass through its own :class:`Restandardize` first.
     """
 
     def __init__(self, obs_dim: int, action_dim: int, horizon: int, num_outputs: int, action_latent_dim: int,
                  hidden: int = 256):
         super().__init__()
+        self.restandardize = Restandardize(obs_dim)
         self.state_encoder = nn.Sequential(mlp(obs_dim, hidden, hidden, 1), nn.SiLU())
         self.action_encoder = mlp(horizon * action_dim, action_latent_dim, hidden)
         self.projection = mlp(hidden + action_latent_dim, num_outputs, hidden, 1)
@@ -65,7 +91,7 @@ class EmbeddingBranch(nn.Module):
         return self.projection[-1].out_features
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.projection(torch.cat([self.state_encoder(observation),
+        return self.projection(torch.cat([self.state_encoder(self.restandardize(observation)),
                                           self.action_encoder(action.flatten(-2))], -1))
 
 

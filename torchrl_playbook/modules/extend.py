@@ -21,6 +21,9 @@ What grows:
   last layer starts at zero, so right after :func:`extend` w is unchanged on the old dimensions (bit for bit) and
   0.5 on the new ones. (FOSTER's last step, distilling the grown embedding back to the original size, is not
   done here.)
+* input statistics (``obs_stats``): the new branch and primitives re-standardize the playbook's normalized states
+  to the statistics of the data they train on, so a task whose states the first task's statistics put far out
+  reaches them in range; the old networks keep the old statistics.
 
 Freezing (``freeze=True``): old and new values never share a tensor. The old plays, heads and embedding keep their
 own ``nn.Parameter`` objects (an optimizer built before :func:`extend` still points at the live tensors) and get
@@ -50,6 +53,7 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING
 
+import torch
 from torch import nn
 
 
@@ -59,8 +63,8 @@ if TYPE_CHECKING:
 __all__ = ["extend", "last_extension_parameters"]
 
 
-def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, freeze: bool = True
-           ) -> list[nn.Parameter]:
+def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, freeze: bool = True,
+           obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None) -> list[nn.Parameter]:
     """Grow ``playbook`` in place by ``new_plays`` plays and ``new_primitives`` primitives (continual play learning).
 
     Args:
@@ -70,6 +74,10 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
         freeze: freeze every existing parameter (see the module docstring). With ``freeze=False`` the old
             parameters stay trainable (and stay the same objects, so an existing optimizer keeps training them:
             add the returned parameters with ``optimizer.add_param_group({"params": params})``).
+        obs_stats: ``(loc, scale)`` of the states the additions will train on. The new embedding branch and
+            primitives then see states standardized with them rather than with the playbook's normalizer (the
+            first task's statistics), which can put a new task's states far outside any range seen in training.
+            The old networks keep the playbook's normalizer, so their outputs are unchanged.
 
     Returns:
         the new parameters, in the order plays, primitives, embedding branch; build the optimizer over them.
@@ -83,6 +91,13 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
     if new_primitives:
         new += playbook.primitives.grow(new_primitives)
     new += playbook.embedding.grow(new_primitives)
+    if obs_stats is not None:
+        norm = playbook.normalizer
+        added = [playbook.embedding.branches[-1].restandardize]
+        if new_primitives:
+            added.append(playbook.primitives.extra[-1].restandardize)
+        for r in added:
+            r.set(norm.loc, norm.scale, *obs_stats)
     if freeze:
         for p in old:
             p.requires_grad_(False)

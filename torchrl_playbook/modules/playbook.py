@@ -191,10 +191,11 @@ class Playbook(nn.Module):
             out_keys=["action"],
         )
 
-    def extend(self, new_plays: int, new_primitives: int = 0, *, freeze: bool = True) -> list[nn.Parameter]:
+    def extend(self, new_plays: int, new_primitives: int = 0, *, freeze: bool = True,
+               obs_stats: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> list[nn.Parameter]:
         """Grow plays, primitives and the embedding's output together for continual play learning; returns the new
         parameters to optimize (see :func:`~torchrl_playbook.modules.extend.extend`)."""
-        return _extend(self, new_plays, new_primitives, freeze=freeze)
+        return _extend(self, new_plays, new_primitives, freeze=freeze, obs_stats=obs_stats)
 
     @torch.no_grad()
     def set_normalization(self, loc: torch.Tensor, scale: torch.Tensor) -> None:

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_playbook.modules.encoders import Restandardize
+
 
 class BatchedLinear(nn.Module):
     """M independent linear layers (weights [M, in, out])."""
@@ -49,6 +51,7 @@ class Primitives(nn.Module):
         self.min_scale, self.max_scale = min_scale, max_scale
         self.action_dim = action_dim
         self.extra = nn.ModuleList()  # groups of heads added by grow()
+        self.restandardize: Restandardize | None = None  # an added group's own input statistics
 
     @property
     def num_primitives(self) -> int:
@@ -60,6 +63,8 @@ class Primitives(nn.Module):
         return (self.out.weight.shape[0],) + tuple(g.num_primitives for g in self.extra)
 
     def _own(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.restandardize is not None:
+            observation = self.restandardize(observation)
         h = F.silu(self.hidden[0].forward_shared(observation))  # [..., M, hidden]
         for layer in self.hidden[1:]:
             h = F.silu(layer(h))
@@ -77,14 +82,16 @@ class Primitives(nn.Module):
     def _group(self, num_primitives: int) -> "Primitives":
         """A new group of heads shaped like this module's own (random initialization as in ``__init__``)."""
         ref = self.out.weight
-        return Primitives(self.hidden[0].weight.shape[1], self.action_dim, num_primitives,
-                          self.hidden[0].weight.shape[2], len(self.hidden), self.min_scale,
-                          self.max_scale).to(device=ref.device, dtype=ref.dtype)
+        group = Primitives(self.hidden[0].weight.shape[1], self.action_dim, num_primitives,
+                           self.hidden[0].weight.shape[2], len(self.hidden), self.min_scale, self.max_scale)
+        group.restandardize = Restandardize(self.hidden[0].weight.shape[1])
+        return group.to(device=ref.device, dtype=ref.dtype)
 
     def grow(self, new_primitives: int) -> list[nn.Parameter]:
         """Add ``new_primitives`` heads as a new group with its own parameters; returns those parameters.
 
-        The old heads' parameters (same objects) and outputs are untouched.
+        The old heads' parameters (same objects) and outputs are untouched. The group re-standardizes its input
+        with its own :class:`~torchrl_playbook.modules.encoders.Restandardize` (identity until set).
         """
         group = self._group(new_primitives)
         self.extra.append(group)

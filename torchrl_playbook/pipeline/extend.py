@@ -18,6 +18,7 @@ from torch import nn
 
 from torchrl_playbook.config import ExtensionConfig
 from torchrl_playbook.data import Demonstrations
+from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
@@ -42,9 +43,11 @@ class MixedSampler:
 def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstrations, kept: list[Demonstrations],
                     run: Run, name: str, loss_cfg, finetune: bool = False) -> Playbook:
     """Grow ``playbook`` (in place) by ``cfg.new_plays`` / ``cfg.new_primitives`` and train the growth on ``new``
-    plus the ``kept`` old data. Resumes from ``checkpoints/{name}.pt``; returned in eval mode."""
+    plus the ``kept`` old data (with ``cfg.own_statistics``, the growth standardizes states with the pooled
+    statistics of that data). Resumes from ``checkpoints/{name}.pt``; returned in eval mode."""
     path = run.dir / "checkpoints" / f"{name}.pt"
-    params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune)
+    stats = observation_moments([new, *kept]) if cfg.own_statistics else None
+    params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune, obs_stats=stats)
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
     # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)

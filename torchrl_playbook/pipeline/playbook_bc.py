@@ -122,10 +122,10 @@ def convert(playbook: Playbook, demos: Demonstrations, run: Run, stride: Optiona
 
 
 def _train_selector(cfg: PlayBCTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run,
-                    task: Optional[int], name: str) -> PlayBC:
+                    task: Optional[int], name: str, normalizer=None) -> PlayBC:
     num_tasks = len(state_play.tasks) if task is None else 0
     bc = PlayBC(playbook.config.obs_dim, state_play.num_plays, num_tasks=num_tasks, hidden=cfg.hidden,
-                normalizer=playbook.normalizer)
+                normalizer=playbook.normalizer if normalizer is None else normalizer)
     rb = state_play.buffer(cfg.batch_size, task=task)
     trainer = OfflineTrainer(name, bc, PlayBCLoss(bc.td_module()), torch.optim.Adam(bc.net.parameters(), cfg.lr),
                              rb.sample, cfg.steps, checkpoint=run.dir / "checkpoints" / f"{name}.pt",
@@ -134,13 +134,14 @@ def _train_selector(cfg: PlayBCTrainConfig, state_play: StatePlayData, playbook:
     return bc.eval()
 
 
-def train_play_bc(cfg: PlayBCTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run
-                  ) -> dict[str, PlayBC]:
-    """Stage 4: ``{task: selector}``, one selector per task, or one shared task-conditioned selector."""
+def train_play_bc(cfg: PlayBCTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run,
+                  normalizer=None) -> dict[str, PlayBC]:
+    """Stage 4: ``{task: selector}``, one selector per task, or one shared task-conditioned selector; states
+    standardized by ``normalizer`` (default: the playbook's)."""
     if cfg.task_conditioned:
-        bc = _train_selector(cfg, state_play, playbook, run, None, "play_bc")
+        bc = _train_selector(cfg, state_play, playbook, run, None, "play_bc", normalizer)
         return {task: bc for task in state_play.tasks}
-    return {task: _train_selector(cfg, state_play, playbook, run, i, f"play_bc_{task}")
+    return {task: _train_selector(cfg, state_play, playbook, run, i, f"play_bc_{task}", normalizer)
             for i, task in enumerate(state_play.tasks)}
 
 
