@@ -120,6 +120,25 @@ def test_beam_search_returns_the_best_enumerable_sequence():
     assert len(narrow.plan(start, goal)[1]) == 3
 
 
+def test_beam_search_puts_the_context_before_the_current_state():
+    delta = _delta(transitions=5).eval()
+    seen = []
+    start = delta.start
+    delta.start = lambda tokens: seen.append(tokens) or start(tokens)
+    planner = BeamSearchPlanner(delta, lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 4),
+                                BeamConfig(width=4, expansion=2, horizon=2, context=3))
+    assert planner.context == 2  # 5 transitions: 2 earlier + the current state + 2 ahead
+    past, plays, now = torch.rand(3, 3), torch.tensor([1, 3, 0]), torch.rand(3)
+    planner.plan(now, torch.zeros(3), (past, plays))
+    expected = torch.cat([delta.sequence_tokens(past[None, 1:], plays[None, 1:]), delta.state_tokens(now[None])], 1)
+    assert torch.equal(seen[-1], expected)  # the last 2 transitions, then the current state
+    planner.plan(now, torch.zeros(3))
+    assert torch.equal(seen[-1], delta.state_tokens(now[None]))
+    with torch.no_grad():  # and Delta's play logits after it are those of the full sequence
+        full, _ = delta.gpt(expected)
+    assert torch.allclose(start(expected)[0], delta._masked(full[:, -1:], expected.shape[1])[:, 0], atol=1e-5)
+
+
 class _GridDelta:
     """A deterministic 2-D stand-in with Delta's interface: play p moves the state by MOVES[p] on a 0..5 grid."""
 
@@ -194,7 +213,8 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     D, H, N = base.obs_dim, 3, 4
     pb = Playbook(PlaybookConfig(obs_dim=D, action_dim=7, horizon=H, num_plays=N, num_primitives=2)).eval()
     greedy = PsiGreedy(Psi(D, N, PsiConfig(hidden=16, depth=1)).eval())
-    delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=3)).eval()
+    # 5 transitions: beam search's horizon of 2 plus the current state leave room for a context of 2
+    delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=5)).eval()
     selectors = dict(psi_greedy=greedy, gcbc=PlayBC(D, N, goal_dim=D, hidden=16).eval(),
                      beam=BeamSearchPlanner(delta, greedy.q_values, BeamConfig(width=4, expansion=2, horizon=2)),
                      mcts=MCTSPlanner([PlanningSet(delta, greedy.q_values)], MCTSConfig(iterations=3, depth=2)))
@@ -210,3 +230,8 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
         assert batch["action"].shape == (8, 7) and torch.equal(batch["goal"], goal.expand(8, D)), name
         plays = batch["play_index"]
         assert (plays[:3] == plays[0]).all() and (plays[3:6] == plays[3]).all(), (name, plays)
+        if name == "beam":  # the scheduler kept the earlier choices for it: the state each was made in, the play
+            assert selector.context == 2
+            assert batch["context_length"][:, 0].tolist() == [0, 1, 1, 1, 2, 2, 2, 2]
+            assert torch.equal(batch["context_observation"][3, -1], batch["observation"][0])
+            assert torch.equal(batch["context_play"][6], torch.stack([plays[0], plays[3]]))

@@ -372,7 +372,7 @@ class PlanConfig:
 PLAN_PRESETS = {
     "default": dict(),
     # the paper's Delta (Table 12) and beam search (App. D.1: 64 beams, 8 plays ahead)
-    "paper": dict(delta=dict(model=dict(layers=4, heads=4, embed=128, transitions=9)), beam=dict(width=64, horizon=8)),
+    "paper": dict(delta=dict(model=dict(layers=4, heads=4, embed=128, transitions=11)), beam=dict(width=64, horizon=8)),
     "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), psi=dict(steps=50, batch_size=32),
                   gcbc=dict(steps=50, batch_size=32), delta=dict(steps=20, batch_size=4),
                   beam=dict(width=4, horizon=2), mcts=dict(iterations=3, depth=2), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10),

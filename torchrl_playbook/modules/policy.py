@@ -7,7 +7,10 @@ modules do, so collectors carry it across steps and reset it at episode starts:
 * asks its selector for a play (any module writing ``play_logits`` or ``play_index``: play BC today, goal-conditioned
   selectors and planners next) when ``play_steps_left`` is absent or 0 (every episode start, then every H steps);
 * writes ``play_index`` / ``play_weights`` (the play used now) and ``("next", "play_index")``,
-  ``("next", "play_steps_left")`` (the state of the next step).
+  ``("next", "play_steps_left")`` (the state of the next step);
+* with ``context=C`` (for planners whose model reads earlier transitions), also keeps the last C choices:
+  ``context_observation`` [..., C, D] (the state each was made in), ``context_play`` [..., C] and
+  ``context_length`` [..., 1] (how many of the C, right-aligned, are real), passed to the selector.
 
 :func:`make_playbook_policy` wires selector, scheduler and composite into one ``ProbabilisticActor``;
 ``policy.make_tensordict_primer()`` gives the ``TensorDictPrimer`` a TorchRL env needs to carry the state.
@@ -30,6 +33,8 @@ PLAY_LOGITS = "play_logits"
 """key of a selector's logits over the plays"""
 PLAY_INDEX = "play_index"
 """key of the play in use (and of a selector's direct choice)"""
+CONTEXT_KEYS = ("context_observation", "context_play", "context_length")
+"""keys of the earlier choices a :class:`PlayScheduler` with ``context`` keeps for its selector"""
 
 
 class PlayBC(nn.Module):
@@ -91,7 +96,8 @@ class PlayScheduler(TensorDictModuleBase):
     some env needs a new play, and only its output for those envs is used.
     """
 
-    def __init__(self, selector: TensorDictModuleBase, plays, horizon: int):
+    def __init__(self, selector: TensorDictModuleBase, plays, horizon: int, context: int = 0,
+                 obs_dim: Optional[int] = None):
         super().__init__()
         if PLAY_LOGITS in selector.out_keys:
             self.choice_key = PLAY_LOGITS
@@ -100,11 +106,18 @@ class PlayScheduler(TensorDictModuleBase):
         else:
             raise ValueError(f"a play selector must write {PLAY_LOGITS!r} or {PLAY_INDEX!r}; its out_keys are "
                              f"{selector.out_keys}")
+        if context < 0 or (context and not obs_dim):
+            raise ValueError(f"context must be >= 0 and needs obs_dim, got context={context}, obs_dim={obs_dim}")
+        if not context and any(k in selector.in_keys for k in CONTEXT_KEYS):
+            raise ValueError(f"the selector reads {CONTEXT_KEYS}: give the scheduler context >= 1")
         self.selector = selector
         self.plays = plays
         self.horizon = horizon
-        self.in_keys = list(dict.fromkeys(list(selector.in_keys) + [PLAY_INDEX, "play_steps_left"]))
-        self.out_keys = [PLAY_INDEX, "play_weights", ("next", PLAY_INDEX), ("next", "play_steps_left")]
+        self.context, self.obs_dim = context, obs_dim
+        extra = list(CONTEXT_KEYS) if context else []
+        self.in_keys = list(dict.fromkeys(list(selector.in_keys) + [PLAY_INDEX, "play_steps_left"] + extra))
+        self.out_keys = [PLAY_INDEX, "play_weights", ("next", PLAY_INDEX), ("next", "play_steps_left")] + [
+            ("next", k) for k in extra]
 
     def _choose(self, tensordict: TensorDictBase) -> torch.Tensor:
         out = self.selector(tensordict.clone(False))
@@ -123,29 +136,64 @@ class PlayScheduler(TensorDictModuleBase):
         index = torch.zeros(shape, dtype=torch.long, device=device) if index is None else index.reshape(shape).long()
         left = torch.zeros(shape, dtype=torch.long, device=device) if left is None else left.reshape(shape).long()
         new = left <= 0
+        if self.context:
+            context = self._context(tensordict, shape, device)
         if new.any():
             chosen = self._choose(tensordict).reshape(shape)
             index = torch.where(new, chosen, index)
             left = torch.where(new, torch.full_like(left, self.horizon), left)
+            if self.context:
+                context = self._remember(tensordict.get("observation"), chosen, new, *context)
+        if self.context:
+            for key, value in zip(CONTEXT_KEYS, context):
+                tensordict.set(("next", key), value)
         tensordict.set(PLAY_INDEX, index)
         tensordict.set("play_weights", self.plays.weights_from_index(index))
         tensordict.set(("next", PLAY_INDEX), index)
         tensordict.set(("next", "play_steps_left"), (left - 1).unsqueeze(-1))
         return tensordict
 
+    def _context(self, tensordict: TensorDictBase, shape, device) -> tuple[torch.Tensor, ...]:
+        """The kept choices (zeros where absent), also set in ``tensordict`` for the selector to read."""
+        C, D = self.context, self.obs_dim
+        blank = dict(context_observation=lambda: torch.zeros(*shape, C, D, device=device),
+                     context_play=lambda: torch.zeros(*shape, C, dtype=torch.long, device=device),
+                     context_length=lambda: torch.zeros(*shape, 1, dtype=torch.long, device=device))
+        out = []
+        for key in CONTEXT_KEYS:
+            value = tensordict.get(key, None)
+            value = blank[key]() if value is None else value
+            tensordict.set(key, value)
+            out.append(value)
+        return tuple(out)
+
+    def _remember(self, observation, chosen, new, obs, play, length) -> tuple[torch.Tensor, ...]:
+        """Shift the new choices (the state they were made in, the play) in where ``new``."""
+        shifted_obs = torch.cat([obs[..., 1:, :], observation[..., None, : self.obs_dim]], -2)
+        shifted_play = torch.cat([play[..., 1:], chosen[..., None]], -1)
+        obs = torch.where(new[..., None, None], shifted_obs, obs)
+        play = torch.where(new[..., None], shifted_play, play)
+        length = torch.where(new[..., None], (length + 1).clamp_max(self.context), length)
+        return obs, play, length
+
     def primer(self) -> TensorDictPrimer:
-        """A ``TensorDictPrimer`` that puts zeroed ``play_index`` / ``play_steps_left`` in every reset."""
+        """A ``TensorDictPrimer`` that puts zeroed ``play_index`` / ``play_steps_left`` (and the context) in every
+        reset."""
+        specs = dict(play_index=Unbounded(shape=(), dtype=torch.long),
+                     play_steps_left=Unbounded(shape=(1,), dtype=torch.long))
+        if self.context:
+            specs.update(context_observation=Unbounded(shape=(self.context, self.obs_dim)),
+                         context_play=Unbounded(shape=(self.context,), dtype=torch.long),
+                         context_length=Unbounded(shape=(1,), dtype=torch.long))
         return TensorDictPrimer(
-            Composite(
-                play_index=Unbounded(shape=(), dtype=torch.long),
-                play_steps_left=Unbounded(shape=(1,), dtype=torch.long),
-            ),
+            Composite(**specs),
             default_value=0,
             expand_specs=True,
         )
 
 
-def make_playbook_policy(playbook, selector: TensorDictModule, spec=None, replan_every: int | None = None):
+def make_playbook_policy(playbook, selector: TensorDictModule, spec=None, replan_every: int | None = None,
+                         context: int = 0):
     """The Playbook+BC policy: a ``ProbabilisticActor`` for TorchRL envs and collectors.
 
     Args:
@@ -155,6 +203,7 @@ def make_playbook_policy(playbook, selector: TensorDictModule, spec=None, replan
         spec: the env's action spec (actions are projected into its bounds).
         replan_every: steps a chosen play is held; default the playbook's window ``H``. Other values are for
             diagnostics (a selector trained on state-play data has seen states every ``H`` steps only).
+        context: earlier choices kept for the selector (:class:`PlayScheduler`), for planners that read them.
 
     Use ``env = TransformedEnv(env, policy.make_tensordict_primer())`` so the env carries the play state.
     """
@@ -162,7 +211,8 @@ def make_playbook_policy(playbook, selector: TensorDictModule, spec=None, replan
         replan_every = playbook.horizon
     if not isinstance(replan_every, int) or replan_every < 1:
         raise ValueError(f"replan_every must be a positive int, got {replan_every!r}")
-    scheduler = PlayScheduler(selector, playbook.plays, replan_every)
+    scheduler = PlayScheduler(selector, playbook.plays, replan_every, context=context,
+                              obs_dim=playbook.config.obs_dim)
     actor = playbook.composite_actor(spec=spec, module=scheduler)
     actor.make_tensordict_primer = scheduler.primer
     return actor

@@ -61,9 +61,11 @@ def train_gcbc(cfg: GCBCTrainConfig, state_play: StatePlayData, playbook: Playbo
 def selector_policy(playbook: Playbook, selector, spec, replan_every=None):
     """Stage 3: the playbook acting with a goal-conditioned ``selector``: a TensorDict module under the selector
     contract, or anything with ``td_module()`` giving one (:class:`~torchrl_playbook.planning.PsiGreedy`,
-    :class:`~torchrl_playbook.planning.beam.BeamSearchPlanner`, a goal-conditioned :class:`PlayBC`)."""
+    :class:`~torchrl_playbook.planning.beam.BeamSearchPlanner`, a goal-conditioned :class:`PlayBC`); a selector
+    with a ``context`` attribute gets that many earlier choices kept for it."""
     module = selector if isinstance(selector, TensorDictModuleBase) else selector.td_module()
-    return make_playbook_policy(playbook, module, spec=spec, replan_every=replan_every)
+    return make_playbook_policy(playbook, module, spec=spec, replan_every=replan_every,
+                                context=getattr(selector, "context", 0))
 
 
 # -- raw-action goal-conditioned baselines -------------------------------------------------------------------

@@ -11,7 +11,9 @@ transformer, with its key-value cache reordered as beams are pruned. Scores (``s
 * ``"max"``: the best such value along the imagined sequence;
 * ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code).
 
-Context: the current state only (a longer context needs the history of earlier windows in the tensordict).
+Context (App. D.1: the last 2 transitions): the earlier (state, play) choices of the episode, which the play
+scheduler keeps in the tensordict (``PlayScheduler(context=...)``; :func:`~torchrl_playbook.pipeline.selector_policy`
+sets it), go before the current state, as many as Delta's block leaves room for beside the horizon.
 """
 from __future__ import annotations
 
@@ -22,8 +24,8 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_playbook.checks import positive, run_checks
-from torchrl_playbook.modules.policy import PLAY_INDEX
+from torchrl_playbook.checks import FieldError, positive, run_checks
+from torchrl_playbook.modules.policy import CONTEXT_KEYS, PLAY_INDEX
 from torchrl_playbook.planning.delta import Delta, reorder_cache
 
 
@@ -37,12 +39,17 @@ class BeamConfig:
     """plays imagined ahead"""
     score: Literal["last", "max", "first"] = "last"
     """how a sequence is scored by Psi (module docstring)"""
+    context: int = 2
+    """earlier transitions given to Delta before the current state (fewer where Delta's block is shorter than
+    context + horizon + 1 transitions)"""
 
     def __post_init__(self):
         run_checks(self)
 
     def check(self) -> None:
         positive(self, "width", "expansion", "horizon")
+        if self.context < 0:
+            raise FieldError(self, "context", f"must be >= 0, got {self.context}")
 
 
 class BeamSearchPlanner(nn.Module):
@@ -57,15 +64,22 @@ class BeamSearchPlanner(nn.Module):
         if self.cfg.horizon + 1 > delta.max_transitions():
             raise ValueError(f"a horizon of {self.cfg.horizon} plays needs {self.cfg.horizon + 1} transitions; Delta "
                              f"attends to {delta.max_transitions()}")
+        self.context = min(self.cfg.context, delta.max_transitions() - self.cfg.horizon - 1)
+        """earlier transitions used (the config's, as far as Delta's block allows)"""
 
     @torch.no_grad()
-    def plan(self, state: torch.Tensor, goal: torch.Tensor) -> tuple[int, torch.Tensor, torch.Tensor]:
-        """Plan from one state [D] toward one goal [D]; returns the first play, the best sequence's plays [P] and
-        its imagined states [P + 1, D]."""
+    def plan(self, state: torch.Tensor, goal: torch.Tensor, context: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+             ) -> tuple[int, torch.Tensor, torch.Tensor]:
+        """Plan from one state [D] toward one goal [D], after the earlier transitions ``context`` (states [C, D],
+        plays [C], oldest first; at most :attr:`context` of them are used); returns the first play, the best
+        sequence's plays [P] and its imagined states [P + 1, D]."""
         cfg, delta, D = self.cfg, self.delta, self.delta.obs_dim
         tokens = delta.state_tokens(state[None])
+        if context is not None and self.context and len(context[1]):
+            past_states, past_plays = context[0][-self.context:], context[1][-self.context:]
+            tokens = torch.cat([delta.sequence_tokens(past_states[None], past_plays[None]), tokens], 1)
         logits, cache = delta.start(tokens)
-        pos = D  # position of the next token (a play)
+        pos = tokens.shape[1]  # position of the next token (a play)
         states = state[None, None]  # [beams, t, D]
         plays = torch.zeros(1, 0, dtype=torch.long)
         best_along = torch.full((1,), -float("inf"))
@@ -100,11 +114,23 @@ class BeamSearchPlanner(nn.Module):
         best = int(final.argmax())
         return int(plays[best, 0]), plays[best], states[best]
 
-    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor, context_observation: Optional[torch.Tensor] = None,
+                context_play: Optional[torch.Tensor] = None, context_length: Optional[torch.Tensor] = None
+                ) -> torch.Tensor:
+        D, batch = self.delta.obs_dim, observation.shape[:-1]
         flat_obs, flat_goal = observation.reshape(-1, observation.shape[-1]), goal.reshape(-1, goal.shape[-1])
-        out = [self.plan(o[: self.delta.obs_dim], g[: self.delta.obs_dim])[0] for o, g in zip(flat_obs, flat_goal)]
-        return torch.tensor(out, dtype=torch.long, device=observation.device).reshape(observation.shape[:-1])
+        out = []
+        for i, (o, g) in enumerate(zip(flat_obs, flat_goal)):
+            context = None
+            if context_observation is not None:
+                n = int(context_length.reshape(-1)[i])
+                c_obs = context_observation.reshape(-1, *context_observation.shape[-2:])[i]
+                c_play = context_play.reshape(-1, context_play.shape[-1])[i]
+                context = (c_obs[len(c_obs) - n:, :D], c_play[len(c_play) - n:])
+            out.append(self.plan(o[:D], g[:D], context)[0])
+        return torch.tensor(out, dtype=torch.long, device=observation.device).reshape(batch)
 
     def td_module(self) -> TensorDictModule:
-        """``observation``, ``goal`` -> ``play_index``."""
-        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])
+        """``observation``, ``goal`` (and the scheduler's context keys when :attr:`context` > 0) -> ``play_index``."""
+        keys = ["observation", "goal"] + (list(CONTEXT_KEYS) if self.context else [])
+        return TensorDictModule(self, in_keys=keys, out_keys=[PLAY_INDEX])

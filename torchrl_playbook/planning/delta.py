@@ -32,9 +32,9 @@ class DeltaConfig:
     embed: int = 64
     bins: int = 100
     """bins per state dimension"""
-    transitions: int = 6
-    """transitions per training sequence, and the most the model attends to (the current state + the planning
-    horizon)"""
+    transitions: int = 8
+    """transitions per training sequence, and the most the model attends to (beam search's context of 2 earlier
+    transitions + the current state + its horizon of 5)"""
     dropout: float = 0.0
 
     def __post_init__(self):
