@@ -37,22 +37,31 @@ def _chain(episodes=30, windows=12, seed=0):
     return StatePlayData(storage=storage, num_windows=len(pos), num_plays=2, horizon=10, tasks=["t"])
 
 
-def test_psi_ranks_a_state_near_the_goal_above_a_far_one():
+# the continuous variant's actions: each play's weight vector (inside (0, 1), as sigmoid plays are)
+PLAY_WEIGHTS = torch.tensor([[0.9, 0.1], [0.1, 0.9]])
+
+
+def _psi(variant):
+    return Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05, variant=variant), play_weights=PLAY_WEIGHTS)
+
+
+@pytest.mark.parametrize("variant", ["discrete", "continuous"])
+def test_psi_ranks_a_state_near_the_goal_above_a_far_one(variant):
     torch.manual_seed(0)
     data = _chain()
     rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
-    psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05))
+    psi = _psi(variant)
     _train(psi, rb, 400)
     goal = torch.tensor([[0.75, 0.0]]).expand(5, 2)
     near = torch.stack([torch.full((5,), 8 / 12), torch.zeros(5)], -1)  # one window before the goal
     far = torch.stack([torch.full((5,), 1 / 12), torch.zeros(5)], -1)  # eight windows before it
     v_near, v_far = psi.distance_value(near, goal), psi.distance_value(far, goal)
     assert (v_near > v_far + 0.05).all(), (v_near, v_far)
-    logits = psi.actor.module[0].module(near, goal)
-    assert logits.shape == (5, 2)
+    assert psi.q_values(near, goal).shape == (5, 2)
 
 
-def test_psi_greedy_picks_the_play_that_moves_toward_the_goal():
+@pytest.mark.parametrize("variant", ["discrete", "continuous"])
+def test_psi_greedy_picks_the_play_that_moves_toward_the_goal(variant):
     """Play 1 advances one cell along a line, play 0 stays; Psi-greedy must choose play 1 toward a goal ahead."""
     from torchrl_playbook.planning import PsiGreedy
 
@@ -75,12 +84,21 @@ def test_psi_greedy_picks_the_play_that_moves_toward_the_goal():
     storage.set(torch.arange(len(rows)), td)
     data = StatePlayData(storage=storage, num_windows=len(rows), num_plays=2, horizon=10, tasks=["t"])
     rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
-    psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05))
+    psi = _psi(variant)
     _train(psi, rb, 600)
     here = torch.tensor([[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
     goal = here + torch.tensor([0.1, 0.0])  # one cell ahead
-    chosen = PsiGreedy(psi.eval()).td_module()(TensorDict(observation=here, goal=goal, batch_size=[3]))["play_index"]
+    greedy = PsiGreedy(psi.eval()).td_module()
+    chosen = greedy(TensorDict(observation=here, goal=goal, batch_size=[3]))["play_index"]
     assert chosen.tolist() == [1, 1, 1]
+    # the Q it ranks by is the trained one: at the data's plays it matches the TD target r + gamma (1 - d) V(s', g)
+    batch = rb.sample()
+    with torch.no_grad():
+        q = psi.q_values(batch["observation"], batch["goal"]).gather(-1, batch["play_index"].long()[:, None])[:, 0]
+        nxt = batch["next"]
+        target = (nxt["reward"].reshape(-1) + 0.99 * (~nxt["done"].reshape(-1)).float()
+                  * psi.distance_value(nxt["observation"], nxt["goal"]))
+    assert (q - target).abs().mean() < 0.05, (q - target).abs().mean()
 
 
 @pytest.mark.slow

@@ -35,7 +35,9 @@ from torchrl_playbook.training import OfflineTrainer
 
 def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run) -> Psi:
     """Stage 1: Psi on ``state_play`` with relabelled goals; returned in eval mode."""
-    psi = Psi(playbook.config.obs_dim, state_play.num_plays, cfg.model, normalizer=playbook.normalizer)
+    weights = playbook.plays.weights_from_index(torch.arange(state_play.num_plays)).detach()
+    psi = Psi(playbook.config.obs_dim, state_play.num_plays, cfg.model, normalizer=playbook.normalizer,
+              play_weights=weights)
     rb = goal_buffer(state_play, cfg.batch_size, p=cfg.goal_p, other_episode=cfg.other_episode)
     trainer = OfflineTrainer("psi", psi, psi.loss_fn, torch.optim.Adam(psi.loss.parameters(), cfg.lr), rb.sample,
                              cfg.steps, checkpoint=run.dir / "checkpoints" / "psi.pt",

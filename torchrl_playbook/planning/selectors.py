@@ -24,7 +24,7 @@ class PsiGreedy(nn.Module):
         self.psi = psi
 
     def q_values(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return self.psi.qvalue.module(observation, goal)
+        return self.psi.q_values(observation, goal)
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.q_values(observation, goal).argmax(-1)
