@@ -41,3 +41,26 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
     assert "n=1" in (tmp_path / "sweep.md").read_text()
     with pytest.raises(ValueError, match="was run with other flags"):  # the same --out under other fixed flags
         sweep.main([a if a != "eval.episodes=1" else "eval.episodes=2" for a in argv])
+
+
+@pytest.mark.slow
+def test_table18_cells_run_as_a_sweep_on_local_ray_and_resume(tmp_path):
+    """Two BC cells (two seeds) as two Tune trials into the usual cell cache; a second run trains nothing."""
+    from torchrl_playbook.benchmarking import table18
+
+    argv = ["--ray", "--cpus", "2", "--methods", "bc", "--tasks", "PushCube-v1", "--seeds", "0", "1",
+            "--episodes", "1", "--baseline.steps", "20", "--max-episodes-per-file", "20", "--out", str(tmp_path),
+            "--no-progress"]
+    table18.main(argv)
+    cells = sorted(p.name for p in (tmp_path / "cells").iterdir())
+    assert cells == ["bc__PushCube-v1__0.json", "bc__PushCube-v1__1.json"]
+    for seed in (0, 1):
+        cell = json.loads((tmp_path / "cells" / f"bc__PushCube-v1__{seed}.json").read_text())
+        assert cell["train_seed"] == seed and cell["episodes"] == 1
+    assert (tmp_path / "ray" / "tune").is_dir()  # they ran as Tune trials
+    stamps = {c: (tmp_path / "cells" / c).stat().st_mtime_ns for c in cells}
+    assert table18.cell_jobs(table18.Table18Config(methods=("bc",), tasks=("PushCube-v1",), seeds=(0, 1)),
+                             tmp_path) == []
+    table18.main(argv)
+    assert {c: (tmp_path / "cells" / c).stat().st_mtime_ns for c in cells} == stamps
+    assert "n=2" in (tmp_path / "table18.md").read_text()

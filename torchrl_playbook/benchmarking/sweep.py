@@ -24,7 +24,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -134,36 +134,48 @@ def run_trial(trial: dict, cfg: SweepConfig, out: Path) -> dict:
     return result
 
 
-def run_sweep(cfg: SweepConfig) -> list[dict]:
-    """Run the trials that are not finished on Ray Tune; returns every finished trial's result."""
+def run_on_tune(jobs: Sequence[dict], run_job: Callable[[dict], dict], storage: Path, *, address: Optional[str] = None,
+                cpus: Optional[int] = None, cpus_per_trial: int = 1, gpus_per_trial: float = 0.0) -> list[str]:
+    """Run ``run_job(job)`` for every job, each one Ray Tune trial with ``cpus_per_trial`` cores (and a GPU share):
+    local Ray on ``cpus`` cores, or the cluster at ``address``. ``run_job`` returns a dict of numbers, reported to
+    Tune; it must itself skip what is finished, so a killed run resumes. Returns the errors of failed trials."""
     import ray  # the optional dependency of sweeps: pip install -e '.[sweep]'
     from ray import tune
 
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+    try:
+        def trainable(config):
+            tune.report(run_job(config["job"]))
+
+        resources = {"cpu": cpus_per_trial, "gpu": gpus_per_trial}
+        tuner = tune.Tuner(
+            tune.with_resources(trainable, resources),
+            param_space={"job": tune.grid_search(list(jobs))},
+            run_config=tune.RunConfig(storage_path=str(storage), name="tune", verbose=0),
+        )
+        errors = [str(r.error) for r in tuner.fit() if r.error is not None]
+    finally:
+        ray.shutdown()
+    if errors:
+        logger.error("%d trials failed: %s", len(errors), "; ".join(errors))
+    return errors
+
+
+def run_sweep(cfg: SweepConfig) -> list[dict]:
+    """Run the trials that are not finished on Ray Tune; returns every finished trial's result."""
     out = Path(cfg.out).resolve()
     todo = [t for t in trials(cfg) if not finished(t, cfg, out)]
     logger.info("%d trials, %d to run", len(trials(cfg)), len(todo))
     if todo:
-        if cfg.address:
-            ray.init(address=cfg.address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=cfg.cpus, include_dashboard=False, log_to_driver=False)
-        try:
-            def trainable(config):
-                result = run_trial(config["trial"], cfg, out)
-                tune.report({f"{task}/success_once": r["success_once"] for task, r in result["tasks"].items()})
+        def job(trial):
+            result = run_trial(trial, cfg, out)
+            return {f"{task}/success_once": r["success_once"] for task, r in result["tasks"].items()}
 
-            resources = {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}
-            tuner = tune.Tuner(
-                tune.with_resources(trainable, resources),
-                param_space={"trial": tune.grid_search(todo)},
-                run_config=tune.RunConfig(storage_path=str(out / "ray"), name="tune", verbose=0),
-            )
-            grid = tuner.fit()
-            failed = [r.error for r in grid if r.error is not None]
-            if failed:
-                logger.error("%d trials failed: %s", len(failed), "; ".join(map(str, failed)))
-        finally:
-            ray.shutdown()
+        run_on_tune(todo, job, out / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
+                    gpus_per_trial=cfg.gpus_per_trial)
     return [read_json(out / "trials" / t["name"] / "trial.json") for t in trials(cfg)
             if (out / "trials" / t["name"] / "trial.json").exists()]
 

@@ -6,7 +6,11 @@
     python benchmarks/table18.py --out results/full --report-only   # only the table, from finished cells
 
 Per (method, task, seed) cell the result is cached in ``OUT/cells/``; an interrupted run started again skips
-finished cells. Writes ``OUT/table18.md`` (mean ± std over seeds of the per-seed success rate, with the
+finished cells. ``--ray`` runs the unfinished cells as a sweep on Ray Tune (one trial per playbook seed and
+per baseline cell, ``--cpus-per-trial`` cores and torch threads each; local Ray, or ``--address`` for a
+cluster), into the same cells::
+
+    python benchmarks/table18.py --ray --cpus 2 --seeds 0 1 2 Writes ``OUT/table18.md`` (mean ± std over seeds of the per-seed success rate, with the
 paper's numbers beside ours), ``OUT/episodes.csv`` (every evaluation episode) and ``OUT/table18.png``.
 
 Playbook+BC trains one playbook per seed on all tasks' data (zero-padded states, as in App. K) and one play
@@ -25,6 +29,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+import torch
 
 from torchrl_playbook.baselines import METHODS, BaselineConfig
 from torchrl_playbook.checks import FieldError, positive, run_checks
@@ -76,13 +81,23 @@ class Table18Config:
     """progress bars"""
     report_only: bool = False
     """train and evaluate nothing: write the outputs from the finished cells (missing cells are left out)"""
+    ray: bool = False
+    """run the cells as a sweep: one Ray Tune trial per playbook seed and per baseline (method, task, seed)"""
+    cpus: Optional[int] = None
+    """with --ray: cores of the local Ray (default: all)"""
+    address: Optional[str] = None
+    """with --ray: the Ray cluster to run on instead ("auto": the one this machine belongs to)"""
+    cpus_per_trial: int = 1
+    """with --ray: cores (and torch threads) per trial"""
+    gpus_per_trial: float = 0.0
+    """with --ray: GPU share per trial, where GPUs exist"""
 
     def __post_init__(self):
         run_checks(self)
 
     def check(self) -> None:
-        positive(self, "episodes")
-        positive(self, "max_episodes_per_file", optional=True)
+        positive(self, "episodes", "cpus_per_trial")
+        positive(self, "max_episodes_per_file", "cpus", optional=True)
         unknown = sorted(set(self.methods) - set(ALL_METHODS))
         if unknown:
             raise FieldError(self, "methods", f"must be among {', '.join(ALL_METHODS)}, got {unknown}")
@@ -263,6 +278,33 @@ def bar_chart(csv_path: Path, methods, tasks, png: Path) -> None:
     plt.close(fig)
 
 
+def cell_jobs(cfg: Table18Config, out: Path) -> list[dict]:
+    """The unfinished cells' jobs: one per playbook seed (every task's cell), one per baseline cell."""
+    jobs = []
+    for seed in cfg.seeds:
+        if "playbook_bc" in cfg.methods and not all(cell_path(out, "playbook_bc", t, seed).exists() for t in cfg.tasks):
+            jobs.append(dict(method="playbook_bc", seed=seed))
+        for method in cfg.methods:
+            if method in METHODS:
+                jobs += [dict(method=method, task=t, seed=seed) for t in cfg.tasks
+                         if not cell_path(out, method, t, seed).exists()]
+    return jobs
+
+
+def run_job(cfg: Table18Config, out: Path, job: dict, match_params: int, threads: Optional[int] = None) -> dict:
+    """One job of :func:`cell_jobs`; returns its cells' success rates."""
+    if threads:
+        torch.set_num_threads(threads)
+    if job["method"] == "playbook_bc":
+        run_playbook_cells(cfg, out, job["seed"])
+        tasks = cfg.tasks
+    else:
+        run_baseline_cell(cfg, out, job["method"], job["task"], job["seed"], match_params)
+        tasks = (job["task"],)
+    return {f"{t}/success_once": read_json(cell_path(out, job["method"], t, job["seed"]))["success_once"]
+            for t in tasks}
+
+
 def main(argv: Optional[Sequence[str]] = None) -> None:
     cfg = cli(Table18Config, argv=argv, description=__doc__.split("\n\n")[0])
     if cfg.quick:
@@ -277,14 +319,20 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     match = playbook_param_count(cfg)
+    jobs = [] if cfg.report_only else cell_jobs(cfg, out)
     try:
-        for seed in () if cfg.report_only else cfg.seeds:
-            if "playbook_bc" in cfg.methods:
-                run_playbook_cells(cfg, out, seed)
-            for method in cfg.methods:
-                if method in METHODS:
-                    for task in cfg.tasks:
-                        run_baseline_cell(cfg, out, method, task, seed, match)
+        if cfg.ray and jobs:
+            from torchrl_playbook.benchmarking.sweep import run_on_tune
+
+            # absolute paths: Tune may start trials in their own working directories
+            worker_cfg = dataclasses.replace(cfg, progress=False, data_dir=str(Path(cfg.data_dir).resolve()),
+                                             out=str(out.resolve()))
+            run_on_tune(jobs, lambda job: run_job(worker_cfg, out.resolve(), job, match, cfg.cpus_per_trial),
+                        out.resolve() / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
+                        gpus_per_trial=cfg.gpus_per_trial)
+        else:
+            for job in jobs:
+                run_job(cfg, out, job, match)
     except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:  # bad input: one line, status 2
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
