@@ -16,9 +16,7 @@ conversion of each task's data, per step). Resumes every stage in the same ``--r
 """
 from __future__ import annotations
 
-import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,15 +28,15 @@ import torch
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import (
     DataConfig, EvalConfig, ExtensionConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, _Flat,
-    cli,
 )
 from torchrl_playbook.data import TrajectoryFileError
 from torchrl_playbook.evaluation import evaluate_task
-from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, atomic_save, write_json
-from torchrl_playbook.pipeline import convert, load_data, open_run, playbook_bc_policy, train_play_bc, train_playbook
+from torchrl_playbook.io import atomic_save, write_json
+from torchrl_playbook.pipeline import convert, load_data, open_run, train_play_bc, train_playbook
 from torchrl_playbook.pipeline.extend import MixedSampler, PaddedSelector, distill_embedding, train_extension
 from torchrl_playbook.modules.playbook import Normalizer
 from torchrl_playbook.modules.policy import make_playbook_policy
+from torchrl_playbook.pipeline.run import run_recipe
 
 
 @dataclass
@@ -207,11 +205,5 @@ def _table(tasks, rows) -> str:
 
 
 if __name__ == "__main__":
-    config = cli(ExtendConfig, PRESETS, description=__doc__)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    try:
-        out = main(config)
-    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:
-        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
-    print(f"\nContinual play learning, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time {out['timings']['total_s']:.0f} s")
+    run_recipe(ExtendConfig, PRESETS, main, __doc__, lambda out: f"\nContinual play learning, run folder "
+               f"{out['run_dir']}\n\n{out['table']}\n\nwall time {out['timings']['total_s']:.0f} s")

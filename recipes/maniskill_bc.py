@@ -11,18 +11,15 @@ Everything lands in the run folder (see ``torchrl_playbook.pipeline.run``); star
 """
 from __future__ import annotations
 
-import logging
-import sys
 import time
 
-from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig, cli
+from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig
 from torchrl_playbook.evaluation import evaluate_task, results_table
-from torchrl_playbook.data import TrajectoryFileError
-from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError
 from torchrl_playbook.pipeline import (
     convert, load_data, open_run, playbook_bc_policy, remove_stale_outputs, save_playbook_bc, train_play_bc,
     train_playbook,
 )
+from torchrl_playbook.pipeline.run import run_recipe
 
 
 def main(cfg: PlaybookBCConfig) -> dict:
@@ -57,14 +54,11 @@ def main(cfg: PlaybookBCConfig) -> dict:
     return dict(rows=rows, table=table, timings=run.timings, run_dir=str(run.dir))
 
 
-if __name__ == "__main__":
-    config = cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, description=__doc__)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    try:
-        out = main(config)
-    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:  # bad input: one line, status 2
-        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
+def _describe(out: dict) -> str:
     t = out["timings"]
-    print(f"\nPlaybook+BC, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total {t['total_s']:.0f} s "
-          f"(playbook {t['playbook_s']:.0f} s, play BC {t['play_bc_s']:.0f} s, evaluation {t['eval_s']:.0f} s)")
+    return (f"\nPlaybook+BC, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total {t['total_s']:.0f} s "
+            f"(playbook {t['playbook_s']:.0f} s, play BC {t['play_bc_s']:.0f} s, evaluation {t['eval_s']:.0f} s)")
+
+
+if __name__ == "__main__":
+    run_recipe(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, main, __doc__, _describe)

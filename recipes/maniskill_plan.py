@@ -13,21 +13,17 @@ it resumes every stage and refuses a changed config unless ``--force``. Scenario
 """
 from __future__ import annotations
 
-import logging
-import sys
 import time
 from pathlib import Path
 
-from torchrl_playbook.config import PLAN_PRESETS, PlanConfig, cli
-from torchrl_playbook.data import TrajectoryFileError
-from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError
+from torchrl_playbook.config import PLAN_PRESETS, PlanConfig
 from torchrl_playbook.pipeline import (
     convert, load_data, open_run, selector_policy, train_gcbc, train_playbook, train_psi,
 )
-from torchrl_playbook.pipeline.plan import train_delta
+from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs, train_delta
+from torchrl_playbook.pipeline.run import run_recipe
 from torchrl_playbook.planning.beam import BeamSearchPlanner
 from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
-from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs
 from torchrl_playbook.planning import PsiGreedy, chain_table, evaluate_scenarios, make_scenarios
 
 
@@ -79,14 +75,12 @@ def main(cfg: PlanConfig) -> dict:
     return dict(summaries=summaries, table=table, timings=run.timings, run_dir=str(run.dir))
 
 
-if __name__ == "__main__":
-    config = cli(PlanConfig, PLAN_PRESETS, description=__doc__)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    try:
-        out = main(config)
-    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:  # bad input: one line, status 2
-        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
+def _describe(out: dict) -> str:
     t = out["timings"]
-    print(f"\nPlaybook goal-conditioned selection, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total "
-          f"{t['total_s']:.0f} s (" + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items() if k != "total_s") + ")")
+    return (f"\nPlaybook goal-conditioned selection, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: "
+            f"total {t['total_s']:.0f} s (" + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items() if k != "total_s")
+            + ")")
+
+
+if __name__ == "__main__":
+    run_recipe(PlanConfig, PLAN_PRESETS, main, __doc__, _describe)

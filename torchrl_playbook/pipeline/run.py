@@ -105,3 +105,24 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     seed_everything(seed)
     log = make_logger(logger_cfg, run_dir, name) if logger_cfg is not None else None
     return Run(dir=run_dir, logger=log, progress=run.progress, config_record=pending)
+
+
+def run_recipe(config_type, presets: Optional[dict], main: Callable, description: str,
+               describe: Callable[[dict], str]) -> None:
+    """A recipe's command line: read its config (``--preset`` and flags), run ``main(config)`` with logging set
+    up, print ``describe(result)``. Bad input (a run folder of another config, a missing or unreadable data file)
+    ends with one line naming it and exit status 2, before any long work."""
+    import sys
+
+    from torchrl_playbook.config import cli
+    from torchrl_playbook.data import TrajectoryFileError
+    from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError
+
+    config = cli(config_type, presets, description=description)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    try:
+        out = main(config)
+    except (ConfigMismatchError, TrajectoryFileError, UnreadableFileError) as e:
+        sys.exit(print(f"error: {e}", file=sys.stderr) or 2)
+    print(describe(out))
