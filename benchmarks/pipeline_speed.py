@@ -1,0 +1,192 @@
+"""Where the playbook's pipeline spends its time besides the loss: data, acting, and the cost of more plays.
+
+    python benchmarks/pipeline_speed.py --threads 1                   # all three parts
+    python benchmarks/pipeline_speed.py --parts scaling --threads 1
+
+* ``data``: H-step windows sampled per second from the on-disk demonstration buffer (``window_buffer``), against
+  the windows a playbook update consumes per second (batch size / step time), both in this process.
+* ``acting``: per env step, the Playbook+BC policy's forward against ``PushCube-v1``'s CPU env step (a rollout
+  of ``--acting-steps`` steps, each timed apart).
+* ``scaling``: a playbook update's time, the process's peak resident memory, and how far the updates (model,
+  Adam state, activations) raise it above the loaded data, as N (plays) and M (primitives) double together,
+  32/16 -> 256/128, each size in its own process.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class PipelineSpeedConfig:
+    """Which parts to measure and for how long."""
+
+    parts: tuple[str, ...] = ("data", "acting", "scaling")
+    """data, acting, scaling"""
+    data: str = str(ROOT / "datasets" / "PushCube-v1.h5")
+    """demonstration file"""
+    max_episodes: int = 200
+    """read at most this many episodes of it"""
+    threads: Optional[int] = None
+    """torch threads (default: torch's)"""
+    steps: int = 20
+    """timed updates / samples per measurement (after 3 untimed)"""
+    acting_steps: int = 200
+    """env steps of the acting rollout"""
+    sizes: tuple[str, ...] = ("32x16", "64x32", "128x64", "256x128")
+    """N x M of the scaling part"""
+
+
+def _demos(cfg: PipelineSpeedConfig, pcfg: PlaybookTrainConfig):
+    from torchrl_playbook.pipeline import Run, load_data
+
+    return load_data(DataConfig(files=(cfg.data,), max_episodes_per_file=cfg.max_episodes),
+                     Run(Path(tempfile.mkdtemp(prefix="pipeline_speed_")), progress=False), horizon=pcfg.horizon)
+
+
+def _per_call_ms(fn, n: int) -> float:
+    for _ in range(3):
+        fn()
+    t = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t) / n * 1e3
+
+
+def update_ms(pcfg: PlaybookTrainConfig, demos, steps: int) -> float:
+    """Milliseconds per playbook update (sample, loss, backward, Adam) through the trainer."""
+    from torchrl_playbook.objectives import PlaybookLoss
+    from torchrl_playbook.pipeline import build_playbook
+    from torchrl_playbook.training import OfflineTrainer
+
+    pb = build_playbook(pcfg, demos)
+    loss = PlaybookLoss(pb, pcfg.loss)
+    sample = demos.window_buffer(pcfg.horizon, pcfg.batch_size).sample
+    trainer = OfflineTrainer("speed", pb, loss, torch.optim.Adam(pb.parameters(), pcfg.lr), sample, steps + 3,
+                             progress=False, log_every=10**9)
+    trainer.run(stop_at=3)
+    t = time.perf_counter()
+    trainer.run()
+    return (time.perf_counter() - t) / steps * 1e3
+
+
+def data_part(cfg: PipelineSpeedConfig) -> None:
+    pcfg = PlaybookTrainConfig()
+    demos = _demos(cfg, pcfg)
+    rb = demos.window_buffer(pcfg.horizon, pcfg.batch_size)
+    sample_ms = _per_call_ms(rb.sample, cfg.steps)
+    step_ms = update_ms(pcfg, demos, cfg.steps)
+    print(f"data: a batch of {pcfg.batch_size} windows of {pcfg.horizon} steps sampled in {sample_ms:.2f} ms "
+          f"({pcfg.batch_size / sample_ms * 1e3:,.0f} windows/s); an update takes {step_ms:.1f} ms "
+          f"({pcfg.batch_size / step_ms * 1e3:,.0f} windows/s consumed): sampling {step_ms / sample_ms:.1f}x faster "
+          f"than training consumes (its share of an update: {sample_ms / step_ms:.1%})")
+
+
+def acting_part(cfg: PipelineSpeedConfig) -> None:
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import step_mdp
+
+    from torchrl_playbook.envs import ManiSkillEnv
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.modules.policy import PlayBC
+    from torchrl_playbook.pipeline import playbook_bc_policy
+
+    base = ManiSkillEnv("PushCube-v1")
+    pb = Playbook(dataclasses.replace(PlaybookConfig(), obs_dim=base.obs_dim, action_dim=7)).eval()
+    bc = PlayBC(base.obs_dim, pb.plays.num_plays, normalizer=pb.normalizer).eval()
+    policy = playbook_bc_policy(pb, bc, 0, base.action_spec)
+    env = TransformedEnv(base, policy.make_tensordict_primer())
+    td = env.reset()
+    policy_s = env_s = 0.0
+    with torch.no_grad():
+        for t in range(cfg.acting_steps + 3):
+            t0 = time.perf_counter()
+            td = policy(td)
+            t1 = time.perf_counter()
+            td = env.step(td)
+            t2 = time.perf_counter()
+            td = step_mdp(td)
+            if bool(td.get("done", torch.zeros(1, dtype=torch.bool)).any()):
+                td = env.reset()
+            if t >= 3:
+                policy_s, env_s = policy_s + t1 - t0, env_s + t2 - t1
+    env.close()
+    n = cfg.acting_steps
+    print(f"acting: policy forward {policy_s / n * 1e3:.2f} ms per env step (a new play every H steps), env step "
+          f"{env_s / n * 1e3:.2f} ms: the policy costs {policy_s / env_s:.1%} of the env step")
+
+
+def scaling_one(size: str, cfg: PipelineSpeedConfig) -> dict:
+    N, M = (int(x) for x in size.split("x"))
+    pcfg = PlaybookTrainConfig()
+    pcfg = dataclasses.replace(pcfg, model=dataclasses.replace(pcfg.model, num_plays=N, num_primitives=M))
+    demos = _demos(cfg, pcfg)
+    Path("/proc/self/clear_refs").write_text("5")  # restart the peak (VmHWM) from the current RSS
+    before = _status_kib("VmRSS")
+    ms = update_ms(pcfg, demos, cfg.steps)
+    peak = _status_kib("VmHWM")
+    from torchrl_playbook.pipeline import build_playbook
+
+    params = sum(p.numel() for p in build_playbook(pcfg, demos).parameters())
+    return dict(size=size, ms=ms, peak_mib=peak / 1024, growth_mib=(peak - before) / 1024, params=params)
+
+
+def _status_kib(field: str) -> int:
+    for line in open("/proc/self/status"):
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def scaling_part(cfg: PipelineSpeedConfig, argv: list[str]) -> None:
+    rows = []
+    for size in cfg.sizes:  # one process each, so each peak is its own
+        out = subprocess.run([sys.executable, __file__, *argv, "--scaling-child", size], capture_output=True,
+                             text=True, check=True).stdout
+        rows.append(json.loads(out.strip().splitlines()[-1]))
+    print("scaling: N x M | parameters | ms per update | x the first | peak RSS (MiB) | peak growth over the "
+          "updates (MiB)")
+    for r in rows:
+        print(f"  {r['size']:>8s} | {r['params']:10,d} | {r['ms']:8.1f} | {r['ms'] / rows[0]['ms']:5.2f} | "
+              f"{r['peak_mib']:7.0f} | {r['growth_mib']:6.0f}")
+
+
+def main(argv=None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    child = None
+    if "--scaling-child" in argv:
+        i = argv.index("--scaling-child")
+        child, argv = argv[i + 1], argv[:i] + argv[i + 2:]
+    cfg = cli(PipelineSpeedConfig, argv=argv, description=__doc__.split("\n\n")[0])
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if child:
+        print(json.dumps(scaling_one(child, cfg)))
+        return
+    print(f"torch threads {torch.get_num_threads()}")
+    unknown = set(cfg.parts) - {"data", "acting", "scaling"}
+    if unknown:
+        raise SystemExit(f"--parts: unknown {sorted(unknown)}; known: data, acting, scaling")
+    if "data" in cfg.parts:
+        data_part(cfg)
+    if "acting" in cfg.parts:
+        acting_part(cfg)
+    if "scaling" in cfg.parts:
+        scaling_part(cfg, argv)
+
+
+if __name__ == "__main__":
+    main()
