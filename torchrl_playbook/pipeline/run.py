@@ -27,8 +27,8 @@ from torchrl_playbook.training import seed_everything
 logger = logging.getLogger(__name__)
 
 # fields of a recipe's config that change how a run is shown or stored, never its results (the thread count does:
-# floating-point sums regroup with it)
-NOT_RESULTS = ("run.run_dir", "run.force", "run.progress", "logger")
+# floating-point sums regroup with it); which selectors a planning run evaluates changes no stage of another
+NOT_RESULTS = ("run.run_dir", "run.force", "run.progress", "logger", "selectors")
 
 
 @dataclass
