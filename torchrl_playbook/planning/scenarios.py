@@ -214,8 +214,12 @@ def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
             cells.append(f"{np.mean(v):.3f} ± {np.std(v):.3f}" if len(v) > 1 else f"{v[0]:.3f}" if v else "-")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     n = sorted({s["scenarios"] for m in methods for s in summaries[m]})
-    seeds = sorted({len(summaries[m]) for m in methods})
-    lines.append(f"\n{'/'.join(map(str, n))} scenarios per seed, {'/'.join(map(str, seeds))} training seed(s)")
+    seeds = {m: len(summaries[m]) for m in methods}
+    if len(set(seeds.values())) == 1:
+        per = f"{next(iter(seeds.values()))} training seed(s)"
+    else:
+        per = "training seeds: " + ", ".join(f"{m} {c}" for m, c in seeds.items())
+    lines.append(f"\n{'/'.join(map(str, n))} scenarios per seed, {per}")
     return "\n".join(lines)
 
 
