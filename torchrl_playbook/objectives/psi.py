@@ -17,9 +17,8 @@ from typing import Literal, Optional
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from tensordict.nn import NormalParamExtractor
 from torchrl.data import Bounded, OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 from torchrl.objectives import DiscreteIQLLoss, IQLLoss, SoftUpdate
