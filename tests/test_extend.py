@@ -85,6 +85,27 @@ def test_additions_standardize_states_with_their_own_statistics():
     assert torch.equal(pb.primitives.extra[1].restandardize(x), x)
 
 
+def test_base_input_clip_bounds_the_base_networks_only():
+    pb = _trained()
+    near = torch.rand(20, D, generator=torch.Generator().manual_seed(10))
+    far = near.clone()
+    far[:, 0] = 1e4  # thousands of std out under the base statistics
+    before_near = pb.primitives(pb.normalizer(near))
+    extend(pb, 2, 1, base_input_clip=3.0)
+    x_near, x_far = pb.normalizer(near), pb.normalizer(far)
+    assert x_near.abs().max() < 3 and x_far[:, 0].min() > 3
+    loc, scale = pb.primitives(x_near)
+    assert torch.equal(loc[..., :4, :], before_near[0]) and torch.equal(scale[..., :4, :], before_near[1])  # in range
+    edge = x_far.clone()
+    edge[:, 0] = 3.0
+    far_loc, edge_loc = pb.primitives(x_far)[0], pb.primitives(edge)[0]
+    assert torch.equal(far_loc[..., :4, :], edge_loc[..., :4, :])  # the base heads see the bound
+    assert not torch.equal(far_loc[..., 4:, :], edge_loc[..., 4:, :])  # the new group sees the state itself
+    action = torch.rand(20, H, A)
+    pb.eval()  # the embedding's w: its base model sees the bound (the new branch still outputs 0 after extend)
+    assert torch.equal(pb.embedding(x_far, action)[0], pb.embedding(edge, action)[0])
+
+
 def test_fixed_one_hot_old_plays_unchanged():
     pb = _trained(num_plays=4, fixed_one_hot=True)
     obs = torch.rand(20, D, generator=torch.Generator().manual_seed(8))

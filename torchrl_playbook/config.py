@@ -322,6 +322,9 @@ class ExtensionConfig:
     own_statistics: bool = True
     """the additions (and the new task's play BC) standardize states with the statistics of the data they train on,
     not with the first task's"""
+    base_input_clip: Optional[float] = None
+    """bound the base networks' standardized inputs to +-this (a later task's states can lie thousands of std out
+    under the first task's statistics); None: unbounded"""
 
     def __post_init__(self):
         run_checks(self)
@@ -332,6 +335,8 @@ class ExtensionConfig:
         check_range(self, "distill_steps", 0, integer=True)
         check_range(self, "lr", 0, lo_open=True)
         check_range(self, "keep_old", 0, 1, lo_open=True)
+        if self.base_input_clip is not None:
+            check_range(self, "base_input_clip", 0, lo_open=True)
 
 
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)

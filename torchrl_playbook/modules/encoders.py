@@ -110,6 +110,7 @@ class StateActionEmbedding(nn.Module):
         self.action_encoder = GaussianMLP(horizon * action_dim, action_latent_dim, hidden)  # psi
         self.projection = mlp(hidden + action_latent_dim, num_primitives, hidden, 1)
         self.branches = nn.ModuleList()  # embedding models added by grow()
+        self.input_clip: float | None = None  # bound on the original model's standardized inputs (not the branches')
 
     @property
     def num_outputs(self) -> int:
@@ -123,7 +124,8 @@ class StateActionEmbedding(nn.Module):
         """
         z_loc, z_scale = self.action_encoder(action.flatten(-2))
         z = z_loc + z_scale * torch.randn_like(z_loc) if self.training else z_loc
-        logits = self.projection(torch.cat([self.state_encoder(observation), z], -1))
+        own = observation if self.input_clip is None else observation.clamp(-self.input_clip, self.input_clip)
+        logits = self.projection(torch.cat([self.state_encoder(own), z], -1))
         if len(self.branches):
             w = self._extended(logits, observation, action)
         else:

@@ -64,7 +64,8 @@ __all__ = ["extend", "last_extension_parameters"]
 
 
 def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, freeze: bool = True,
-           obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None) -> list[nn.Parameter]:
+           obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+           base_input_clip: float | None = None) -> list[nn.Parameter]:
     """Grow ``playbook`` in place by ``new_plays`` plays and ``new_primitives`` primitives (continual play learning).
 
     Args:
@@ -78,6 +79,10 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
             primitives then see states standardized with them rather than with the playbook's normalizer (the
             first task's statistics), which can put a new task's states far outside any range seen in training.
             The old networks keep the playbook's normalizer, so their outputs are unchanged.
+        base_input_clip: bound the base networks' (original embedding, original primitives) standardized inputs
+            to +-this, so a later task's states far outside the first task's statistics reach them bounded. Not
+            saved in checkpoints (set it again after loading); old tasks' outputs change only on states beyond
+            the bound.
 
     Returns:
         the new parameters, in the order plays, primitives, embedding branch; build the optimizer over them.
@@ -91,6 +96,8 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
     if new_primitives:
         new += playbook.primitives.grow(new_primitives)
     new += playbook.embedding.grow(new_primitives)
+    if base_input_clip is not None:
+        playbook.primitives.input_clip = playbook.embedding.input_clip = float(base_input_clip)
     if obs_stats is not None:
         norm = playbook.normalizer
         added = [playbook.embedding.branches[-1].restandardize]

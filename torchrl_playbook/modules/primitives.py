@@ -52,6 +52,7 @@ class Primitives(nn.Module):
         self.action_dim = action_dim
         self.extra = nn.ModuleList()  # groups of heads added by grow()
         self.restandardize: Restandardize | None = None  # an added group's own input statistics
+        self.input_clip: float | None = None  # bound on this group's standardized inputs (see extend's base_input_clip)
 
     @property
     def num_primitives(self) -> int:
@@ -65,6 +66,8 @@ class Primitives(nn.Module):
     def _own(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.restandardize is not None:
             observation = self.restandardize(observation)
+        if self.input_clip is not None:
+            observation = observation.clamp(-self.input_clip, self.input_clip)
         h = F.silu(self.hidden[0].forward_shared(observation))  # [..., M, hidden]
         for layer in self.hidden[1:]:
             h = F.silu(layer(h))
