@@ -323,8 +323,8 @@ class ExtensionConfig:
     """the additions (and the new task's play BC) standardize states with the statistics of the data they train on,
     not with the first task's"""
     base_input_clip: Optional[float] = None
-    """bound the base networks' standardized inputs to +-this (a later task's states can lie thousands of std out
-    under the first task's statistics); None: unbounded"""
+    """bound the standardized inputs of the networks frozen at each step to +-this (a new task's states can lie
+    thousands of std out under the statistics they were trained with); None: unbounded"""
 
     def __post_init__(self):
         run_checks(self)

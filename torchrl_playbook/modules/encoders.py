@@ -80,6 +80,7 @@ class EmbeddingBranch(nn.Module):
                  hidden: int = 256):
         super().__init__()
         self.restandardize = Restandardize(obs_dim)
+        self.input_clip: float | None = None  # bound on its standardized inputs once a later growth freezes it
         self.state_encoder = nn.Sequential(mlp(obs_dim, hidden, hidden, 1), nn.SiLU())
         self.action_encoder = mlp(horizon * action_dim, action_latent_dim, hidden)
         self.projection = mlp(hidden + action_latent_dim, num_outputs, hidden, 1)
@@ -91,7 +92,10 @@ class EmbeddingBranch(nn.Module):
         return self.projection[-1].out_features
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.projection(torch.cat([self.state_encoder(self.restandardize(observation)),
+        x = self.restandardize(observation)
+        if self.input_clip is not None:
+            x = x.clamp(-self.input_clip, self.input_clip)
+        return self.projection(torch.cat([self.state_encoder(x),
                                           self.action_encoder(action.flatten(-2))], -1))
 
 
@@ -110,7 +114,7 @@ class StateActionEmbedding(nn.Module):
         self.action_encoder = GaussianMLP(horizon * action_dim, action_latent_dim, hidden)  # psi
         self.projection = mlp(hidden + action_latent_dim, num_primitives, hidden, 1)
         self.branches = nn.ModuleList()  # embedding models added by grow()
-        self.input_clip: float | None = None  # bound on the original model's standardized inputs (not the branches')
+        self.input_clip: float | None = None  # bound on the original model's standardized inputs
 
     @property
     def num_outputs(self) -> int:

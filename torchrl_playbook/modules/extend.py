@@ -79,8 +79,9 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
             primitives then see states standardized with them rather than with the playbook's normalizer (the
             first task's statistics), which can put a new task's states far outside any range seen in training.
             The old networks keep the playbook's normalizer, so their outputs are unchanged.
-        base_input_clip: bound the base networks' (original embedding, original primitives) standardized inputs
-            to +-this, so a later task's states far outside the first task's statistics reach them bounded. Not
+        base_input_clip: bound the standardized inputs of every network that exists before this growth (the
+            original embedding and primitives and every earlier growth's) to +-this, each in its own statistics,
+            so a new task's states far outside the statistics they were trained under reach them bounded. Not
             saved in checkpoints (set it again after loading); old tasks' outputs change only on states beyond
             the bound.
 
@@ -92,12 +93,14 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
         raise ValueError(f"extend needs new_plays >= 1 and new_primitives >= 0, got {new_plays}, {new_primitives} "
                          "(new primitives are reachable only through new plays: old plays weigh them 0)")
     old = list(playbook.parameters())
+    if base_input_clip is not None:  # every network that exists now, before the growth is added
+        emb, prims = playbook.embedding, playbook.primitives
+        for net in [emb, *emb.branches, prims, *prims.extra]:
+            net.input_clip = float(base_input_clip)
     new = playbook.plays.grow(new_plays, new_primitives)
     if new_primitives:
         new += playbook.primitives.grow(new_primitives)
     new += playbook.embedding.grow(new_primitives)
-    if base_input_clip is not None:
-        playbook.primitives.input_clip = playbook.embedding.input_clip = float(base_input_clip)
     if obs_stats is not None:
         norm = playbook.normalizer
         added = [playbook.embedding.branches[-1].restandardize]
