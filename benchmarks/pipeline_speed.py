@@ -134,21 +134,17 @@ def scaling_one(size: str, cfg: PipelineSpeedConfig) -> dict:
     pcfg = PlaybookTrainConfig()
     pcfg = dataclasses.replace(pcfg, model=dataclasses.replace(pcfg.model, num_plays=N, num_primitives=M))
     demos = _demos(cfg, pcfg)
+    from load_memory import rss_kib  # benchmarks/, beside this script
+
     Path("/proc/self/clear_refs").write_text("5")  # restart the peak (VmHWM) from the current RSS
-    before = _status_kib("VmRSS")
+    before = rss_kib("VmRSS")
     ms = update_ms(pcfg, demos, cfg.steps)
-    peak = _status_kib("VmHWM")
+    peak = rss_kib("VmHWM")
     from torchrl_playbook.pipeline import build_playbook
 
     params = sum(p.numel() for p in build_playbook(pcfg, demos).parameters())
     return dict(size=size, ms=ms, peak_mib=peak / 1024, growth_mib=(peak - before) / 1024, params=params)
 
-
-def _status_kib(field: str) -> int:
-    for line in open("/proc/self/status"):
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    raise RuntimeError(f"{field} not in /proc/self/status")
 
 
 def scaling_part(cfg: PipelineSpeedConfig, argv: list[str]) -> None:
