@@ -4,7 +4,7 @@ import itertools
 import torch
 
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache
 
 
 def test_quantile_bins_hold_equal_counts_and_decode_inside_their_bin():
@@ -39,6 +39,14 @@ def test_kv_cache_gives_the_logits_of_full_recomputation():
         logits, cache = delta.gpt(tok[:, t:t + 1], cache)
         steps.append(logits)
     assert torch.allclose(torch.cat(steps, 1), full, atol=1e-5)
+    # a reordered cache (beam pruning and expansion) continues the chosen sequences, and leaves the original intact
+    logits, cache = delta.gpt(tok[:, :4])
+    index = torch.tensor([4, 0, 0])
+    picked = reorder_cache(cache, index)
+    branch, _ = delta.gpt(tok[index, 4:5], picked)
+    assert torch.allclose(branch, full[index, 4:5], atol=1e-5)
+    own, _ = delta.gpt(tok[:, 4:5], cache)
+    assert torch.allclose(own, full[:, 4:5], atol=1e-5)
     # and the sampling API walks the same positions: the play logits after a state equal the full pass's
     play_logits, cache = delta.start(tok[:, :3])
     ref = delta._masked(full[:, 2:3], 3)[:, 0]

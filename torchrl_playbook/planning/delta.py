@@ -85,20 +85,59 @@ class _Block(nn.Module):
         self.dropout = dropout
 
     def forward(self, x: torch.Tensor, cache: Optional[tuple] = None) -> tuple[torch.Tensor, tuple]:
+        """``cache``: None, or this layer's preallocated (keys, values, past) of :class:`KVCache`, written in place."""
         B, T, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).split(C, dim=2)
         shape = lambda t: t.view(B, T, self.heads, C // self.heads).transpose(1, 2)  # noqa: E731
         q, k, v = shape(q), shape(k), shape(v)
+        past = 0
         if cache is not None:
-            k, v = torch.cat([cache[0], k], 2), torch.cat([cache[1], v], 2)
-        past = k.shape[2] - T
+            keys, values, past = cache
+            keys[:, :, past:past + T], values[:, :, past:past + T] = k, v
+            k, v = keys[:, :, :past + T], values[:, :, :past + T]
         if past == 0:
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0)
+        elif T == 1:  # one new query sees everything before it
+            y = F.scaled_dot_product_attention(q, k, v)
         else:  # new queries see every cached key and the new keys up to their own position
             mask = torch.ones(T, past + T, dtype=torch.bool, device=x.device).tril(past)
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         x = x + self.proj(y.transpose(1, 2).reshape(B, T, C))
         return x + self.mlp(self.ln2(x)), (k, v)
+
+
+class KVCache:
+    """Keys and values of every layer, preallocated for the model's whole block and filled in place, so a sampled
+    token costs no copy of the past (concatenating per token made copies the largest cost of a planning call)."""
+
+    def __init__(self, keys: list, values: list, length: int):
+        self.keys, self.values, self.length = keys, values, length
+
+    @classmethod
+    def from_layers(cls, layers: list, block: int) -> "KVCache":
+        """A cache of capacity ``block`` holding the per-layer (k, v) [B, heads, T, head_dim] of a first pass."""
+        keys, values = [], []
+        for k, v in layers:
+            B, h, T, d = k.shape
+            kb, vb = k.new_empty(B, h, block, d), v.new_empty(B, h, block, d)
+            kb[:, :, :T], vb[:, :, :T] = k, v
+            keys.append(kb)
+            values.append(vb)
+        return cls(keys, values, layers[0][0].shape[2])
+
+    def layer(self, i: int) -> tuple:
+        return self.keys[i], self.values[i], self.length
+
+    def select(self, index: torch.Tensor) -> "KVCache":
+        """The cache of the sequences ``index`` (only the filled positions are copied)."""
+        def pick(buf):
+            out = buf.new_empty(len(index), *buf.shape[1:])
+            out[:, :, :self.length] = buf[index, :, :self.length]
+            return out
+        return KVCache([pick(k) for k in self.keys], [pick(v) for v in self.values], self.length)
+
+    def __len__(self) -> int:
+        return self.length
 
 
 class GPT(nn.Module):
@@ -127,22 +166,33 @@ class GPT(nn.Module):
             if isinstance(m, nn.Linear) and m.bias is not None:
                 nn.init.zeros_(m.bias)
 
-    def forward(self, idx: torch.Tensor, cache: Optional[list] = None) -> tuple[torch.Tensor, list]:
-        past = 0 if cache is None else cache[0][0].shape[2]
+    def forward(self, idx: torch.Tensor, cache: Optional[KVCache] = None, keep_cache: bool = True
+                ) -> tuple[torch.Tensor, Optional[KVCache]]:
+        """Logits [B, T, width] of the tokens ``idx`` [B, T] that follow ``cache``'s; the cache extended by them
+        (a new one when ``cache`` is None; None when ``keep_cache`` is False, as in training)."""
+        past = 0 if cache is None else len(cache)
         T = idx.shape[1]
         if past + T > self.block:
             raise ValueError(f"sequence of {past + T} tokens exceeds the model's block of {self.block}")
         x = self.tok(idx) + self.pos(torch.arange(past, past + T, device=idx.device))
-        new = []
+        layers = []
         for i, blk in enumerate(self.blocks):
-            x, kv = blk(x, None if cache is None else cache[i])
-            new.append(kv)
+            x, kv = blk(x, None if cache is None else cache.layer(i))
+            layers.append(kv)
         heads = self.head[(torch.arange(past, past + T, device=idx.device) + 1) % self.stride]  # [T, C, width]
-        return torch.einsum("btc,tcw->btw", self.ln(x), heads), new
+        logits = torch.einsum("btc,tcw->btw", self.ln(x), heads)
+        if cache is not None:
+            cache.length += T
+        elif keep_cache:
+            cache = KVCache.from_layers(layers, self.block)
+        return logits, cache
 
 
-def reorder_cache(cache: list, index: torch.Tensor) -> list:
-    """The cache of the sequences ``index`` (beam pruning and expansion)."""
+def reorder_cache(cache, index: torch.Tensor):
+    """The cache of the sequences ``index`` (beam pruning and expansion): a :class:`KVCache`, or any list of
+    per-layer tensors indexed by sequence first."""
+    if isinstance(cache, KVCache):
+        return cache.select(index)
     return [(k[index], v[index]) for k, v in cache]
 
 
@@ -203,7 +253,7 @@ class Delta(nn.Module):
     def loss(self, states: torch.Tensor, plays: torch.Tensor) -> torch.Tensor:
         """Next-token cross-entropy of the sequences ([B, L, D], [B, L])."""
         tok = self.sequence_tokens(states, plays)
-        logits, _ = self.gpt(tok[:, :-1])
+        logits, _ = self.gpt(tok[:, :-1], keep_cache=False)
         logits = self._masked(logits, 1)
         pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
         target = tok[:, 1:] - self.offset[pos]
@@ -211,21 +261,21 @@ class Delta(nn.Module):
 
     # -- sampling -------------------------------------------------------------------------------------------
     @torch.no_grad()
-    def start(self, tokens: torch.Tensor) -> tuple[torch.Tensor, list]:
+    def start(self, tokens: torch.Tensor) -> tuple[torch.Tensor, KVCache]:
         """Run a prefix [B, T] that ends with a state's tokens; returns the logits over the plays of the next token
         ([B, width], past ``num_plays`` masked) and the cache."""
         logits, cache = self.gpt(tokens)
         return self._masked(logits[:, -1:], tokens.shape[1])[:, 0], cache
 
     @torch.no_grad()
-    def step(self, token: torch.Tensor, cache: list, position: int) -> tuple[torch.Tensor, list]:
+    def step(self, token: torch.Tensor, cache: KVCache, position: int) -> tuple[torch.Tensor, KVCache]:
         """Feed one token [B] at sequence ``position``; the logits of the token after it, and the cache."""
         logits, cache = self.gpt(token[:, None], cache)
         return self._masked(logits, position + 1)[:, 0], cache
 
     @torch.no_grad()
-    def sample_state(self, logits: torch.Tensor, cache: list, position: int, generator=None
-                     ) -> tuple[torch.Tensor, torch.Tensor, list]:
+    def sample_state(self, logits: torch.Tensor, cache: KVCache, position: int, generator=None
+                     ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
         """Sample the D tokens of the next state, starting from ``logits`` (those after a play token at
         ``position - 1``); returns the state's token ids [B, D], the logits of the play after it and the cache."""
         out = []
