@@ -8,8 +8,9 @@ against raw-action goal-conditioned baselines, mean ± std over training seeds.
 Per seed, Playbook's columns come from one ``recipes/maniskill_plan.py`` run (``OUT/runs/seed{k}``); the
 baselines (GCBC, GC-IQL, GC-CQL: TorchRL's ``BCLoss``, ``IQLLoss``, ``CQLLoss`` on [state, goal] with relabelled
 goals, reward 1 at the goal) train on the same data with their parameters matched to the playbook's, as in
-Table 18, and run on the same scenarios (``OUT/scenarios``) with the same step budget. Writes
-``OUT/table2.md`` and ``OUT/table2.png``.
+Table 18, and run on the same scenarios (``OUT/scenarios``) with the same step budget. TT+IQL (``tt_iql``) plans
+raw actions with a trajectory transformer trained on the same data and scores them by GC-IQL's value (its own
+GC-IQL, trained as the ``gc_iql`` column's). Writes ``OUT/table2.md`` and ``OUT/table2.png``.
 """
 from __future__ import annotations
 
@@ -23,16 +24,18 @@ import numpy as np
 
 from torchrl_playbook.baselines import BaselineConfig
 from torchrl_playbook.checks import FieldError, run_checks
-from torchrl_playbook.config import PlanConfig, RunConfig, cli, replace
+from torchrl_playbook.config import PlanConfig, RunConfig, TTTrainConfig, cli, replace
 from torchrl_playbook.io import read_json
-from torchrl_playbook.pipeline import build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline
+from torchrl_playbook.pipeline import (
+    build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline, train_trajectory_model, tt_iql_policy,
+)
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 
 PLAYBOOK_METHODS = ("psi_greedy", "gcbc", "beam", "mcts")
-BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql"}
+BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql", "tt_iql": "iql"}
 LABELS = dict(psi_greedy="Playbook (Psi-greedy)", gcbc="Playbook+GCBC", beam="Playbook (beam)",
               mcts="Playbook (MCTS)", gc_bc="GCBC", gc_iql="GC-IQL",
-              gc_cql="GC-CQL")
+              gc_cql="GC-CQL", tt_iql="TT+IQL")
 
 
 @dataclass
@@ -42,7 +45,7 @@ class Table2Config:
     seeds: tuple[int, ...] = (0, 1, 2)
     """training seeds"""
     methods: tuple[str, ...] = PLAYBOOK_METHODS + tuple(BASELINES)
-    """columns: psi_greedy, gcbc, beam, mcts (Playbook), gc_bc, gc_iql, gc_cql (raw actions)"""
+    """columns: psi_greedy, gcbc, beam, mcts (Playbook), gc_bc, gc_iql, gc_cql, tt_iql (raw actions)"""
     out: str = "results/play_table"
     """output folder"""
     threads: int | None = None
@@ -53,6 +56,7 @@ class Table2Config:
     """report on the first this many scenarios of each chain length only (to compare with runs on fewer)"""
     plan: PlanConfig = field(default_factory=PlanConfig)
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    tt: TTTrainConfig = field(default_factory=TTTrainConfig)
 
     def __post_init__(self):
         run_checks(self)
@@ -78,7 +82,10 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
     sets = {k: make_scenarios(k, sc.scenarios, path=out / "scenarios" / f"k{k}_n{sc.scenarios}.pt")
             for k in sc.chains}
     for m in baselines:
-        run = open_run(dict(plan=dataclasses.asdict(plan), baseline=dataclasses.asdict(cfg.baseline), method=m), m,
+        described = dict(plan=dataclasses.asdict(plan), baseline=dataclasses.asdict(cfg.baseline), method=m)
+        if m == "tt_iql":
+            described["tt"] = dataclasses.asdict(cfg.tt)
+        run = open_run(described, m,
                        seed, RunConfig(run_dir=str(out / "runs" / f"seed{seed}_{m}"), threads=cfg.threads,
                                        progress=plan.run.progress))
         demos = load_data(plan.data, run, plan.playbook.horizon)
@@ -86,8 +93,13 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
         playbook = build_playbook(plan.playbook, demos)
         match = sum(p.numel() for p in playbook.parameters() if p.requires_grad)
         baseline = train_gc_baseline(BASELINES[m], cfg.baseline, demos, run, match_params=match)
+        if m == "tt_iql":
+            model = train_trajectory_model(cfg.tt, demos, run)
+            make_policy = lambda env: tt_iql_policy(model, baseline, cfg.tt.plan)  # noqa: E731
+        else:
+            make_policy = lambda env: gc_baseline_policy(baseline, demos, env.action_spec)  # noqa: E731
         for k, scenarios in sets.items():
-            evaluate_scenarios(lambda env: gc_baseline_policy(baseline, demos, env.action_spec), scenarios,
+            evaluate_scenarios(make_policy, scenarios,
                                sc.budget_per_subtask, out=run.dir / "eval" / f"{m}_k{k}.json",
                                obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m)
 

@@ -243,3 +243,82 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
             assert batch["context_length"][:, 0].tolist() == [0, 1, 1, 1, 2, 2, 2, 2]
             assert torch.equal(batch["context_observation"][3, -1], batch["observation"][0])
             assert torch.equal(batch["context_play"][6], torch.stack([plays[0], plays[3]]))
+
+
+def _walks(n: int, length: int = 4, seed: int = 0):
+    """Random walks on the integers 0..7 with actions -1 / +1 (1-D states and actions, deterministic dynamics)."""
+    g = torch.Generator().manual_seed(seed)
+    acts = torch.randint(0, 2, (n, length), generator=g).float() * 2 - 1
+    s = [torch.randint(0, 8, (n,), generator=g).float()]
+    for t in range(length - 1):
+        s.append((s[-1] + acts[:, t]).clamp(0, 7))
+    return torch.stack(s, 1)[..., None], acts[..., None]
+
+
+def test_trajectory_model_learns_the_dynamics_and_tt_plans_toward_the_goal():
+    """TT+IQL's pieces: the trajectory transformer over (state, action) tokens learns deterministic dynamics, and
+    its beam search returns actions whose imagined states follow them to the goal."""
+    from torchrl_playbook.planning.trajectory import TrajectoryModel, TTBeamPlanner, TTPlanConfig
+
+    torch.manual_seed(0)
+    states, actions = _walks(2048)  # enough walks that the model learns the dynamics, not the walks
+    grid = QuantileDiscretizer(torch.arange(8.0).repeat(10)[:, None], 8)  # one bin per state
+    model = TrajectoryModel(grid, QuantileDiscretizer(actions.reshape(-1, 1), 8),
+                            DeltaConfig(layers=2, heads=2, embed=32, bins=8, transitions=4))
+    assert torch.equal(grid.decode(grid.encode(torch.arange(8.0)[:, None])), torch.arange(8.0)[:, None])
+    assert model.stride == 2 and model.sequence_tokens(states, actions).shape == (2048, 8)
+    opt = torch.optim.Adam(model.gpt.parameters(), 3e-3)
+    for _ in range(300):
+        batch = torch.randint(0, len(states), (128,))
+        loss = model.loss(states[batch], actions[batch])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    # after a state and an action, the most likely next state is the dynamics'
+    s = torch.arange(1.0, 6.0)[:, None]
+    for a in (-1.0, 1.0):
+        tok = torch.cat([model.state_tokens(s), model.action_tokens(torch.full_like(s, a))], -1)
+        logits, _ = model.gpt(tok)
+        nxt = model.decode_state(model.to_global(logits[:, -1].argmax(-1), 2)[:, None])
+        assert torch.equal(nxt, (s + a).clamp(0, 7)), a
+    planner = TTBeamPlanner(model, lambda s, g: -(s - g).abs().sum(-1),
+                            TTPlanConfig(width=64, expansion=8, horizon=3, replan_every=3))
+    plan, imagined = planner.plan(torch.tensor([2.0]), torch.tensor([5.0]))
+    assert plan.shape == (3, 1) and imagined.shape == (4, 1), (plan, imagined)
+    assert torch.equal(imagined[:, 0], torch.tensor([2.0, 3.0, 4.0, 5.0])), (plan, imagined)
+    assert torch.equal(plan[:, 0], torch.ones(3))
+
+
+def test_tt_policy_holds_each_plan_for_its_steps_in_a_torchrl_collector():
+    """The TT+IQL policy acts in PlayTable-v1 through a SyncDataCollector (an untrained small transformer, a
+    stand-in value): it plans every ``replan_every`` steps and executes that plan's actions in between."""
+    try:
+        from torchrl.collectors import Collector as SyncDataCollector
+    except ImportError:
+        from torchrl.collectors import SyncDataCollector
+    from torchrl.envs import Compose, TransformedEnv
+
+    from torchrl_playbook.envs import ManiSkillEnv
+    from torchrl_playbook.planning import SetGoal
+    from torchrl_playbook.planning.trajectory import TrajectoryModel, TTBeamPlanner, TTPlanConfig, TTPolicy
+
+    torch.manual_seed(0)
+    base = ManiSkillEnv("PlayTable-v1", max_episode_steps=8)
+    D = base.obs_dim
+    model = TrajectoryModel.fit(torch.randn(200, D), torch.rand(200, 7) * 2 - 1,
+                                DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=4)).eval()
+    planner = TTBeamPlanner(model, lambda s, g: -(s - g).abs().sum(-1),
+                            TTPlanConfig(width=4, expansion=2, horizon=3, replan_every=3))
+    policy = TTPolicy(planner)
+    env = TransformedEnv(base, Compose(SetGoal(torch.zeros(D)), policy.make_tensordict_primer()))
+    collector = SyncDataCollector(env, policy, frames_per_batch=8, total_frames=8)
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown()
+    assert batch["action"].shape == (8, 7)
+    assert batch["tt_steps_left"][:, 0].tolist() == [0, 2, 1, 0, 2, 1, 0, 2]  # at each step's start
+    plans = batch["next", "tt_plan"]
+    for start in (0, 3, 6):
+        for j in range(min(3, 8 - start)):  # the actions taken are the plan's, in order
+            assert torch.equal(batch["action"][start + j], plans[start][j])
+    assert not torch.equal(plans[0], plans[3])  # a new plan every 3 steps

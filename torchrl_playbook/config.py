@@ -25,6 +25,7 @@ from torchrl_playbook.objectives.psi import PsiConfig
 from torchrl_playbook.planning.beam import BeamConfig
 from torchrl_playbook.planning.delta import DeltaConfig
 from torchrl_playbook.planning.mcts import MCTSConfig
+from torchrl_playbook.planning.trajectory import TTPlanConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FILES = ("datasets/PushCube-v1.h5", "datasets/LiftPegUpright-v1.h5")
@@ -299,6 +300,32 @@ class DeltaTrainConfig:
     def check(self) -> None:
         positive(self, "steps", "batch_size")
         check_range(self, "lr", 0, lo_open=True)
+
+
+@dataclass
+class TTTrainConfig:
+    """TT+IQL (the raw-action planning baseline): the trajectory transformer over (state, action) steps, trained
+    on the demonstrations' windows, and its beam search (:mod:`torchrl_playbook.planning.trajectory`)."""
+
+    model: Annotated[DeltaConfig, _Flat] = field(default_factory=lambda: DeltaConfig(transitions=6))
+    """the transformer (Delta's sizes); ``transitions`` counts steps per training sequence here"""
+    plan: TTPlanConfig = field(default_factory=TTPlanConfig)
+    steps: int = 3000
+    """optimization steps"""
+    batch_size: int = 32
+    """sequences per batch"""
+    lr: float = 6e-4
+    """AdamW learning rate"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        positive(self, "steps", "batch_size")
+        check_range(self, "lr", 0, lo_open=True)
+        if self.plan.horizon + 1 > self.model.transitions:
+            raise FieldError(self, "plan.horizon", f"{self.plan.horizon} steps ahead need model.transitions >= "
+                             f"{self.plan.horizon + 1}, got {self.model.transitions}")
 
 
 @dataclass

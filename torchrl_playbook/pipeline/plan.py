@@ -9,19 +9,22 @@
    ``goal``, for :func:`torchrl_playbook.planning.evaluate_scenarios` or a collector;
 4. :func:`train_gc_baseline` / :func:`gc_baseline_policy`: the raw-action goal-conditioned baselines (GCBC,
    GC-IQL, GC-CQL from TorchRL's ``BCLoss``, ``IQLLoss``, ``CQLLoss``) on goal-relabelled transitions: the goal is
-   concatenated to the state, the reward is 1 where the next state is the goal.
+   concatenated to the state, the reward is 1 where the next state is the goal;
+5. :func:`train_trajectory_model` / :func:`tt_iql_policy`: TT+IQL, a trajectory transformer over raw actions
+   planned with beam search and scored by GC-IQL's value (:func:`gc_iql_value`).
 """
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import RandomSampler
 
 from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, make_actor, make_baseline
-from torchrl_playbook.config import GCBCTrainConfig, PsiTrainConfig
+from torchrl_playbook.config import GCBCTrainConfig, PsiTrainConfig, TTTrainConfig
 from torchrl_playbook.data import Demonstrations
 from torchrl_playbook.data.goals import GoalRelabel, GoalReplayBuffer, goal_buffer
 from torchrl_playbook.data.state_play import StatePlayData
@@ -30,6 +33,7 @@ from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 from torchrl_playbook.objectives import PlayBCLoss, Psi
 from torchrl_playbook.pipeline.run import Run
 from torchrl_playbook.planning.selectors import PsiGreedy
+from torchrl_playbook.planning.trajectory import TTPlanConfig
 from torchrl_playbook.training import OfflineTrainer
 
 
@@ -171,8 +175,6 @@ def train_delta(cfg, state_play: StatePlayData, run: Run):
 
     def loss_fn(batch):
         batch = batch.reshape(-1, L)
-        from tensordict import TensorDict
-
         return TensorDict(loss_nll=delta.loss(batch["observation"], batch["play_index"]))
 
     trainer = OfflineTrainer("delta", delta, loss_fn, torch.optim.AdamW(delta.gpt.parameters(), cfg.lr, weight_decay=0.1),
@@ -180,3 +182,47 @@ def train_delta(cfg, state_play: StatePlayData, run: Run):
                              progress=run.progress, checkpoint_every=max(1, min(500, cfg.steps // 10)))
     trainer.run()
     return delta.eval()
+
+
+def gc_iql_value(baseline: Baseline) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """V(s, g) of a trained GC-IQL baseline (:func:`train_gc_baseline` with ``iql``), as ``value(states [B, D],
+    goals [B, D]) -> [B]``. The loss trains its own copy of the value network's parameters (TorchRL's functional
+    losses), so those are loaded into the network for each call."""
+    loss = baseline.loss
+    if not hasattr(loss, "value_network_params"):
+        raise ValueError(f"{type(loss).__name__} has no value network: TT+IQL needs the iql baseline")
+
+    @torch.no_grad()
+    def value(states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        td = TensorDict(observation=torch.cat([states, goals], -1), batch_size=states.shape[:1])
+        with loss.value_network_params.to_module(loss.value_network):
+            return loss.value_network(td).get("state_value").squeeze(-1)
+
+    return value
+
+
+def train_trajectory_model(cfg: TTTrainConfig, demos: Demonstrations, run: Run):
+    """TT+IQL's transformer on ``demos``' windows of ``cfg.model.transitions`` steps (``checkpoints/tt.pt``); the
+    discretizers are fitted on every stored state and action. Returned in eval mode."""
+    from torchrl_playbook.planning.trajectory import TrajectoryModel
+
+    L = cfg.model.transitions
+    stored = demos.storage[: demos.num_steps]
+    model = TrajectoryModel.fit(stored["observation"], stored["action"], cfg.model)
+    rb = demos.window_buffer(L, cfg.batch_size)
+
+    def loss_fn(batch):
+        return TensorDict(loss_nll=model.loss(batch["window", "observation"], batch["action"]))
+
+    trainer = OfflineTrainer("tt", model, loss_fn, torch.optim.AdamW(model.gpt.parameters(), cfg.lr, weight_decay=0.1),
+                             rb.sample, cfg.steps, checkpoint=run.dir / "checkpoints" / "tt.pt", logger=run.logger,
+                             progress=run.progress, checkpoint_every=max(1, min(500, cfg.steps // 10)))
+    trainer.run()
+    return model.eval()
+
+
+def tt_iql_policy(model, baseline: Baseline, cfg: TTPlanConfig):
+    """The TT+IQL policy (``observation``, ``goal`` -> ``action``), with ``make_tensordict_primer()``."""
+    from torchrl_playbook.planning.trajectory import TTBeamPlanner, TTPolicy
+
+    return TTPolicy(TTBeamPlanner(model, gc_iql_value(baseline), cfg))

@@ -274,17 +274,24 @@ class Delta(nn.Module):
         return self._masked(logits, position + 1)[:, 0], cache
 
     @torch.no_grad()
-    def sample_state(self, logits: torch.Tensor, cache: KVCache, position: int, generator=None
-                     ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
-        """Sample the D tokens of the next state, starting from ``logits`` (those after a play token at
-        ``position - 1``); returns the state's token ids [B, D], the logits of the play after it and the cache."""
+    def sample_tokens(self, logits: torch.Tensor, cache: KVCache, position: int, count: int, generator=None
+                      ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
+        """Sample ``count`` tokens one after the other, the first from ``logits`` (the logits of ``position``);
+        returns their ids [B, count], the logits of the token after them and the cache."""
         out = []
-        for d in range(self.obs_dim):
+        for d in range(count):
             probs = torch.softmax(logits, -1)
             tok = self.to_global(torch.multinomial(probs, 1, generator=generator)[:, 0], position + d)
             out.append(tok)
             logits, cache = self.step(tok, cache, position + d)
         return torch.stack(out, -1), logits, cache
+
+    @torch.no_grad()
+    def sample_state(self, logits: torch.Tensor, cache: KVCache, position: int, generator=None
+                     ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
+        """Sample the D tokens of the next state, starting from ``logits`` (those after a play token at
+        ``position - 1``); returns the state's token ids [B, D], the logits of the play after it and the cache."""
+        return self.sample_tokens(logits, cache, position, self.obs_dim, generator)
 
     def max_transitions(self) -> int:
         return self.cfg.transitions
