@@ -4,8 +4,8 @@ batched sampling against a loop over beams, and the key-value cache against reco
     python benchmarks/planning_speed.py --threads 1
     python benchmarks/planning_speed.py --obs-dim 53 --plays 32 --repeats 3
 
-Untrained models of PlayTable-v1's sizes (53-D states, 32 plays): the cost of a call does not depend on the
-weights. Prints one table; ratios are measured in the same run.
+Untrained models of PlayTable-v1's sizes (53-D states, 32 plays, 7-D actions for TT+IQL): the cost of a call does
+not depend on the weights. Prints one table; ratios are measured in the same run.
 """
 from __future__ import annotations
 
@@ -16,9 +16,11 @@ from typing import Optional
 import torch
 
 from torchrl_playbook.config import cli
+from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import Delta, DeltaConfig
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, LatentCodec
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+from torchrl_playbook.planning.trajectory import TrajectoryModel, TTBeamPlanner, TTPlanConfig
 
 
 @dataclass
@@ -27,6 +29,8 @@ class SpeedConfig:
 
     obs_dim: int = 53
     plays: int = 32
+    latent_dim: int = 32
+    """the state VAE's latent size, for the Delta over latents (``--delta.tokens latent``)"""
     repeats: int = 3
     """timed repetitions (the median is printed)"""
     threads: Optional[int] = None
@@ -48,14 +52,18 @@ def main(argv=None) -> None:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
-    D, N = cfg.obs_dim, cfg.plays
+    S, N = cfg.obs_dim, cfg.plays
     q = lambda s, g: -(s[:, :1] - g[:, :1]).abs().expand(-1, N)  # noqa: E731  a stand-in Psi (cost ~0)
     rows = []
-    sizes = {"default (2 layers, 64)": DeltaConfig(),
-             "paper (4 layers, 128)": DeltaConfig(layers=4, heads=4, embed=128, transitions=9)}
-    for label, dcfg in sizes.items():
-        delta = Delta.fit(torch.randn(4000, D), N, dcfg)
-        x, p = torch.randn(32, dcfg.transitions, D), torch.randint(0, N, (32, dcfg.transitions))
+    pb = Playbook(PlaybookConfig(obs_dim=S, action_dim=7, num_plays=N, state_latent_dim=cfg.latent_dim)).eval()
+    codec = LatentCodec(pb.normalizer, pb.state_vae)
+    sizes = {"default (2 layers, 64)": (DeltaConfig(), None),
+             f"default, over {cfg.latent_dim}-D state latents": (DeltaConfig(tokens="latent"), codec),
+             "paper (4 layers, 128)": (DeltaConfig(layers=4, heads=4, embed=128, transitions=9), None)}
+    for label, (dcfg, codec) in sizes.items():
+        delta = Delta.fit(torch.randn(4000, S), N, dcfg, codec=codec)
+        D = delta.obs_dim  # tokens per state
+        x, p = torch.randn(32, dcfg.transitions, S), torch.randint(0, N, (32, dcfg.transitions))
         opt = torch.optim.AdamW(delta.gpt.parameters(), 6e-4)
 
         def train_step():
@@ -66,7 +74,7 @@ def main(argv=None) -> None:
 
         rows.append((label, "training step (32 sequences)", _median_s(train_step, cfg.repeats)))
         delta.eval()
-        s0, g0 = torch.randn(D), torch.randn(D)
+        s0, g0 = torch.randn(S), torch.randn(S)
         horizon = dcfg.transitions - 1
         for width in (64, 16):
             planner = BeamSearchPlanner(delta, q, BeamConfig(width=width, expansion=2, horizon=horizon))
@@ -76,7 +84,7 @@ def main(argv=None) -> None:
         rows.append((label, "MCTS call (16 searches, depth 3)", _median_s(lambda: mcts.plan(s0, g0), cfg.repeats)))
 
         # one imagined transition for 128 sequences: batched, a loop over them, and without the KV cache
-        tokens = delta.state_tokens(torch.randn(128, D))
+        tokens = delta.state_tokens(torch.randn(128, S))
         play = delta.play_token(torch.randint(0, N, (128,)))
 
         def batched():
@@ -104,6 +112,13 @@ def main(argv=None) -> None:
         rows += [(label, "one transition, 128 sequences batched (KV cache)", t_b),
                  (label, "one transition, 128 sequences one by one", t_l),
                  (label, "one transition, 128 sequences batched, prefix recomputed per token", t_r)]
+    # TT+IQL's planner: a step is 53 state and 7 action tokens
+    tt = TrajectoryModel.fit(torch.randn(4000, S), torch.rand(4000, 7) * 2 - 1, DeltaConfig(transitions=6)).eval()
+    s0, g0 = torch.randn(S), torch.randn(S)
+    tt_cfg = TTPlanConfig()
+    tt_planner = TTBeamPlanner(tt, lambda s, g: -(s[:, 0] - g[:, 0]).abs(), tt_cfg)
+    rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps)",
+                 _median_s(lambda: tt_planner.plan(s0, g0), cfg.repeats)))
     print(f"threads: {torch.get_num_threads()}\n")
     print("| Delta | what | seconds |\n|---|---|---|")
     for label, what, s in rows:

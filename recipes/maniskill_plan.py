@@ -48,7 +48,7 @@ def main(cfg: PlanConfig) -> dict:
             selectors["gcbc"] = train_gcbc(cfg.gcbc, state_play, playbook, run)
     if {"beam", "mcts"} & set(cfg.selectors):
         with run.stage("delta"):
-            delta = train_delta(cfg.delta, state_play, run)
+            delta = train_delta(cfg.delta, state_play, run, playbook)
         if "beam" in cfg.selectors:
             selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam)
         if "mcts" in cfg.selectors:

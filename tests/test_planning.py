@@ -80,7 +80,7 @@ class _ToyDelta:
     moves it by MOVES[p] cells (every sequence of plays can be enumerated)."""
 
     MOVES = torch.tensor([-1, 1, 3])
-    num_plays, obs_dim = 3, 1
+    num_plays, obs_dim, state_dim = 3, 1, 1
 
     def max_transitions(self):
         return 10
@@ -322,3 +322,33 @@ def test_tt_policy_holds_each_plan_for_its_steps_in_a_torchrl_collector():
         for j in range(min(3, 8 - start)):  # the actions taken are the plan's, in order
             assert torch.equal(batch["action"][start + j], plans[start][j])
     assert not torch.equal(plans[0], plans[3])  # a new plan every 3 steps
+
+
+def test_delta_over_state_vae_latents_tokenizes_latents_and_plans_in_states():
+    """``DeltaConfig.tokens = "latent"``: a state's tokens are its state-VAE latent's bins (fewer than its
+    dimensions), imagined tokens decode through the VAE's decoder to states, and the VAE stays frozen."""
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.planning.delta import LatentCodec
+
+    torch.manual_seed(0)
+    pb = Playbook(PlaybookConfig(obs_dim=6, action_dim=2, horizon=3, num_plays=4, num_primitives=2,
+                                 state_latent_dim=3)).eval()
+    codec = LatentCodec(pb.normalizer, pb.state_vae)
+    states = torch.randn(300, 6)
+    cfg = DeltaConfig(layers=1, heads=1, embed=16, bins=8, transitions=4, tokens="latent")
+    delta = Delta.fit(states, 4, cfg, codec=codec).eval()
+    assert (delta.obs_dim, delta.state_dim, delta.stride) == (3, 6, 4)
+    offsets = torch.arange(3) * 8
+    tok = delta.state_tokens(states[:5])
+    assert torch.equal(tok, delta.discretizer.encode(codec.encode(states[:5])) + offsets)
+    decoded = delta.decode_state(tok)
+    assert decoded.shape == (5, 6)
+    assert torch.allclose(decoded, codec.decode(delta.discretizer.decode(tok - offsets)))
+    planner = BeamSearchPlanner(delta, lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 4),
+                                BeamConfig(width=4, expansion=2, horizon=2, context=0))
+    first, plays, imagined = planner.plan(states[0], states[1])
+    assert imagined.shape == (3, 6) and 0 <= first < 4 and len(plays) == 2
+    delta.train()
+    delta.loss(states[:8].reshape(2, 4, 6), torch.randint(0, 4, (2, 4))).backward()
+    assert all(p.grad is None for p in codec.parameters())
+    assert all(p.grad is not None for p in delta.gpt.parameters() if p.requires_grad)

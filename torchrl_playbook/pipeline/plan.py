@@ -163,14 +163,20 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
     return removed
 
 
-def train_delta(cfg, state_play: StatePlayData, run: Run):
+def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None):
     """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (``checkpoints/delta.pt``);
-    the discretizer is fitted on every stored window state. Returned in eval mode."""
-    from torchrl_playbook.planning.delta import Delta
+    the discretizer is fitted on every stored window state (on their state-VAE latents with
+    ``cfg.model.tokens = "latent"``, which needs ``playbook``). Returned in eval mode."""
+    from torchrl_playbook.planning.delta import Delta, LatentCodec
 
     L = cfg.model.transitions
     states = state_play.storage[: state_play.num_windows]["observation"]
-    delta = Delta.fit(states, state_play.num_plays, cfg.model)
+    codec = None
+    if cfg.model.tokens == "latent":
+        if playbook is None:
+            raise ValueError("a Delta over state latents (delta.tokens = 'latent') needs the playbook's state VAE")
+        codec = LatentCodec(playbook.normalizer, playbook.state_vae)
+    delta = Delta.fit(states, state_play.num_plays, cfg.model, codec=codec)
     rb = state_play.sequence_buffer(L, cfg.batch_size)
 
     def loss_fn(batch):

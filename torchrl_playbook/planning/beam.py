@@ -73,14 +73,14 @@ class BeamSearchPlanner(nn.Module):
         """Plan from one state [D] toward one goal [D], after the earlier transitions ``context`` (states [C, D],
         plays [C], oldest first; at most :attr:`context` of them are used); returns the first play, the best
         sequence's plays [P] and its imagined states [P + 1, D]."""
-        cfg, delta, D = self.cfg, self.delta, self.delta.obs_dim
+        cfg, delta, D, S = self.cfg, self.delta, self.delta.obs_dim, self.delta.state_dim  # tokens, state size
         tokens = delta.state_tokens(state[None])
         if context is not None and self.context and len(context[1]):
             past_states, past_plays = context[0][-self.context:], context[1][-self.context:]
             tokens = torch.cat([delta.sequence_tokens(past_states[None], past_plays[None]), tokens], 1)
         logits, cache = delta.start(tokens)
         pos = tokens.shape[1]  # position of the next token (a play)
-        states = state[None, None]  # [beams, t, D]
+        states = state[None, None]  # [beams, t, S]
         plays = torch.zeros(1, 0, dtype=torch.long)
         best_along = torch.full((1,), -float("inf"))
         first_score = None
@@ -95,7 +95,7 @@ class BeamSearchPlanner(nn.Module):
             plays = torch.cat([plays[parent], play[:, None]], 1)
             states, best_along = states[parent], best_along[parent]
             if p == 0:
-                q0 = self.q_values(state[None].expand(len(play), D), goal[None].expand(len(play), D))
+                q0 = self.q_values(state[None].expand(len(play), S), goal[None].expand(len(play), S))
                 first_score = q0.gather(1, play[:, None])[:, 0]
             elif first_score is not None:
                 first_score = first_score[parent]
@@ -104,7 +104,7 @@ class BeamSearchPlanner(nn.Module):
             pos += 1 + D
             new_state = delta.decode_state(tok)
             states = torch.cat([states, new_state[:, None]], 1)
-            value = self.q_values(new_state, goal[None].expand(len(new_state), D)).max(-1).values
+            value = self.q_values(new_state, goal[None].expand(len(new_state), S)).max(-1).values
             best_along = torch.maximum(best_along, value)
             score = {"last": value, "max": best_along, "first": first_score}[cfg.score]
             keep = torch.topk(score, min(cfg.width, len(score))).indices
@@ -117,7 +117,7 @@ class BeamSearchPlanner(nn.Module):
     def forward(self, observation: torch.Tensor, goal: torch.Tensor, context_observation: Optional[torch.Tensor] = None,
                 context_play: Optional[torch.Tensor] = None, context_length: Optional[torch.Tensor] = None
                 ) -> torch.Tensor:
-        D, batch = self.delta.obs_dim, observation.shape[:-1]
+        D, batch = self.delta.state_dim, observation.shape[:-1]
         flat_obs, flat_goal = observation.reshape(-1, observation.shape[-1]), goal.reshape(-1, goal.shape[-1])
         out = []
         for i, (o, g) in enumerate(zip(flat_obs, flat_goal)):

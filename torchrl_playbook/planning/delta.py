@@ -12,13 +12,13 @@ sampled one token at a time for a whole batch of sequences at once (:meth:`Delta
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from torchrl_playbook.checks import positive, run_checks
+from torchrl_playbook.checks import FieldError, positive, run_checks
 
 
 @dataclass
@@ -36,12 +36,17 @@ class DeltaConfig:
     """transitions per training sequence, and the most the model attends to (beam search's context of 2 earlier
     transitions + the current state + its horizon of 5)"""
     dropout: float = 0.0
+    tokens: Literal["state", "latent"] = "state"
+    """what a state's tokens discretize: the state itself, or the playbook's state-VAE latent (the official code's:
+    fewer tokens per transition; imagined latents are decoded back to states for Psi)"""
 
     def __post_init__(self):
         run_checks(self)
 
     def check(self) -> None:
         positive(self, "layers", "heads", "embed", "bins", "transitions")
+        if self.tokens not in ("state", "latent"):
+            raise FieldError(self, "tokens", f"must be 'state' or 'latent', got {self.tokens!r}")
 
 
 class QuantileDiscretizer(nn.Module):
@@ -196,14 +201,39 @@ def reorder_cache(cache, index: torch.Tensor):
     return [(k[index], v[index]) for k, v in cache]
 
 
-class Delta(nn.Module):
-    """Delta: the discretizer and the GPT over (state tokens, play token) transitions."""
+class LatentCodec(nn.Module):
+    """States <-> a playbook's state-VAE latents (the encoder's mean of the normalized state; the decoder's output,
+    un-normalized), for a Delta over latents (``DeltaConfig.tokens = "latent"``). Frozen: Delta does not train it."""
 
-    def __init__(self, discretizer: QuantileDiscretizer, num_plays: int, cfg: Optional[DeltaConfig] = None):
+    def __init__(self, normalizer: nn.Module, vae: nn.Module):
+        super().__init__()
+        self.normalizer, self.vae = normalizer, vae
+        self.state_dim = normalizer.loc.shape[0]
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def encode(self, states: torch.Tensor) -> torch.Tensor:
+        return self.vae.encode(self.normalizer(states), sample=False)
+
+    @torch.no_grad()
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.vae.decoder(latents) * self.normalizer.scale + self.normalizer.loc
+
+
+class Delta(nn.Module):
+    """Delta: the discretizer and the GPT over (state tokens, play token) transitions.
+
+    ``obs_dim`` is the number of tokens per state and ``state_dim`` the states' size: equal, unless a ``codec``
+    (:class:`LatentCodec`) turns states into latents before they are discretized."""
+
+    def __init__(self, discretizer: QuantileDiscretizer, num_plays: int, cfg: Optional[DeltaConfig] = None,
+                 codec: Optional[LatentCodec] = None):
         super().__init__()
         cfg = cfg or DeltaConfig()
-        self.cfg, self.discretizer, self.num_plays = cfg, discretizer, num_plays
+        self.cfg, self.discretizer, self.num_plays, self.codec = cfg, discretizer, num_plays, codec
         self.obs_dim = discretizer.inner.shape[0]
+        self.state_dim = codec.state_dim if codec is not None else self.obs_dim
         self.stride = self.obs_dim + 1  # tokens per transition
         self.vocab = self.obs_dim * cfg.bins + num_plays
         self.width = max(cfg.bins, num_plays)
@@ -217,13 +247,18 @@ class Delta(nn.Module):
         self.register_buffer("offset", torch.arange(self.stride) * cfg.bins)  # local -> global id
 
     @classmethod
-    def fit(cls, states: torch.Tensor, num_plays: int, cfg: Optional[DeltaConfig] = None) -> "Delta":
+    def fit(cls, states: torch.Tensor, num_plays: int, cfg: Optional[DeltaConfig] = None,
+            codec: Optional[LatentCodec] = None) -> "Delta":
+        """The discretizer fitted on ``states`` [N, state_dim] (on their latents, with a ``codec``)."""
         cfg = cfg or DeltaConfig()
-        return cls(QuantileDiscretizer(states, cfg.bins), num_plays, cfg)
+        data = states if codec is None else codec.encode(states.float())
+        return cls(QuantileDiscretizer(data, cfg.bins), num_plays, cfg, codec)
 
     # -- tokens ---------------------------------------------------------------------------------------------
     def state_tokens(self, states: torch.Tensor) -> torch.Tensor:
-        """[..., D] -> [..., D] token ids."""
+        """[..., state_dim] -> [..., obs_dim] token ids."""
+        if self.codec is not None:
+            states = self.codec.encode(states.float())
         offsets = torch.arange(self.obs_dim, device=states.device) * self.cfg.bins
         return self.discretizer.encode(states) + offsets
 
@@ -231,8 +266,10 @@ class Delta(nn.Module):
         return play.long() + self.obs_dim * self.cfg.bins
 
     def decode_state(self, tokens: torch.Tensor) -> torch.Tensor:
+        """[..., obs_dim] token ids -> [..., state_dim] states."""
         offsets = torch.arange(self.obs_dim, device=tokens.device) * self.cfg.bins
-        return self.discretizer.decode(tokens - offsets)
+        values = self.discretizer.decode(tokens - offsets)
+        return values if self.codec is None else self.codec.decode(values)
 
     def sequence_tokens(self, states: torch.Tensor, plays: torch.Tensor) -> torch.Tensor:
         """[B, L, D] states, [B, L] plays -> [B, L * (D + 1)] ids."""

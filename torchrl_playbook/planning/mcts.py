@@ -82,7 +82,7 @@ class MCTSPlanner(nn.Module):
 
     def _expand(self, node: _Node, i: int, play: int) -> _Node:
         delta = self.sets[i].delta
-        D = node.state.shape[-1]
+        D = delta.obs_dim  # tokens per state
         _, cache = delta.start(delta.state_tokens(node.state[None]))
         logits, cache = delta.step(delta.play_token(torch.tensor([play])), cache, D)
         tok, _, _ = delta.sample_state(logits, cache, D + 1, self.generator)

@@ -58,8 +58,8 @@ class TrajectoryModel(Delta):
         if action_discretizer.bins != cfg.bins or discretizer.bins != cfg.bins:
             raise ValueError(f"both discretizers need the config's {cfg.bins} bins")
         self.cfg, self.discretizer, self.action_discretizer = cfg, discretizer, action_discretizer
-        self.num_plays = 0
-        self.obs_dim = discretizer.inner.shape[0]
+        self.num_plays, self.codec = 0, None
+        self.obs_dim = self.state_dim = discretizer.inner.shape[0]
         self.action_dim = action_discretizer.inner.shape[0]
         self.stride = self.obs_dim + self.action_dim
         self.vocab, self.width = self.stride * cfg.bins, cfg.bins
