@@ -126,8 +126,7 @@ def main(cfg: ExtendConfig) -> dict:
             state_play = convert(playbook, demos[step], run)  # (its buffer is rewritten at each step)
             norm = None
             if cfg.extension.own_statistics:  # the task's own statistics (at step 0 the playbook's)
-                norm = Normalizer(pad)
-                norm.set(demos[step].obs_loc, demos[step].obs_scale)
+                norm = Normalizer.from_stats(demos[step].obs_loc, demos[step].obs_scale)
             selectors[task] = train_play_bc(cfg.play_bc, state_play, playbook, run, normalizer=norm)[task]
         row = {}
         for t_id, t in enumerate(cfg.tasks[: step + 1]):

@@ -84,16 +84,10 @@ class _Obs(nn.Module):
         return self.net(torch.cat([self.normalizer(observation), *rest], -1))
 
 
-def _normalizer(loc, scale) -> Normalizer:
-    n = Normalizer(loc.shape[-1])
-    n.set(loc, scale)
-    return n
-
-
 def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tanh: bool) -> ProbabilisticActor:
     net = nn.Sequential(mlp(obs_dim, 2 * action_dim, hidden, depth),
                         NormalParamExtractor())
-    module = TensorDictModule(_Obs(_normalizer(obs_loc, obs_scale), net), in_keys=["observation"],
+    module = TensorDictModule(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net), in_keys=["observation"],
                               out_keys=["loc", "scale"])
     return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal if tanh
                               else IndependentNormal, safe=not tanh, return_log_prob=False)
@@ -101,12 +95,12 @@ def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tan
 
 def make_qvalue(obs_dim, action_dim, hidden, depth, obs_loc, obs_scale) -> ValueOperator:
     net = mlp(obs_dim + action_dim, 1, hidden, depth)
-    return ValueOperator(_Obs(_normalizer(obs_loc, obs_scale), net), in_keys=["observation", "action"])
+    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net), in_keys=["observation", "action"])
 
 
 def make_value(obs_dim, hidden, depth, obs_loc, obs_scale) -> ValueOperator:
     net = mlp(obs_dim, 1, hidden, depth)
-    return ValueOperator(_Obs(_normalizer(obs_loc, obs_scale), net), in_keys=["observation"])
+    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net), in_keys=["observation"])
 
 
 class Baseline:

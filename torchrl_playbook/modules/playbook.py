@@ -82,6 +82,12 @@ class Normalizer(nn.Module):
         self.register_buffer("loc", torch.zeros(dim))
         self.register_buffer("scale", torch.ones(dim))
 
+    @classmethod
+    def from_stats(cls, loc: torch.Tensor, scale: torch.Tensor) -> "Normalizer":
+        n = cls(loc.shape[-1])
+        n.set(loc, scale)
+        return n
+
     def set(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
         self.loc.copy_(loc)
         self.scale.copy_(scale)
