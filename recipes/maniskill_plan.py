@@ -43,16 +43,22 @@ def main(cfg: PlanConfig) -> dict:
             greedy = PsiGreedy(train_psi(cfg.psi, state_play, playbook, run))
         if "psi_greedy" in cfg.selectors:
             selectors["psi_greedy"] = greedy
-    if "gcbc" in cfg.selectors:
+    planners = {"beam", "mcts"} & set(cfg.selectors)
+    guided = ("beam" in planners and cfg.beam.proposal == "policy") or ("mcts" in planners and cfg.mcts.prior == "policy")
+    gcbc = None
+    if "gcbc" in cfg.selectors or guided:
         with run.stage("gcbc"):
-            selectors["gcbc"] = train_gcbc(cfg.gcbc, state_play, playbook, run)
-    if {"beam", "mcts"} & set(cfg.selectors):
+            gcbc = train_gcbc(cfg.gcbc, state_play, playbook, run)
+        if "gcbc" in cfg.selectors:
+            selectors["gcbc"] = gcbc
+    if planners:
         with run.stage("delta"):
             delta = train_delta(cfg.delta, state_play, run, playbook)
+        policy = None if gcbc is None else (lambda s, g: gcbc(s, goal=g))
         if "beam" in cfg.selectors:
-            selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam)
+            selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam, policy=policy)
         if "mcts" in cfg.selectors:
-            selectors["mcts"] = MCTSPlanner([PlanningSet(delta, greedy.q_values)], cfg.mcts)
+            selectors["mcts"] = MCTSPlanner([PlanningSet(delta, greedy.q_values, policy=policy)], cfg.mcts)
     cache = Path(cfg.scenarios.cache_dir or run.dir / "scenarios")
     with run.stage("scenarios"):
         sets = {k: make_scenarios(k, cfg.scenarios.scenarios, path=cache / f"k{k}_n{cfg.scenarios.scenarios}.pt",

@@ -1,6 +1,7 @@
 """Delta (the trajectory transformer over plays) and beam search."""
 import itertools
 
+import pytest
 import torch
 
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
@@ -352,3 +353,27 @@ def test_delta_over_state_vae_latents_tokenizes_latents_and_plans_in_states():
     delta.loss(states[:8].reshape(2, 4, 6), torch.randint(0, 4, (2, 4))).backward()
     assert all(p.grad is None for p in codec.parameters())
     assert all(p.grad is not None for p in delta.gpt.parameters() if p.requires_grad)
+
+
+def test_planners_take_a_goal_conditioned_policy_as_proposal_and_prior():
+    """``beam.proposal = "policy"`` samples every expansion from the policy (here certain of play 1, where Delta
+    is uniform); ``mcts.prior = "policy"`` makes it PUCT's prior, so a single search expands the policy's play."""
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+    toy = _ToyDelta()
+    goal = torch.tensor([9.0])
+    q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731
+    policy = lambda s, g: torch.tensor([-20.0, 20.0, -20.0]).expand(len(s), 3)  # noqa: E731  always play 1
+    beam = BeamSearchPlanner(toy, q, BeamConfig(width=9, expansion=1, horizon=3, proposal="policy"), policy=policy)
+    _, plays, _ = beam.plan(torch.tensor([2.0]), goal)
+    assert plays.tolist() == [1, 1, 1]  # Delta alone would have sampled plays 0 and 2 too
+    with pytest.raises(ValueError, match="policy"):
+        BeamSearchPlanner(toy, q, BeamConfig(proposal="policy"))
+    grid = _GridDelta([[1, 0], [2, 0], [0, 1]])
+    dist = lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 3)  # noqa: E731
+    prefers_2 = lambda s, g: torch.tensor([0.0, 0.0, 5.0]).expand(len(s), 3)  # noqa: E731
+    one = MCTSConfig(iterations=1, depth=1, prior="policy")
+    root = MCTSPlanner([PlanningSet(grid, dist, policy=prefers_2)], one).search(torch.zeros(2), torch.ones(2))
+    assert list(root.children) == [(0, 2)]
+    with pytest.raises(ValueError, match="policy"):
+        MCTSPlanner([PlanningSet(grid, dist)], one)

@@ -11,6 +11,10 @@ transformer, with its key-value cache reordered as beams are pruned. Scores (``s
 * ``"max"``: the best such value along the imagined sequence;
 * ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code).
 
+Proposals (``proposal``): the plays each beam expands are sampled from Delta's play probabilities (the paper's), or
+from a goal-conditioned play policy's at the beam's newest state (``"policy"``: Playbook+GCBC, passed as
+``policy(states, goals) -> logits``), so the search refines what that policy would do.
+
 Context (App. D.1: the last 2 transitions): the earlier (state, play) choices of the episode, which the play
 scheduler keeps in the tensordict (``PlayScheduler(context=...)``; :func:`~torchrl_playbook.pipeline.selector_policy`
 sets it), go before the current state, as many as Delta's block leaves room for beside the horizon.
@@ -42,6 +46,9 @@ class BeamConfig:
     context: int = 2
     """earlier transitions given to Delta before the current state (fewer where Delta's block is shorter than
     context + horizon + 1 transitions)"""
+    proposal: Literal["delta", "policy"] = "delta"
+    """where expanded plays are sampled from: Delta's play probabilities, or the goal-conditioned play policy's
+    (Playbook+GCBC)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -50,17 +57,23 @@ class BeamConfig:
         positive(self, "width", "expansion", "horizon")
         if self.context < 0:
             raise FieldError(self, "context", f"must be >= 0, got {self.context}")
+        if self.proposal not in ("delta", "policy"):
+            raise FieldError(self, "proposal", f"must be 'delta' or 'policy', got {self.proposal!r}")
 
 
 class BeamSearchPlanner(nn.Module):
     """A play selector (``observation``, ``goal`` -> ``play_index``) planning with ``delta`` and ``q_values``.
 
-    ``q_values(states [B, D], goals [B, D]) -> [B, N]`` is Psi's Q (:meth:`PsiGreedy.q_values`).
+    ``q_values(states [B, D], goals [B, D]) -> [B, N]`` is Psi's Q (:meth:`PsiGreedy.q_values`); ``policy(states,
+    goals) -> [B, N]`` logits, the proposal of ``cfg.proposal = "policy"``.
     """
 
-    def __init__(self, delta: Delta, q_values, cfg: Optional[BeamConfig] = None, generator=None):
+    def __init__(self, delta: Delta, q_values, cfg: Optional[BeamConfig] = None, generator=None, policy=None):
         super().__init__()
         self.delta, self.q_values, self.cfg, self.generator = delta, q_values, cfg or BeamConfig(), generator
+        if self.cfg.proposal == "policy" and policy is None:
+            raise ValueError("beam.proposal = 'policy' needs the goal-conditioned play policy (Playbook+GCBC)")
+        self.policy = policy
         if self.cfg.horizon + 1 > delta.max_transitions():
             raise ValueError(f"a horizon of {self.cfg.horizon} plays needs {self.cfg.horizon + 1} transitions; Delta "
                              f"attends to {delta.max_transitions()}")
@@ -86,7 +99,10 @@ class BeamSearchPlanner(nn.Module):
         first_score = None
         for p in range(cfg.horizon):
             beams = logits.shape[0]
-            probs = torch.softmax(logits, -1)[:, :delta.num_plays]
+            if cfg.proposal == "policy":
+                probs = torch.softmax(self.policy(states[:, -1], goal[None].expand(beams, S)), -1)
+            else:
+                probs = torch.softmax(logits, -1)[:, :delta.num_plays]
             k = min(cfg.expansion, delta.num_plays)
             chosen = torch.multinomial(probs, k, replacement=False, generator=self.generator)  # [beams, k]
             parent = torch.arange(beams).repeat_interleave(k)

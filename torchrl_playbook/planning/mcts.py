@@ -3,7 +3,8 @@ playbook.
 
 Each tree search walks from the root: at every node it picks a planning set (the least tried first, then by UCB
 on the mean value below it), then a play of that set by PUCT with Delta_i's play probabilities at the node's
-state as the prior; an unexpanded (set, play) is expanded by sampling the next state from Delta_i, and the
+state as the prior (or, with ``prior="policy"``, a goal-conditioned play policy's, as AlphaZero's policy
+network); an unexpanded (set, play) is expanded by sampling the next state from Delta_i, and the
 walk stops there or at ``depth``. The leaf's value is Psi_i's distance to the goal, max over plays of
 Q_i(s_leaf, g, .), backed up along the path. After ``iterations`` searches the plan follows, from the root, the
 child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
@@ -13,13 +14,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Literal, Optional, Sequence
 
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_playbook.checks import positive, run_checks
+from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.modules.policy import PLAY_INDEX
 
 
@@ -31,22 +32,28 @@ class MCTSConfig:
     depth: int = 3
     c_puct: float = 1.0
     """weight of the prior term of PUCT"""
+    prior: Literal["delta", "policy"] = "delta"
+    """PUCT's prior over a set's plays: Delta's play probabilities, or a goal-conditioned play policy's
+    (Playbook+GCBC; a planning set's ``policy``), as AlphaZero's policy network"""
 
     def __post_init__(self):
         run_checks(self)
 
     def check(self) -> None:
         positive(self, "iterations", "depth")
+        if self.prior not in ("delta", "policy"):
+            raise FieldError(self, "prior", f"must be 'delta' or 'policy', got {self.prior!r}")
 
 
 @dataclass
 class PlanningSet:
     """One {Delta, Psi} pair: ``q_values(states, goals) -> [B, N_i]`` over its own plays, numbered from ``offset``
-    in the playbook."""
+    in the playbook; ``policy(states, goals) -> [B, N_i]`` logits, the prior of ``MCTSConfig.prior = "policy"``."""
 
     delta: object
     q_values: Callable
     offset: int = 0
+    policy: Optional[Callable] = None
 
 
 @dataclass
@@ -72,12 +79,18 @@ class MCTSPlanner(nn.Module):
         if not sets:
             raise ValueError("MCTS needs at least one planning set")
         self.sets, self.cfg, self.generator = list(sets), cfg or MCTSConfig(), generator
+        if self.cfg.prior == "policy" and any(s.policy is None for s in self.sets):
+            raise ValueError("mcts.prior = 'policy' needs every planning set's goal-conditioned play policy")
+        self._goal = None
 
     def _prior(self, node: _Node, i: int) -> torch.Tensor:
         if i not in node.priors:
             delta = self.sets[i].delta
-            logits, _ = delta.start(delta.state_tokens(node.state[None]))
-            node.priors[i] = torch.softmax(logits, -1)[0, :delta.num_plays]
+            if self.cfg.prior == "policy":
+                node.priors[i] = torch.softmax(self.sets[i].policy(node.state[None], self._goal[None]), -1)[0]
+            else:
+                logits, _ = delta.start(delta.state_tokens(node.state[None]))
+                node.priors[i] = torch.softmax(logits, -1)[0, :delta.num_plays]
         return node.priors[i]
 
     def _expand(self, node: _Node, i: int, play: int) -> _Node:
@@ -110,7 +123,7 @@ class MCTSPlanner(nn.Module):
 
     @torch.no_grad()
     def search(self, state: torch.Tensor, goal: torch.Tensor) -> _Node:
-        root = _Node(state)
+        root, self._goal = _Node(state), goal
         for _ in range(self.cfg.iterations):
             node, path, sets = root, [root], []
             for _ in range(self.cfg.depth):
