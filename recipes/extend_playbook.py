@@ -119,7 +119,8 @@ def main(cfg: ExtendConfig) -> dict:
                     distilled[step] = state["fit"]
                 else:
                     sampler = MixedSampler([demos[step], *kept], playbook.horizon, cfg.extension.batch_size)
-                    distilled[step] = distill_embedding(playbook, sampler.sample, cfg.extension.distill_steps)
+                    with run.stage(f"distill_{step}"):
+                        distilled[step] = distill_embedding(playbook, sampler.sample, cfg.extension.distill_steps)
                     atomic_save(dict(model=playbook.state_dict(), fit=distilled[step]), path)
             sizes.append(playbook.plays.num_plays)
         with run.stage(f"play_bc_{step}"):
