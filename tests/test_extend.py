@@ -1,4 +1,6 @@
 """Continual play learning: extend() grows a trained playbook without changing what it learned."""
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -91,6 +93,7 @@ def test_base_input_clip_bounds_the_base_networks_only():
     far = near.clone()
     far[:, 0] = 1e4  # thousands of std out under the base statistics
     before_near = pb.primitives(pb.normalizer(near))
+    fresh = copy.deepcopy(pb)
     extend(pb, 2, 1, base_input_clip=3.0)
     x_near, x_far = pb.normalizer(near), pb.normalizer(far)
     assert x_near.abs().max() < 3 and x_far[:, 0].min() > 3
@@ -104,6 +107,18 @@ def test_base_input_clip_bounds_the_base_networks_only():
     action = torch.rand(20, H, A)
     pb.eval()  # the embedding's w: its base model sees the bound (the new branch still outputs 0 after extend)
     assert torch.equal(pb.embedding(x_far, action)[0], pb.embedding(edge, action)[0])
+    # the bound travels with the checkpoint: a playbook grown without it and loaded from it clips the same way
+    state = pb.state_dict()
+    extend(fresh, 2, 1)
+    assert fresh.primitives.input_clip is None
+    fresh.load_state_dict(state)
+    assert fresh.primitives.input_clip == 3.0 and fresh.embedding.input_clip == 3.0
+    assert fresh.primitives.extra[0].input_clip is None  # the growth's own networks stay unbounded
+    assert torch.equal(fresh.primitives(x_far)[0], far_loc)
+    # a checkpoint from before the bound was saved loads with the bound the module has
+    old = {k: v for k, v in state.items() if not k.endswith("input_bound")}
+    fresh.load_state_dict(old)
+    assert fresh.primitives.input_clip == 3.0
 
 
 def test_fixed_one_hot_old_plays_unchanged():

@@ -67,7 +67,29 @@ class Restandardize(nn.Module):
         return x * self.gain + self.shift
 
 
-class EmbeddingBranch(nn.Module):
+class InputBound(nn.Module):
+    """A network whose standardized inputs may be clipped to +-``input_clip`` (continual learning's
+    ``base_input_clip``). The bound is the buffer ``input_bound`` (inf: none), so checkpoints carry it; a
+    checkpoint written before it was saved loads with the module's current bound."""
+
+    def _init_input_bound(self) -> None:
+        self.register_buffer("input_bound", torch.tensor(float("inf")))
+
+    @property
+    def input_clip(self) -> float | None:
+        bound = float(self.input_bound)
+        return None if bound == float("inf") else bound
+
+    @input_clip.setter
+    def input_clip(self, value: float | None) -> None:
+        self.input_bound.fill_(float("inf") if value is None else float(value))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        state_dict.setdefault(prefix + "input_bound", self.input_bound.clone())
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+class EmbeddingBranch(InputBound):
     """A new embedding model of continual play learning: (s_t, a_{t:t+H}) -> raw play logits [..., M'].
 
     Shaped like :class:`StateActionEmbedding` (state encoder, action encoder, projection) but deterministic: its
@@ -80,7 +102,7 @@ class EmbeddingBranch(nn.Module):
                  hidden: int = 256):
         super().__init__()
         self.restandardize = Restandardize(obs_dim)
-        self.input_clip: float | None = None  # bound on its standardized inputs once a later growth freezes it
+        self._init_input_bound()  # set once a later growth freezes it
         self.state_encoder = nn.Sequential(mlp(obs_dim, hidden, hidden, 1), nn.SiLU())
         self.action_encoder = mlp(horizon * action_dim, action_latent_dim, hidden)
         self.projection = mlp(hidden + action_latent_dim, num_outputs, hidden, 1)
@@ -99,7 +121,7 @@ class EmbeddingBranch(nn.Module):
                                           self.action_encoder(action.flatten(-2))], -1))
 
 
-class StateActionEmbedding(nn.Module):
+class StateActionEmbedding(InputBound):
     """(s_t, a_{t:t+H}) -> raw play weights w [..., M], with the action latent it went through.
 
     After :meth:`grow` (FOSTER-style extension, sec 4.1), the extended embedding model adds the logits of the
@@ -114,7 +136,7 @@ class StateActionEmbedding(nn.Module):
         self.action_encoder = GaussianMLP(horizon * action_dim, action_latent_dim, hidden)  # psi
         self.projection = mlp(hidden + action_latent_dim, num_primitives, hidden, 1)
         self.branches = nn.ModuleList()  # embedding models added by grow()
-        self.input_clip: float | None = None  # bound on the original model's standardized inputs
+        self._init_input_bound()  # on the original model's standardized inputs
 
     @property
     def num_outputs(self) -> int:

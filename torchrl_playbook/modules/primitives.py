@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from torchrl_playbook.modules.encoders import Restandardize
+from torchrl_playbook.modules.encoders import InputBound, Restandardize
 
 
 class BatchedLinear(nn.Module):
@@ -35,7 +35,7 @@ class BatchedLinear(nn.Module):
         return torch.einsum("...i,mio->...mo", x, self.weight) + self.bias
 
 
-class Primitives(nn.Module):
+class Primitives(InputBound):
     """M Gaussian heads over the action space.
 
     Input ``observation`` [..., D] (normalized); output ``(prim_loc, prim_scale)`` [..., M, A]. After
@@ -52,7 +52,7 @@ class Primitives(nn.Module):
         self.action_dim = action_dim
         self.extra = nn.ModuleList()  # groups of heads added by grow()
         self.restandardize: Restandardize | None = None  # an added group's own input statistics
-        self.input_clip: float | None = None  # bound on this group's standardized inputs (see extend's base_input_clip)
+        self._init_input_bound()  # on this group's standardized inputs (see extend's base_input_clip)
 
     @property
     def num_primitives(self) -> int:
