@@ -1,4 +1,5 @@
-"""The data diagnostics of benchmarks/: multi-modality of a demonstration file, plays against strategies."""
+"""The diagnostics and report scripts of benchmarks/: multi-modality of a demonstration file, plays against strategies,
+Table 3 over continual-learning runs."""
 import json
 import sys
 
@@ -56,3 +57,35 @@ def test_nmi():
     assert plays_vs_strategies.nmi(x, np.array(list("aabbcc"))) == pytest.approx(1.0)
     assert plays_vs_strategies.nmi(np.array([0, 1, 0, 1]), np.array(list("aabb"))) == pytest.approx(0.0)
     assert 0 < plays_vs_strategies.nmi(np.array([0, 0, 0, 1]), np.array(list("aabb"))) < 1
+
+
+def test_continual_table_averages_each_step_over_runs(tmp_path):
+    """benchmarks/continual_table.py: Table 3 from run folders, mean ± std per (step, task), "—" before a task
+    is learned, fine-tuning's step rows, the joint reference."""
+    from continual_table import Table3Config, report
+
+    tasks = ["A-v1", "B-v1"]
+
+    def run(name, per_step, joint=False):
+        d = tmp_path / name
+        (d / "eval").mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps(dict(tasks=tasks)))
+        for step, cells in per_step.items():
+            where = d / "eval" if joint else d / "eval" / f"step{step}"
+            where.mkdir(exist_ok=True)
+            for t, v in cells.items():
+                (where / f"{t}.json").write_text(json.dumps(dict(success_once=v)))
+        return str(d)
+
+    ext = [run("e0", {0: {"A-v1": 0.8}, 1: {"A-v1": 0.8, "B-v1": 0.5}}),
+           run("e1", {0: {"A-v1": 0.6}, 1: {"A-v1": 0.6, "B-v1": 0.7}})]
+    ft = [run("f0", {0: {"A-v1": 0.8}, 1: {"A-v1": 0.1, "B-v1": 0.9}})]
+    joint = [run("j0", {0: {"A-v1": 0.4, "B-v1": 0.3}}, joint=True)]
+    table = report(Table3Config(extension=tuple(ext), finetune=tuple(ft), joint=tuple(joint),
+                                out=str(tmp_path / "t3")))
+    rows = table.splitlines()
+    assert rows[2] == "| init | 0.70 ± 0.10 | — |"
+    assert rows[3] == "| step 1 (+B-v1), extended | 0.70 ± 0.10 | 0.60 ± 0.10 |"
+    assert rows[4] == "| step 1 (+B-v1), fine-tuned | 0.10 | 0.90 |"
+    assert rows[5] == "| joint (all at once) | 0.40 | 0.30 |"
+    assert (tmp_path / "t3.md").read_text().startswith(rows[0])

@@ -1,0 +1,135 @@
+"""The paper's Table 3 over training seeds, from finished continual-learning runs: rows init, step 1..k (extension),
+the fine-tuning reference's steps and the joint reference; columns the tasks; mean ± std over the runs given.
+
+    python benchmarks/continual_table.py \
+        --extension results/continual/runs/extend_seed0_own results/continual/runs/extend_seed1 \
+        --finetune results/continual/runs/finetune_seed0_own results/continual/runs/finetune_seed1 \
+        --joint results/continual/runs/joint_seed0 results/continual/runs/joint_seed1 \
+        --out results/continual/table3
+
+Each extension or fine-tuning run is one ``recipes/extend_playbook.py`` call (``eval/step{k}/{task}.json``), each
+joint run one ``recipes/maniskill_bc.py`` call on every task's file (``eval/{task}.json``). Trains nothing; writes
+``OUT.md`` and ``OUT.png`` (success per task after each step, with the joint reference as a line).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_playbook.checks import FieldError, run_checks
+from torchrl_playbook.config import cli
+
+
+@dataclass
+class Table3Config:
+    """Runs to aggregate (folders), and where to write."""
+
+    extension: tuple[str, ...] = ()
+    """extension runs, one per seed"""
+    finetune: tuple[str, ...] = ()
+    """fine-tuning runs, one per seed"""
+    joint: tuple[str, ...] = ()
+    """joint runs, one per seed"""
+    out: str = "results/continual/table3"
+    """output path without suffix"""
+    metric: str = "success_once"
+    """the evaluation summary's field"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        if not self.extension:
+            raise FieldError(self, "extension", "name at least one extension run folder")
+        for name in ("extension", "finetune", "joint"):
+            missing = [r for r in getattr(self, name) if not Path(r).is_dir()]
+            if missing:
+                raise FieldError(self, name, f"no run folder at {', '.join(missing)}")
+
+
+def _tasks(run: Path) -> list[str]:
+    tasks = json.loads((run / "config.json").read_text())["tasks"]
+    return list(tasks)
+
+
+def step_rows(runs: list[Path], metric: str) -> dict[int, dict[str, list[float]]]:
+    """step -> task -> one value per run (the tasks learned by that step)."""
+    rows: dict[int, dict[str, list[float]]] = {}
+    for run in runs:
+        for step_dir in sorted((run / "eval").glob("step*")):
+            step = int(step_dir.name[4:])
+            for f in sorted(step_dir.glob("*.json")):
+                rows.setdefault(step, {}).setdefault(f.stem, []).append(json.loads(f.read_text())[metric])
+    return rows
+
+
+def _cell(values: list[float] | None) -> str:
+    if not values:
+        return "—"
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+
+
+def report(cfg: Table3Config) -> str:
+    ext = [Path(r) for r in cfg.extension]
+    tasks = _tasks(ext[0])
+    lines = ["| after | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    series = {}
+    for label, runs in (("extended", ext), ("fine-tuned", [Path(r) for r in cfg.finetune])):
+        rows = step_rows(runs, cfg.metric) if runs else {}
+        for step, cells in sorted(rows.items()):
+            name = "init" if step == 0 else f"step {step} (+{tasks[step]}), {label}"
+            if step == 0 and label != "extended":
+                continue  # one base for both: the extension's first row
+            lines.append(f"| {name} | " + " | ".join(_cell(cells.get(t)) for t in tasks) + " |")
+            series.setdefault(label, {})[step] = cells
+    joint = {}
+    for run in cfg.joint:
+        for t in tasks:
+            f = Path(run) / "eval" / f"{t}.json"
+            if f.exists():
+                joint.setdefault(t, []).append(json.loads(f.read_text())[cfg.metric])
+    if joint:
+        lines.append("| joint (all at once) | " + " | ".join(_cell(joint.get(t)) for t in tasks) + " |")
+    counts = f"runs: extension {len(ext)}, fine-tuning {len(cfg.finetune)}, joint {len(cfg.joint)}"
+    table = "\n".join(lines) + f"\n\n{cfg.metric}; mean ± std over runs ({counts})"
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(table + "\n")
+    _plot(series, joint, tasks, out.with_suffix(".png"))
+    return table
+
+
+def _plot(series: dict, joint: dict, tasks: list[str], path: Path) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks), 3.2), squeeze=False)
+    for ax, (i, t) in zip(axes[0], enumerate(tasks)):
+        for label, style in (("extended", "o-"), ("fine-tuned", "s--")):
+            steps = [s for s in sorted(series.get(label, {})) if t in series[label][s]]
+            if steps:
+                means = [np.mean(series[label][s][t]) for s in steps]
+                stds = [np.std(series[label][s][t]) for s in steps]
+                ax.errorbar(steps, means, yerr=stds, fmt=style, capsize=3, label=label)
+        if t in joint:
+            ax.axhline(np.mean(joint[t]), color="gray", ls=":", label="joint")
+        ax.set_title(f"{t} (learned at step {i})", fontsize=9)
+        ax.set_xlabel("after step"), ax.set_ylim(-0.05, 1.05), ax.set_xticks(range(len(tasks)))
+    axes[0][0].set_ylabel("success"), axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None) -> None:
+    cfg = cli(Table3Config, argv=argv, description=__doc__)
+    print(report(cfg))
+
+
+if __name__ == "__main__":
+    main()
