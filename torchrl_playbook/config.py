@@ -303,26 +303,18 @@ class DeltaTrainConfig:
 
 
 @dataclass
-class TTTrainConfig:
+class TTTrainConfig(DeltaTrainConfig):
     """TT+IQL (the raw-action planning baseline): the trajectory transformer over (state, action) steps, trained
-    on the demonstrations' windows, and its beam search (:mod:`torchrl_playbook.planning.trajectory`)."""
+    on the demonstrations' windows as Delta is, and its beam search (:mod:`torchrl_playbook.planning.trajectory`)."""
 
     model: Annotated[DeltaConfig, _Flat] = field(default_factory=lambda: DeltaConfig(transitions=6))
     """the transformer (Delta's sizes); ``transitions`` counts steps per training sequence here"""
     plan: TTPlanConfig = field(default_factory=TTPlanConfig)
-    steps: int = 3000
-    """optimization steps"""
-    batch_size: int = 32
-    """sequences per batch"""
-    lr: float = 6e-4
-    """AdamW learning rate"""
-
-    def __post_init__(self):
-        run_checks(self)
 
     def check(self) -> None:
-        positive(self, "steps", "batch_size")
-        check_range(self, "lr", 0, lo_open=True)
+        super().check()
+        if self.model.tokens != "state":
+            raise FieldError(self, "tokens", "TT+IQL tokenizes states and actions themselves: must be 'state'")
         if self.plan.horizon + 1 > self.model.transitions:
             raise FieldError(self, "plan.horizon", f"{self.plan.horizon} steps ahead need model.transitions >= "
                              f"{self.plan.horizon + 1}, got {self.model.transitions}")

@@ -183,11 +183,16 @@ def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | N
         batch = batch.reshape(-1, L)
         return TensorDict(loss_nll=delta.loss(batch["observation"], batch["play_index"]))
 
-    trainer = OfflineTrainer("delta", delta, loss_fn, torch.optim.AdamW(delta.gpt.parameters(), cfg.lr, weight_decay=0.1),
-                             rb.sample, cfg.steps, checkpoint=run.dir / "checkpoints" / "delta.pt", logger=run.logger,
+    return _train_transformer("delta", delta, loss_fn, rb.sample, cfg, run)
+
+
+def _train_transformer(name: str, model, loss_fn, sample, cfg, run: Run):
+    """Delta's and TT+IQL's training loop (AdamW on the GPT, ``checkpoints/{name}.pt``); the model in eval mode."""
+    trainer = OfflineTrainer(name, model, loss_fn, torch.optim.AdamW(model.gpt.parameters(), cfg.lr, weight_decay=0.1),
+                             sample, cfg.steps, checkpoint=run.dir / "checkpoints" / f"{name}.pt", logger=run.logger,
                              progress=run.progress, checkpoint_every=max(1, min(500, cfg.steps // 10)))
     trainer.run()
-    return delta.eval()
+    return model.eval()
 
 
 def gc_iql_value(baseline: Baseline) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
@@ -220,11 +225,7 @@ def train_trajectory_model(cfg: TTTrainConfig, demos: Demonstrations, run: Run):
     def loss_fn(batch):
         return TensorDict(loss_nll=model.loss(batch["window", "observation"], batch["action"]))
 
-    trainer = OfflineTrainer("tt", model, loss_fn, torch.optim.AdamW(model.gpt.parameters(), cfg.lr, weight_decay=0.1),
-                             rb.sample, cfg.steps, checkpoint=run.dir / "checkpoints" / "tt.pt", logger=run.logger,
-                             progress=run.progress, checkpoint_every=max(1, min(500, cfg.steps // 10)))
-    trainer.run()
-    return model.eval()
+    return _train_transformer("tt", model, loss_fn, rb.sample, cfg, run)
 
 
 def tt_iql_policy(model, baseline: Baseline, cfg: TTPlanConfig):

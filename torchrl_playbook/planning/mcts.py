@@ -81,13 +81,12 @@ class MCTSPlanner(nn.Module):
         self.sets, self.cfg, self.generator = list(sets), cfg or MCTSConfig(), generator
         if self.cfg.prior == "policy" and any(s.policy is None for s in self.sets):
             raise ValueError("mcts.prior = 'policy' needs every planning set's goal-conditioned play policy")
-        self._goal = None
 
-    def _prior(self, node: _Node, i: int) -> torch.Tensor:
+    def _prior(self, node: _Node, i: int, goal: torch.Tensor) -> torch.Tensor:
         if i not in node.priors:
             delta = self.sets[i].delta
             if self.cfg.prior == "policy":
-                node.priors[i] = torch.softmax(self.sets[i].policy(node.state[None], self._goal[None]), -1)[0]
+                node.priors[i] = torch.softmax(self.sets[i].policy(node.state[None], goal[None]), -1)[0]
             else:
                 logits, _ = delta.start(delta.state_tokens(node.state[None]))
                 node.priors[i] = torch.softmax(logits, -1)[0, :delta.num_plays]
@@ -109,8 +108,8 @@ class MCTSPlanner(nn.Module):
         return max(range(len(self.sets)), key=lambda i: node.set_values[i] / node.set_visits[i]
                    + math.sqrt(2 * math.log(total) / node.set_visits[i]))
 
-    def _choose_play(self, node: _Node, i: int) -> int:
-        prior = self._prior(node, i)
+    def _choose_play(self, node: _Node, i: int, goal: torch.Tensor) -> int:
+        prior = self._prior(node, i, goal)
         q = torch.full_like(prior, 0.0)
         n = torch.zeros_like(prior)
         for (s, a), child in node.children.items():
@@ -123,12 +122,12 @@ class MCTSPlanner(nn.Module):
 
     @torch.no_grad()
     def search(self, state: torch.Tensor, goal: torch.Tensor) -> _Node:
-        root, self._goal = _Node(state), goal
+        root = _Node(state)
         for _ in range(self.cfg.iterations):
             node, path, sets = root, [root], []
             for _ in range(self.cfg.depth):
                 i = self._choose_set(node)
-                a = self._choose_play(node, i)
+                a = self._choose_play(node, i, goal)
                 sets.append(i)
                 child = node.children.get((i, a))
                 new = child is None
