@@ -1,4 +1,6 @@
 """PlayTable-v1, its play expert, play data and the sub-task chain scenarios, on ManiSkill's CPU simulator."""
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -88,6 +90,37 @@ def test_play_episodes_record_subtask_flags(tmp_path):
             ever = flags.any(0)
             assert all(ever[SUBTASKS.index(s)] for s in plan)
             assert not any(ever[i] for i, s in enumerate(SUBTASKS) if s not in plan)
+
+
+def test_play_limited_to_some_subtasks_does_only_those(tmp_path, env):
+    """``--subtasks``: plans draw from the given sub-tasks only (2 or more of them, or the one); with all of them
+    the draw is the one the shipped data was made with."""
+    from torchrl_playbook.data.collect import CollectConfig, collect
+    from torchrl_playbook.data.trajectories import read_metadata
+
+    u = env.unwrapped
+    sizes = set()
+    for seed in range(20):
+        plan = PlayTableExpert(u, np.random.default_rng(seed), subtasks=("push_a", "stack_c", "pull_b")).todo
+        assert set(plan) <= {"push_a", "stack_c", "pull_b"} and len(set(plan)) == len(plan) >= 2
+        sizes.add(len(plan))
+    assert sizes == {2, 3}
+    shipped = read_metadata(Path(__file__).resolve().parents[1] / "datasets" / "PlayTable-v1.h5")["episodes"][:5]
+    for ep in shipped:  # the default draw is still the one the shipped play data was made with
+        assert PlayTableExpert(u, np.random.default_rng(ep["episode_seed"])).strategy == ep["strategy"]
+    out = tmp_path / "button.h5"
+    collect("PlayTable-v1", 2, out, workers=1, seed=11, subtasks=("press_button",))
+    meta = read_metadata(out)
+    assert meta["generator"]["subtasks"] == ["press_button"]
+    with h5py.File(out) as f:
+        for ep in meta["episodes"]:
+            assert ep["strategy"] == "press_button" and ep["completed"] == ["press_button"]
+            ever = f[f"traj_{ep['episode_id']}/subtasks"][()].any(0)
+            assert ever[SUBTASKS.index("press_button")] and ever.sum() == 1
+    with pytest.raises(ValueError, match="subtasks"):
+        CollectConfig(task="PushCube-v1", out="x.h5", subtasks=("press_button",))
+    with pytest.raises(ValueError, match="subtasks"):
+        CollectConfig(task="PlayTable-v1", out="x.h5", subtasks=("press_button", "open_drawer"))
 
 
 class _ExpertPolicy(TensorDictModuleBase):
@@ -182,3 +215,40 @@ def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     assert not (run_dir / "eval" / "gcbc_k1.json").exists() and (run_dir / "checkpoints" / "gcbc.pt").exists()
     delta = torch.load(run_dir / "checkpoints" / "delta.pt", weights_only=False)["module"]
     assert any(k.startswith("codec.vae.") for k in delta)  # the latent codec is part of Delta
+
+
+@pytest.mark.slow
+def test_extend_play_table_recipe_smoke_and_resume(tmp_path):
+    """recipes/extend_play_table.py end to end (smoke sizes): the steps' play data collected, a base playbook, one
+    extension, a planning set per step, MCTS over both and over the newest alone; resumed unchanged."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_playbook.data.trajectories import read_metadata
+
+    root = Path(__file__).resolve().parents[1]
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(root / "recipes" / "extend_play_table.py"), "--preset", "smoke", "--run-dir",
+           str(run_dir), "--data-dir", str(tmp_path / "data"), "--no-progress", "--threads", "1",
+           "--steps", "push_a,pull_b", "push_a,press_button"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    meta = read_metadata(tmp_path / "data" / "PlayTable-v1_push_a+press_button.h5")
+    assert meta["generator"]["seed"] == 10**6 and len(meta["episodes"]) == 6
+    assert all(set(e["strategy"].split(">")) <= {"push_a", "press_button"} for e in meta["episodes"])
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["plays_per_step"] == [32, 34]
+    assert set(results["rows"][0]) == {"mcts_k1"} and set(results["rows"][1]) == {"mcts_k1", "mcts_newest_k1"}
+    for i in (0, 1):
+        for name in ("psi", "delta"):
+            assert (run_dir / "checkpoints" / f"{name}_step{i}.pt").exists()
+    # stack_c is in no step's data: italic in every row; press_button only before step 1
+    rows = [line for line in out.stdout.splitlines() if line.startswith("| init") or line.startswith("| step 1")]
+    assert len(rows) == 3 and all(line.split(" | ")[4].startswith("*") for line in rows)
+    assert rows[0].split(" | ")[5].startswith("*") and not rows[1].split(" | ")[5].startswith("*")
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0 and "resumed" in again.stderr
+    table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
+    assert table(again.stdout) == table(out.stdout)

@@ -32,7 +32,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from torchrl_playbook.checks import check_range, positive, run_checks
+from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.config import cli
 from torchrl_playbook.data.experts import EXPERTS
 from torchrl_playbook.envs.maniskill import CONTROL_MODE, max_episode_steps
@@ -67,7 +67,8 @@ def _make_env(task: str, exact: bool = False):
     )
 
 
-def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None) -> dict:
+def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, strategy: str | None = None,
+                subtasks: tuple[str, ...] | None = None) -> dict:
     """One expert attempt; stops ``hold_steps`` after the first success or at ``max_steps``.
 
     A successful attempt is cut after its last successful step, so it ends in success: ManiSkill's own tools
@@ -79,12 +80,14 @@ def run_episode(env, task: str, seed: int, max_steps: int, hold_steps: int, stra
     which sub-tasks hold (``subtasks``, [T, n] bool, in the env's ``subtasks`` order) so that its data can be
     relabelled.
 
-    ``strategy`` forces one of the expert's strategies (default: drawn from the seed).
+    ``strategy`` forces one of the expert's strategies (default: drawn from the seed); ``subtasks`` limits a play
+    expert to those sub-tasks (continual learning's per-task datasets).
     """
     import torch
 
     obs, _ = env.reset(seed=seed)
-    expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed), strategy=strategy)
+    kwargs = {} if subtasks is None else dict(subtasks=subtasks)
+    expert = EXPERTS[task](env.unwrapped, np.random.default_rng(seed), strategy=strategy, **kwargs)
     play = hasattr(expert, "finished")
     obs_l, act_l, rew_l, term_l, succ_l, flags_l = [obs[0].numpy()], [], [], [], [], []
     first = None
@@ -139,9 +142,9 @@ def _worker_init(task: str, exact: bool) -> None:
     _WORKER["task"] = task
 
 
-def _worker_attempt(job: tuple[int, int, str, int, int]) -> tuple[int, dict]:
-    attempt, seed, parts, max_steps, hold_steps = job
-    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps)
+def _worker_attempt(job: tuple) -> tuple[int, dict]:
+    attempt, seed, parts, max_steps, hold_steps, subtasks = job
+    ep = run_episode(_WORKER["env"], _WORKER["task"], seed, max_steps, hold_steps, subtasks=subtasks)
     meta = ep.pop("meta")
     with atomic_path(Path(parts) / f"attempt_{attempt:07d}.npz") as tmp:  # a part is either whole or absent
         np.savez(tmp, meta=json.dumps(meta), **ep)
@@ -166,13 +169,16 @@ def collect(
     hold_steps: int = 5,
     keep_failed: bool = False,
     exact: bool = False,
+    subtasks: tuple[str, ...] | None = None,
 ) -> dict:
     """Generate ``episodes`` demonstrations of ``task`` into ``out`` (.h5 + .json); returns the statistics.
 
     ``exact`` rebuilds the scene before every attempt, which makes the file independent of the number of workers
-    and of resumes (see the module docstring).
+    and of resumes (see the module docstring). ``subtasks`` limits ``PlayTable-v1``'s play to those sub-tasks.
     """
-    CollectConfig(task, episodes, str(out), workers, seed, max_steps, hold_steps, keep_failed, exact)  # checks
+    subtasks = None if subtasks is None else tuple(subtasks)
+    CollectConfig(task, episodes, str(out), workers, seed, max_steps, hold_steps, keep_failed, exact,
+                  subtasks)  # checks
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for {task!r}; experts exist for: {', '.join(EXPERTS)}")
     if seed + 2 * episodes >= EPISODE_SEED_BASE:
@@ -187,6 +193,8 @@ def collect(
                   exact=exact)
     if exact:  # absent otherwise, so that parts written before the option existed still resume
         config["exact"] = True
+    if subtasks is not None:
+        config["subtasks"] = list(subtasks)
     check_config(parts / "config.json", config, hint="remove it or use those settings")
 
     done: dict[int, dict] = {}
@@ -208,7 +216,7 @@ def collect(
         while kept() < episodes:
             rate = max(0.2, kept() / max(1, len(done))) if done else 0.9
             n = int((episodes - kept()) / rate * 1.05) + workers
-            jobs = [(a, seed + a, str(parts), max_steps, hold_steps)
+            jobs = [(a, seed + a, str(parts), max_steps, hold_steps, subtasks)
                     for a in range(next_attempt, next_attempt + n)]
             next_attempt += n
             for attempt, meta in pool.imap_unordered(_worker_attempt, jobs, chunksize=4):
@@ -304,6 +312,9 @@ class CollectConfig:
     """keep failed attempts too"""
     exact: bool = False
     """rebuild the scene before every attempt: bit-exact regeneration, about 4.5x slower"""
+    subtasks: tuple[str, ...] | None = None
+    """PlayTable-v1 only: play with these sub-tasks alone (each episode does 2 or more of them in random order, or
+    the one given), e.g. the datasets of continual learning"""
 
     def __post_init__(self):
         run_checks(self)
@@ -313,6 +324,15 @@ class CollectConfig:
         positive(self, "workers", "max_steps", optional=True)
         check_range(self, "seed", 0, integer=True)
         check_range(self, "hold_steps", 0, integer=True)
+        if self.subtasks is not None:
+            from torchrl_playbook.envs.play_table import SUBTASKS
+
+            if self.task != "PlayTable-v1":
+                raise FieldError(self, "subtasks", f"only PlayTable-v1 has sub-tasks, not {self.task}")
+            unknown = [s for s in self.subtasks if s not in SUBTASKS]
+            if unknown or not self.subtasks or len(set(self.subtasks)) != len(self.subtasks):
+                raise FieldError(self, "subtasks", f"must name different sub-tasks of {', '.join(SUBTASKS)}; got "
+                                 f"{list(self.subtasks)}")
 
 
 def main(argv=None) -> None:
@@ -321,7 +341,7 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     stats = collect(
         cfg.task, cfg.episodes, cfg.out, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
-        hold_steps=cfg.hold_steps, keep_failed=cfg.keep_failed, exact=cfg.exact,
+        hold_steps=cfg.hold_steps, keep_failed=cfg.keep_failed, exact=cfg.exact, subtasks=cfg.subtasks,
     )
     json.dump(stats, sys.stdout, indent=1)
     print()

@@ -249,7 +249,8 @@ class PokeCubeExpert(ScriptedExpert):
 
 
 class PlayTableExpert(ScriptedExpert):
-    """Play on ``PlayTable-v1``: do a random subset of its sub-tasks, 2 to 4, in random order, one after another.
+    """Play on ``PlayTable-v1``: do a random subset of its sub-tasks, 2 to 4, in random order, one after another
+    (of ``subtasks`` only, when given: 2 or more of them, or the one).
 
     Each sub-task is a generator of actions that reads the scene every step: travel at a safe height, then the
     skill (push/pull with the ``over`` or outward-``side`` approach, pick-and-place of C on A, pressing the
@@ -263,12 +264,13 @@ class PlayTableExpert(ScriptedExpert):
     SUBTASK_STEPS = 150
     travel_z = 0.14
 
-    def __init__(self, env, rng, strategy=None, plan=None):
+    def __init__(self, env, rng, strategy=None, plan=None, subtasks=None):
         from torchrl_playbook.envs.play_table import SUBTASKS
 
         super().__init__(env, rng, "play")
-        if plan is None:
-            plan = [SUBTASKS[i] for i in rng.permutation(len(SUBTASKS))[: rng.integers(2, len(SUBTASKS) + 1)]]
+        if plan is None:  # 2 or more of the allowed sub-tasks (of all, by default), or the only one allowed
+            pool = list(SUBTASKS if subtasks is None else subtasks)
+            plan = [pool[i] for i in rng.permutation(len(pool))[: rng.integers(min(2, len(pool)), len(pool) + 1)]]
         unknown = [p for p in plan if p not in SUBTASKS]
         if unknown:
             raise ValueError(f"unknown PlayTable-v1 sub-tasks {unknown}; known: {', '.join(SUBTASKS)}")

@@ -37,14 +37,14 @@ from torchrl_playbook.planning.trajectory import TTPlanConfig
 from torchrl_playbook.training import OfflineTrainer
 
 
-def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run) -> Psi:
-    """Stage 1: Psi on ``state_play`` with relabelled goals; returned in eval mode."""
+def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run, name: str = "psi") -> Psi:
+    """Stage 1: Psi on ``state_play`` with relabelled goals (``checkpoints/{name}.pt``); returned in eval mode."""
     weights = playbook.plays.weights_from_index(torch.arange(state_play.num_plays)).detach()
     psi = Psi(playbook.config.obs_dim, state_play.num_plays, cfg.model, normalizer=playbook.normalizer,
               play_weights=weights)
     rb = goal_buffer(state_play, cfg.batch_size, p=cfg.goal_p, other_episode=cfg.other_episode)
-    trainer = OfflineTrainer("psi", psi, psi.loss_fn, torch.optim.Adam(psi.loss.parameters(), cfg.lr), rb.sample,
-                             cfg.steps, checkpoint=run.dir / "checkpoints" / "psi.pt",
+    trainer = OfflineTrainer(name, psi, psi.loss_fn, torch.optim.Adam(psi.loss.parameters(), cfg.lr), rb.sample,
+                             cfg.steps, checkpoint=run.dir / "checkpoints" / f"{name}.pt",
                              hooks=(lambda step, batch, td: psi.updater.step(),), logger=run.logger,
                              progress=run.progress, checkpoint_every=max(1, min(1000, cfg.steps // 10)))
     trainer.run()
@@ -163,8 +163,8 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
     return removed
 
 
-def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None):
-    """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (``checkpoints/delta.pt``);
+def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None, name: str = "delta"):
+    """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (``checkpoints/{name}.pt``);
     the discretizer is fitted on every stored window state (on their state-VAE latents with
     ``cfg.model.tokens = "latent"``, which needs ``playbook``). Returned in eval mode."""
     from torchrl_playbook.planning.delta import Delta, LatentCodec
@@ -183,7 +183,7 @@ def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | N
         batch = batch.reshape(-1, L)
         return TensorDict(loss_nll=delta.loss(batch["observation"], batch["play_index"]))
 
-    return _train_transformer("delta", delta, loss_fn, rb.sample, cfg, run)
+    return _train_transformer(name, delta, loss_fn, rb.sample, cfg, run)
 
 
 def _train_transformer(name: str, model, loss_fn, sample, cfg, run: Run):

@@ -112,12 +112,13 @@ def train_playbook(cfg: PlaybookTrainConfig, demos: Demonstrations, run: Run,
     return pb
 
 
-def convert(playbook: Playbook, demos: Demonstrations, run: Run, stride: Optional[int] = None) -> StatePlayData:
-    """Stage 3: the state-play data; the windows each task's data puts on each play go to ``play_usage.json``."""
-    state_play = convert_demonstrations(playbook, demos, scratch_dir=run.dir / "buffers" / "state_play",
-                                        stride=stride)
+def convert(playbook: Playbook, demos: Demonstrations, run: Run, stride: Optional[int] = None,
+            name: str = "state_play") -> StatePlayData:
+    """Stage 3: the state-play data (``buffers/{name}``); the windows each task's data puts on each play go to
+    ``play_usage.json`` (``{name}_usage.json`` for another ``name``)."""
+    state_play = convert_demonstrations(playbook, demos, scratch_dir=run.dir / "buffers" / name, stride=stride)
     write_json({task: state_play.play_histogram(i).tolist() for i, task in enumerate(demos.tasks)},
-               run.dir / "play_usage.json")
+               run.dir / ("play_usage.json" if name == "state_play" else f"{name}_usage.json"))
     return state_play
 
 

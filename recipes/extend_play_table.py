@@ -1,0 +1,222 @@
+"""Continual play learning on PlayTable-v1 (sec. 4 and 6.3, App. E and H): a base playbook on play data of some
+sub-tasks, then one step per new set of play data, each step extending the playbook (everything trained so far
+frozen) and adding its own planning set {Delta_i, Psi_i}; MCTS over every planning set so far chooses the plays.
+
+    python recipes/extend_play_table.py                     # base: push_a, pull_b, stack_c; step 1: + press_button
+    python recipes/extend_play_table.py --steps push_a,pull_b push_a,pull_b,stack_c push_a,pull_b,stack_c,press_button
+    python recipes/extend_play_table.py --preset smoke      # minutes, end to end
+
+Data: step i's play data (``{data_dir}/PlayTable-v1_{a+b+...}.h5``) is play over its sub-tasks only
+(``python -m torchrl_playbook.data.collect --task PlayTable-v1 --subtasks ...``, ManiSkill seeds from 10**6 i),
+collected here when missing. As in the paper, the base data is the largest and each step's is a fraction of it;
+every step trains on its own data plus the first ``keep_old`` share of each earlier step's episodes.
+
+Planning set i is Psi and Delta trained on step i's data converted by the playbook of step i (over every play that
+exists then; the plays of earlier steps are frozen, so the earlier sets stay valid). After every step the
+sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
+newest set alone (``mcts_newest``: what mixing the sets adds). ``results.md``: Table 3's layout (rows: init, step
+1..; columns: the sub-tasks, success on the 1-chains; a sub-task in no data learned so far is marked) and the
+average length of every chain length. Resumes every stage in the same ``--run-dir``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+
+from torchrl_playbook.checks import FieldError, positive, run_checks
+from torchrl_playbook.config import (
+    DataConfig, DeltaTrainConfig, ExtensionConfig, LoggerConfig, PlaybookTrainConfig, PsiTrainConfig, RunConfig,
+    ScenarioConfig, _Flat,
+)
+from torchrl_playbook.data import TrajectoryFileError, read_metadata
+from torchrl_playbook.envs.play_table import SUBTASKS
+from torchrl_playbook.io import write_json
+from torchrl_playbook.pipeline import convert, load_data, open_run, selector_policy, train_playbook, train_psi
+from torchrl_playbook.pipeline.extend import train_extension
+from torchrl_playbook.pipeline.plan import train_delta
+from torchrl_playbook.pipeline.run import run_recipe
+from torchrl_playbook.planning import PsiGreedy, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+TASK = "PlayTable-v1"
+STEP_SEED = 10**6
+"""step i's play data starts at ManiSkill seed i * STEP_SEED"""
+
+
+@dataclass
+class ExtendPlanConfig:
+    """Continual play learning on PlayTable-v1 with MCTS over every step's planning set."""
+
+    steps: tuple[str, ...] = ("push_a,pull_b,stack_c", "push_a,pull_b,stack_c,press_button")
+    """each step's play data, as the comma-separated sub-tasks its episodes do; the first trains the base playbook
+    and every later one adds at least one sub-task"""
+    episodes: tuple[int, ...] = (400, 100)
+    """play episodes per step (collected when the file is missing)"""
+    data_dir: str = "demos/play_table_continual"
+    """folder of the steps' play data"""
+    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    extension: ExtensionConfig = field(default_factory=ExtensionConfig)
+    psi: PsiTrainConfig = field(default_factory=PsiTrainConfig)
+    delta: DeltaTrainConfig = field(default_factory=DeltaTrainConfig)
+    mcts: MCTSConfig = field(default_factory=MCTSConfig)
+    scenarios: ScenarioConfig = field(default_factory=lambda: ScenarioConfig(chains=(1, 2)))
+    replan_every: Optional[int] = None
+    """steps a chosen play is held before MCTS chooses again (default: the playbook's window H)"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    run: Annotated[RunConfig, _Flat] = field(default_factory=RunConfig)
+    seed: int = 0
+    """training seed"""
+
+    def __post_init__(self):
+        run_checks(self)
+
+    def check(self) -> None:
+        if len(self.steps) < 2:
+            raise FieldError(self, "steps", f"must name two or more steps (the base and an extension), got {self.steps}")
+        if len(self.episodes) != len(self.steps):
+            raise FieldError(self, "episodes", f"must give one count per step ({len(self.steps)}), got {self.episodes}")
+        if any(n < 1 for n in self.episodes):
+            raise FieldError(self, "episodes", f"every count must be positive, got {self.episodes}")
+        seen: set[str] = set()
+        for i, step in enumerate(self.steps):
+            names = step_subtasks(step)
+            unknown = [s for s in names if s not in SUBTASKS]
+            if unknown or not names or len(set(names)) != len(names):
+                raise FieldError(self, "steps", f"step {i} ({step!r}) must name different sub-tasks of "
+                                 f"{', '.join(SUBTASKS)}")
+            if i and not set(names) - seen:
+                raise FieldError(self, "steps", f"step {i} ({step!r}) adds no sub-task to the earlier steps'")
+            seen |= set(names)
+        positive(self, "replan_every", optional=True)
+
+
+PRESETS = {
+    "default": dict(),
+    "smoke": dict(episodes=(12, 6), data_dir="demos/play_table_continual_smoke", playbook=dict(steps=40, batch_size=32, reseed_every=20),
+                  extension=dict(steps=30, batch_size=32, new_plays=2, new_primitives=1, keep_old=0.2),
+                  psi=dict(steps=30, batch_size=32), delta=dict(steps=10, batch_size=4, model=dict(transitions=2)),
+                  mcts=dict(iterations=3, depth=2), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10)),
+}
+
+
+def step_subtasks(step: str) -> list[str]:
+    return [s.strip() for s in step.split(",") if s.strip()]
+
+
+def step_file(data_dir: str | Path, step: str) -> Path:
+    return Path(data_dir) / f"{TASK}_{'+'.join(step_subtasks(step))}.h5"
+
+
+def ensure_step_data(cfg: ExtendPlanConfig, i: int, progress: bool = True) -> Path:
+    """Step ``i``'s play data: collected when missing; an existing file must hold play over the same sub-tasks and
+    at least the episodes asked for."""
+    from torchrl_playbook.data.collect import collect
+
+    path, names = step_file(cfg.data_dir, cfg.steps[i]), step_subtasks(cfg.steps[i])
+    if not path.exists():
+        collect(TASK, cfg.episodes[i], path, seed=i * STEP_SEED, exact=True, subtasks=tuple(names))
+    generator = read_metadata(path).get("generator", {})
+    if sorted(generator.get("subtasks") or SUBTASKS) != sorted(names) or generator.get("episodes", 0) < cfg.episodes[i]:
+        raise TrajectoryFileError(f"{path}: holds {generator.get('episodes')} episodes of play over "
+                                  f"{generator.get('subtasks') or list(SUBTASKS)}, not {cfg.episodes[i]} over {names}; "
+                                  "move it away to collect it again")
+    return path
+
+
+def main(cfg: ExtendPlanConfig) -> dict:
+    start = time.time()
+    run = open_run(cfg, "extend_plan", cfg.seed, cfg.run, cfg.logger)
+    with run.stage("data"):
+        files = [ensure_step_data(cfg, i, run.progress) for i in range(len(cfg.steps))]
+    H = cfg.playbook.horizon
+    data = lambda f, n=None: DataConfig(files=(str(f),), max_episodes_per_file=n)  # noqa: E731
+    with run.stage("load"):
+        demos = [load_data(data(f), run, H, buffer=f"demos_step{i}") for i, f in enumerate(files)]
+    run.record_config()
+    cache = Path(cfg.scenarios.cache_dir or run.dir / "scenarios")
+    with run.stage("scenarios"):
+        chains = {k: make_scenarios(k, cfg.scenarios.scenarios, path=cache / f"k{k}_n{cfg.scenarios.scenarios}.pt",
+                                    progress=run.progress) for k in cfg.scenarios.chains}
+    with run.stage("playbook"):
+        playbook = train_playbook(cfg.playbook, demos[0], run)
+    sets, rows, plays = [], [], []
+    for i in range(len(cfg.steps)):
+        if i:
+            kept = [load_data(data(f, max(1, math.ceil(cfg.extension.keep_old * d.num_episodes))), run, H,
+                              buffer=f"kept_step{j}_at{i}") for j, (f, d) in enumerate(zip(files[:i], demos[:i]))]
+            with run.stage(f"extend_{i}"):
+                train_extension(cfg.extension, playbook, demos[i], kept, run, f"step{i}", cfg.playbook.loss)
+        plays.append(playbook.plays.num_plays)
+        with run.stage(f"planning_set_{i}"):
+            state_play = convert(playbook, demos[i], run, name=f"state_play_step{i}")
+            psi = train_psi(cfg.psi, state_play, playbook, run, name=f"psi_step{i}")
+            delta = train_delta(cfg.delta, state_play, run, playbook, name=f"delta_step{i}")
+        sets.append(PlanningSet(delta, PsiGreedy(psi).q_values))
+        planners = {"mcts": MCTSPlanner(list(sets), cfg.mcts)}
+        if i:
+            planners["mcts_newest"] = MCTSPlanner([sets[-1]], cfg.mcts)
+        row = {}
+        with run.stage(f"eval_{i}"):
+            for name, planner in planners.items():
+                for k, scenarios in chains.items():
+                    out = run.dir / "eval" / f"step{i}_{name}_k{k}.json"
+                    cached = out.exists()
+                    row[name, k] = evaluate_scenarios(
+                        lambda env, p=planner: selector_policy(playbook, p, env.action_spec, cfg.replan_every),
+                        scenarios, cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos[0].obs_dim,
+                        progress=run.progress, name=f"step {i} {name}")
+                    if not cached:
+                        run.log(f"eval/step{i}/{name}/k{k}/avg_length", row[name, k]["avg_length"])
+        rows.append(row)
+    table = results_table(cfg.steps, rows)
+    (run.dir / "results.md").write_text(table + "\n")
+    write_json(dict(steps=list(cfg.steps), plays_per_step=plays,
+                    rows=[{f"{n}_k{k}": s for (n, k), s in row.items()} for row in rows]),
+               run.dir / "results.json", indent=1)
+    run.write_timings(time.time() - start)
+    return dict(rows=rows, table=table, run_dir=str(run.dir), timings=run.timings)
+
+
+def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
+    """Per goal sub-task of 1-chain scenarios: (share done, scenarios)."""
+    by: dict[str, list[bool]] = {}
+    for r in summary["results"]:
+        for s, done in r["done"].items():
+            by.setdefault(s, []).append(bool(done))
+    return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
+
+
+def results_table(steps, rows) -> str:
+    """Table 3's layout: success per sub-task on the 1-chains (a sub-task in no data learned so far in italics)
+    and the average length of every other chain length."""
+    ks = sorted({k for row in rows for (_, k) in row})
+    longer = [k for k in ks if k > 1]
+    head = ["after", "planning sets"] + (list(SUBTASKS) if 1 in ks else []) + [f"k = {k} avg length" for k in longer]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    learned: set[str] = set()
+    for i, row in enumerate(rows):
+        new = [s for s in step_subtasks(steps[i]) if s not in learned]
+        learned |= set(new)
+        for name in dict.fromkeys(n for n, _ in row):
+            label = "init" if i == 0 else f"step {i} (+{', '.join(new)})"
+            cells = [label, "all so far" if name == "mcts" else "the newest alone"]
+            if 1 in ks:
+                per = subtask_success(row[name, 1])
+                for s in SUBTASKS:
+                    v = f"{per[s][0]:.2f}" if s in per else "—"
+                    cells.append(v if s in learned else f"*{v}*")
+            cells += [f"{row[name, k]['avg_length']:.2f}" for k in longer]
+            lines.append("| " + " | ".join(cells) + " |")
+    n = sorted({row[key]["scenarios"] for row in rows for key in row})
+    lines.append(f"\n{'/'.join(map(str, n))} scenarios per chain length; italics: a sub-task in no step's data so far")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    run_recipe(ExtendPlanConfig, PRESETS, main, __doc__, lambda out: f"\nContinual play learning on {TASK}, run "
+               f"folder {out['run_dir']}\n\n{out['table']}\n\nwall time {out['timings']['total_s']:.0f} s")
