@@ -112,7 +112,7 @@ def step_file(data_dir: str | Path, step: str) -> Path:
     return Path(data_dir) / f"{TASK}_{'+'.join(step_subtasks(step))}.h5"
 
 
-def ensure_step_data(cfg: ExtendPlanConfig, i: int, progress: bool = True) -> Path:
+def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:
     """Step ``i``'s play data: collected when missing; an existing file must hold play over the same sub-tasks and
     at least the episodes asked for."""
     from torchrl_playbook.data.collect import collect
@@ -132,7 +132,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
     start = time.time()
     run = open_run(cfg, "extend_plan", cfg.seed, cfg.run, cfg.logger)
     with run.stage("data"):
-        files = [ensure_step_data(cfg, i, run.progress) for i in range(len(cfg.steps))]
+        files = [ensure_step_data(cfg, i) for i in range(len(cfg.steps))]
     H = cfg.playbook.horizon
     data = lambda f, n=None: DataConfig(files=(str(f),), max_episodes_per_file=n)  # noqa: E731
     with run.stage("load"):
