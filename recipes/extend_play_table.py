@@ -16,7 +16,8 @@ exists then; the plays of earlier steps are frozen, so the earlier sets stay val
 sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
 newest set alone (``mcts_newest``: what mixing the sets adds). ``results.md``: Table 3's layout (rows: init, step
 1..; columns: the sub-tasks, success on the 1-chains; a sub-task in no data learned so far is marked) and the
-average length of every chain length. Resumes every stage in the same ``--run-dir``.
+average length of every chain length, then Figure 6's question (the share of old and new plays MCTS acts with, per
+goal sub-task). Resumes every stage in the same ``--run-dir``.
 """
 from __future__ import annotations
 
@@ -174,8 +175,11 @@ def main(cfg: ExtendPlanConfig) -> dict:
                         run.log(f"eval/step{i}/{name}/k{k}/avg_length", row[name, k]["avg_length"])
         rows.append(row)
     table = results_table(cfg.steps, rows)
+    usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
+    if usage:
+        table += "\n\n" + usage_table(usage, len(plays))
     (run.dir / "results.md").write_text(table + "\n")
-    write_json(dict(steps=list(cfg.steps), plays_per_step=plays,
+    write_json(dict(steps=list(cfg.steps), plays_per_step=plays, usage=usage,
                     rows=[{f"{n}_k{k}": s for (n, k), s in row.items()} for row in rows]),
                run.dir / "results.json", indent=1)
     run.write_timings(time.time() - start)
@@ -189,6 +193,30 @@ def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
         for s, done in r["done"].items():
             by.setdefault(s, []).append(bool(done))
     return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
+
+
+def play_origins(summary: dict | None, plays_per_step: list[int]) -> dict[str, list[float]]:
+    """Figure 6's question on the 1-chains: per goal sub-task, the share of acting steps whose play was added at
+    each step (the base's plays first); empty when the evaluation recorded no plays."""
+    if not summary:
+        return {}
+    edges = [0, *plays_per_step]
+    counts: dict[str, np.ndarray] = {}
+    for r in summary["results"]:
+        for s in r["subtasks"]:
+            c = counts.setdefault(s, np.zeros(len(plays_per_step)))
+            for p in r.get("plays", []):
+                c[int(np.searchsorted(edges, p, side="right")) - 1] += 1
+    return {s: (c / c.sum()).tolist() for s, c in counts.items() if c.sum()}
+
+
+def usage_table(usage: dict[str, list[float]], steps: int) -> str:
+    head = ["goal sub-task"] + ["base plays"] + [f"step {i} plays" for i in range(1, steps)]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for s in SUBTASKS:
+        if s in usage:
+            lines.append(f"| {s} | " + " | ".join(f"{v:.2f}" for v in usage[s]) + " |")
+    return "\n".join(lines) + "\n\nshare of the acting steps on the 1-chains after the last step, MCTS over every set"
 
 
 def results_table(steps, rows) -> str:

@@ -241,6 +241,9 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path):
     results = json.loads((run_dir / "results.json").read_text())
     assert results["plays_per_step"] == [32, 34]
     assert set(results["rows"][0]) == {"mcts_k1"} and set(results["rows"][1]) == {"mcts_k1", "mcts_newest_k1"}
+    final = results["rows"][1]["mcts_k1"]["results"]
+    assert all(len(r["plays"]) == r["steps"] and all(0 <= p < 34 for p in r["plays"]) for r in final)
+    assert results["usage"] and all(abs(sum(v) - 1) < 1e-6 for v in results["usage"].values())
     for i in (0, 1):
         for name in ("psi", "delta"):
             assert (run_dir / "checkpoints" / f"{name}_step{i}.pt").exists()

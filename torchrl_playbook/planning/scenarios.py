@@ -139,8 +139,10 @@ def make_scenarios(k: int, n: int, env=None, path: Optional[Path] = None, progre
 
 def run_scenario(policy: Callable, env, scenario: Scenario, budget_per_subtask: int) -> dict:
     """Run ``policy`` (a TensorDict module reading ``observation`` and ``goal``) on ``scenario``; returns which goal
-    sub-tasks hold at the end, the steps used and whether the whole goal was reached."""
+    sub-tasks hold at the end, the steps used, whether the whole goal was reached and, for a playbook policy, the
+    play it acted with at each step (``plays``)."""
     from torchrl_playbook.envs.play_table import SUBTASKS, goal_mask
+    from torchrl_playbook.modules.policy import PLAY_INDEX
 
     env.set_seed(scenario.seed)
     td = env.reset()
@@ -151,10 +153,13 @@ def run_scenario(policy: Callable, env, scenario: Scenario, budget_per_subtask: 
     goal = env._obs(scenario.goal[None])  # padded as the env's observations are
     td["goal"] = goal
     budget = budget_per_subtask * len(scenario.subtasks)
-    steps, reached = 0, False
+    steps, reached, plays = 0, False, []
     with torch.no_grad():
         while steps < budget:
-            td = env.step(policy(td))
+            td = policy(td)
+            if PLAY_INDEX in td.keys():  # a playbook policy: the play it acts with at this step
+                plays.append(int(td.get(PLAY_INDEX).reshape(-1)[0]))
+            td = env.step(td)
             steps += 1
             if bool(td["next", "success"].all()):
                 reached = True
@@ -163,7 +168,10 @@ def run_scenario(policy: Callable, env, scenario: Scenario, budget_per_subtask: 
             td["goal"] = goal
     held = u.conditions()[0]
     done = {s: bool(held[SUBTASKS.index(s)]) for s in scenario.subtasks}
-    return dict(seed=scenario.seed, subtasks=scenario.subtasks, done=done, steps=steps, reached=reached)
+    out = dict(seed=scenario.seed, subtasks=scenario.subtasks, done=done, steps=steps, reached=reached)
+    if plays:
+        out["plays"] = plays
+    return out
 
 
 def chain_metrics(results: list[dict], k: int) -> dict:
