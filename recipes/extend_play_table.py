@@ -17,7 +17,7 @@ sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``)
 newest set alone (``mcts_newest``: what mixing the sets adds). ``results.md``: Table 3's layout (rows: init, step
 1..; columns: the sub-tasks, success on the 1-chains; a sub-task in no data learned so far is marked) and the
 average length of every chain length, then Figure 6's question (the share of old and new plays MCTS acts with, per
-goal sub-task). Resumes every stage in the same ``--run-dir``.
+goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--run-dir``.
 """
 from __future__ import annotations
 
@@ -179,6 +179,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))
     (run.dir / "results.md").write_text(table + "\n")
+    if 1 in chains:
+        plot(rows, usage, run.dir / "results.png")
     write_json(dict(steps=list(cfg.steps), plays_per_step=plays, usage=usage,
                     rows=[{f"{n}_k{k}": s for (n, k), s in row.items()} for row in rows]),
                run.dir / "results.json", indent=1)
@@ -217,6 +219,39 @@ def usage_table(usage: dict[str, list[float]], steps: int) -> str:
         if s in usage:
             lines.append(f"| {s} | " + " | ".join(f"{v:.2f}" for v in usage[s]) + " |")
     return "\n".join(lines) + "\n\nshare of the acting steps on the 1-chains after the last step, MCTS over every set"
+
+
+def plot(rows, usage: dict, path: Path) -> None:
+    """Table 3 as bars (success per goal sub-task on the 1-chains after each step, MCTS over every set) beside
+    Figure 6 (the share of each step's plays in the acting steps after the last step)."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
+    x = np.arange(len(SUBTASKS))
+    width = 0.8 / len(rows)
+    for i, row in enumerate(rows):
+        per = subtask_success(row["mcts", 1])
+        a.bar(x + i * width, [per.get(s, (0.0, 0))[0] for s in SUBTASKS], width,
+              label="init" if i == 0 else f"step {i}")
+    a.set_xticks(x + 0.4 - width / 2, SUBTASKS, fontsize=8), a.set_ylim(0, 1), a.set_ylabel("success (1-chains)")
+    a.legend(fontsize=7), a.set_title("after each step, MCTS over every set", fontsize=9)
+    names = [s for s in SUBTASKS if s in usage]
+    bottom = np.zeros(len(names))
+    for origin in range(len(next(iter(usage.values()), []))):
+        share = np.array([usage[s][origin] for s in names])
+        b.bar(range(len(names)), share, bottom=bottom, label="base plays" if origin == 0 else f"step {origin} plays")
+        bottom += share
+    b.set_xticks(range(len(names)), names, fontsize=8), b.set_ylabel("share of acting steps")
+    b.set_title("plays acted with, after the last step", fontsize=9)
+    if names:
+        b.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def results_table(steps, rows) -> str:

@@ -244,6 +244,7 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path):
     final = results["rows"][1]["mcts_k1"]["results"]
     assert all(len(r["plays"]) == r["steps"] and all(0 <= p < 34 for p in r["plays"]) for r in final)
     assert results["usage"] and all(abs(sum(v) - 1) < 1e-6 for v in results["usage"].values())
+    assert (run_dir / "results.png").stat().st_size > 0
     for i in (0, 1):
         for name in ("psi", "delta"):
             assert (run_dir / "checkpoints" / f"{name}_step{i}.pt").exists()
