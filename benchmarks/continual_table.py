@@ -10,6 +10,13 @@ the fine-tuning reference's steps and the joint reference; columns the tasks; me
 Each extension or fine-tuning run is one ``recipes/extend_playbook.py`` call (``eval/step{k}/{task}.json``), each
 joint run one ``recipes/maniskill_bc.py`` call on every task's file (``eval/{task}.json``). Trains nothing; writes
 ``OUT.md`` and ``OUT.png`` (success per task after each step, with the joint reference as a line).
+
+On PlayTable-v1 (``recipes/extend_play_table.py`` runs, the joint reference ``recipes/maniskill_plan.py
+--selectors mcts`` on every step's data at once), the columns are the goal sub-tasks of the 1-chains and the
+2-chains' average length:
+
+    python benchmarks/continual_table.py --play-table results/play_table/runs/extend_seed0 \
+        --joint results/play_table/runs/extend_seed0_joint --out results/play_table/table3
 """
 from __future__ import annotations
 
@@ -29,6 +36,8 @@ class Table3Config:
 
     extension: tuple[str, ...] = ()
     """extension runs, one per seed"""
+    play_table: tuple[str, ...] = ()
+    """PlayTable-v1 extension runs (recipes/extend_play_table.py), one per seed, instead of extension runs"""
     finetune: tuple[str, ...] = ()
     """fine-tuning runs, one per seed"""
     joint: tuple[str, ...] = ()
@@ -42,9 +51,9 @@ class Table3Config:
         run_checks(self)
 
     def check(self) -> None:
-        if not self.extension:
-            raise FieldError(self, "extension", "name at least one extension run folder")
-        for name in ("extension", "finetune", "joint"):
+        if bool(self.extension) == bool(self.play_table):
+            raise FieldError(self, "extension", "name the extension run folders, or --play-table's (not both)")
+        for name in ("extension", "play_table", "finetune", "joint"):
             missing = [r for r in getattr(self, name) if not Path(r).is_dir()]
             if missing:
                 raise FieldError(self, name, f"no run folder at {', '.join(missing)}")
@@ -72,7 +81,85 @@ def _cell(values: list[float] | None) -> str:
     return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
 
 
+def _mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+
+
+def _subtask_success(summary: dict) -> dict[str, float]:
+    by: dict[str, list[bool]] = {}
+    for r in summary["results"]:
+        for name, done in r["done"].items():
+            by.setdefault(name, []).append(bool(done))
+    return {name: float(np.mean(v)) for name, v in by.items()}
+
+
+def play_table_report(cfg: Table3Config) -> str:
+    """Table 3 on PlayTable-v1: rows (step, planning sets), columns the goal sub-tasks (1-chains) and the longer
+    chains' average length; mean ± std over the runs; a sub-task in no step's data so far in italics."""
+    from torchrl_playbook.envs.play_table import SUBTASKS
+
+    runs = [Path(r) for r in cfg.play_table]
+    steps = json.loads((runs[0] / "config.json").read_text())["steps"]
+    cells: dict[tuple, list[float]] = {}
+    ks: set[int] = set()
+    for run in runs:
+        for f in sorted((run / "eval").glob("step*_k*.json")):
+            step, rest = f.stem[4:].split("_", 1)
+            name, k = rest.rsplit("_k", 1)
+            summary = json.loads(f.read_text())
+            ks.add(int(k))
+            if int(k) == 1:
+                for sub, v in _subtask_success(summary).items():
+                    cells.setdefault((int(step), name, sub), []).append(v)
+            else:
+                cells.setdefault((int(step), name, f"k{k}"), []).append(summary["avg_length"])
+    for run in cfg.joint:
+        for k in sorted(ks):
+            f = Path(run) / "eval" / f"mcts_k{k}.json"
+            if f.exists():
+                summary = json.loads(f.read_text())
+                if k == 1:
+                    for sub, v in _subtask_success(summary).items():
+                        cells.setdefault(("joint", "mcts", sub), []).append(v)
+                else:
+                    cells.setdefault(("joint", "mcts", f"k{k}"), []).append(summary["avg_length"])
+    longer = sorted(k for k in ks if k > 1)
+    cols = (list(SUBTASKS) if 1 in ks else []) + [f"k{k}" for k in longer]
+    head = ["after", "planning sets"] + (list(SUBTASKS) if 1 in ks else []) + [f"k = {k} avg length" for k in longer]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    news, learned_by = [], []  # per step: the sub-tasks it adds, and every one learned by then
+    for step in steps:
+        known = set().union(*learned_by) if learned_by else set()
+        news.append([t for t in step.split(",") if t not in known])
+        learned_by.append(known | set(news[-1]))
+    keys = sorted({(st, n) for st, n, _ in cells if st != "joint"}) + [("joint", "mcts")]
+    for step, name in keys:
+        if step != "joint":
+            learned = learned_by[step]
+            label = "init" if step == 0 else f"step {step} (+{', '.join(news[step])})"
+            sets = "all so far" if name == "mcts" else "the newest alone"
+        elif not any(k[0] == "joint" for k in cells):
+            continue
+        else:
+            label, sets = "joint (all data at once)", "one"
+        row = [label, sets]
+        for c in cols:
+            v = cells.get((step, name, c))
+            text = _mean_std(v) if v else "—"
+            row.append(f"*{text}*" if c in SUBTASKS and step != "joint" and c not in learned else text)
+        lines.append("| " + " | ".join(row) + " |")
+    table = "\n".join(lines) + (f"\n\nsuccess on the 1-chains per goal sub-task, average length of the longer chains; "
+                                f"mean ± std over runs (extension {len(runs)}, joint {len(cfg.joint)}); italics: a "
+                                "sub-task in no step's data so far")
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(table + "\n")
+    return table
+
+
 def report(cfg: Table3Config) -> str:
+    if cfg.play_table:
+        return play_table_report(cfg)
     ext = [Path(r) for r in cfg.extension]
     tasks = _tasks(ext[0])
     lines = ["| after | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]

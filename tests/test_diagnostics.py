@@ -89,3 +89,34 @@ def test_continual_table_averages_each_step_over_runs(tmp_path):
     assert rows[4] == "| step 1 (+B-v1), fine-tuned | 0.10 | 0.90 |"
     assert rows[5] == "| joint (all at once) | 0.40 | 0.30 |"
     assert (tmp_path / "t3.md").read_text().startswith(rows[0])
+
+
+def test_continual_table_on_the_play_table_reads_subtasks_and_the_joint_reference(tmp_path):
+    """benchmarks/continual_table.py --play-table: success per goal sub-task of the 1-chains, the 2-chains' average
+    length, mean ± std over runs, italics before a sub-task is in any step's data, the joint MCTS reference."""
+    from continual_table import Table3Config, report
+
+    def summary(done, k=1):
+        results = [dict(subtasks=[s], done={s: d}) for s, d in done]
+        return dict(results=results, avg_length=sum(d for _, d in done) / len(done))
+
+    runs = []
+    for seed, push in ((0, True), (1, False)):
+        d = tmp_path / f"pt{seed}"
+        (d / "eval").mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps(dict(steps=["push_a,pull_b", "push_a,press_button"])))
+        for name, step in (("mcts", 0), ("mcts", 1), ("mcts_newest", 1)):
+            (d / "eval" / f"step{step}_{name}_k1.json").write_text(json.dumps(
+                summary([("push_a", push), ("press_button", step == 1)])))
+            (d / "eval" / f"step{step}_{name}_k2.json").write_text(json.dumps(dict(results=[], avg_length=0.5 + step)))
+        runs.append(str(d))
+    joint = tmp_path / "joint"
+    (joint / "eval").mkdir(parents=True)
+    (joint / "eval" / "mcts_k1.json").write_text(json.dumps(summary([("push_a", True), ("press_button", False)])))
+    table = report(Table3Config(play_table=tuple(runs), joint=(str(joint),), out=str(tmp_path / "pt")))
+    rows = table.splitlines()
+    assert rows[0] == "| after | planning sets | push_a | pull_b | stack_c | press_button | k = 2 avg length |"
+    assert rows[2] == "| init | all so far | 0.50 ± 0.50 | — | *—* | *0.00 ± 0.00* | 0.50 ± 0.00 |"
+    assert rows[3] == "| step 1 (+press_button) | all so far | 0.50 ± 0.50 | — | *—* | 1.00 ± 0.00 | 1.50 ± 0.00 |"
+    assert rows[4].startswith("| step 1 (+press_button) | the newest alone |")
+    assert rows[5] == "| joint (all data at once) | one | 1.00 | — | — | 0.00 | — |"
