@@ -106,10 +106,12 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
 
 def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:
     """The finished evaluations of method ``m`` on chains of ``k``, one per seed (a planners-only run, such as
-    ``recipes/maniskill_plan.py --selectors beam mcts --run-dir OUT/runs/seed0_planners``, counts too)."""
+    ``recipes/maniskill_plan.py --selectors beam mcts --run-dir OUT/runs/seed0_planners``, or one selector's,
+    ``OUT/runs/seed0_beam``, counts too)."""
     out = []
     for seed in cfg.seeds:
-        names = [f"seed{seed}", f"seed{seed}_planners"] if m in PLAYBOOK_METHODS else [f"seed{seed}_{m}"]
+        names = ([f"seed{seed}", f"seed{seed}_planners", f"seed{seed}_{m}"] if m in PLAYBOOK_METHODS
+                 else [f"seed{seed}_{m}"])
         for name in names:
             f = Path(cfg.out) / "runs" / name / "eval" / f"{m}_k{k}.json"
             if f.exists():
