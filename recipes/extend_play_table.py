@@ -22,6 +22,7 @@ goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -129,9 +130,28 @@ def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:
     return path
 
 
+def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
+    """What ``--force`` removes: everything for a changed base (playbook, data, seed, threads), the extensions and
+    every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
+    settings, and the evaluations always."""
+    heads = {f.split(".")[0] for f in changed}
+    patterns = ["eval"]
+    if heads & {"playbook", "steps", "episodes", "data_dir", "seed", "run"}:
+        patterns.append("checkpoints")
+    if "extension" in heads:
+        patterns += ["checkpoints/step*.pt", "checkpoints/psi_step[1-9]*.pt", "checkpoints/delta_step[1-9]*.pt"]
+    patterns += [f"checkpoints/{h}_step*.pt" for h in ("psi", "delta") if h in heads]
+    removed = []
+    for pattern in patterns:
+        for path in run_dir.glob(pattern):
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+            removed.append(path)
+    return removed
+
+
 def main(cfg: ExtendPlanConfig) -> dict:
     start = time.time()
-    run = open_run(cfg, "extend_plan", cfg.seed, cfg.run, cfg.logger)
+    run = open_run(cfg, "extend_plan", cfg.seed, cfg.run, cfg.logger, on_force=remove_stale_outputs)
     with run.stage("data"):
         files = [ensure_step_data(cfg, i) for i in range(len(cfg.steps))]
     H = cfg.playbook.horizon

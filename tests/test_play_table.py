@@ -256,3 +256,42 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path):
     assert again.returncode == 0 and "resumed" in again.stderr
     table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
     assert table(again.stdout) == table(out.stdout)
+
+
+def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):
+    """``--force`` on recipes/extend_play_table.py: a changed Delta removes the Delta checkpoints and the evaluations,
+    a changed extension every step's growth and the planning sets after the base, a changed base everything."""
+    import importlib.util
+    import shutil
+    import sys
+
+    spec = importlib.util.spec_from_file_location(
+        "extend_play_table", Path(__file__).resolve().parents[1] / "recipes" / "extend_play_table.py")
+    recipe = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = recipe  # its dataclasses look their module up
+    spec.loader.exec_module(recipe)
+    names = ["playbook", "step1", "psi_step0", "delta_step0", "psi_step1", "delta_step1"]
+
+    def folder():
+        d = tmp_path / "run"
+        if d.exists():
+            shutil.rmtree(d)
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "eval").mkdir()
+        for n in names:
+            (d / "checkpoints" / f"{n}.pt").write_text("x")
+        return d
+
+    left = lambda d: sorted(p.stem for p in (d / "checkpoints").glob("*.pt")) if (d / "checkpoints").exists() else []  # noqa: E731
+    d = folder()
+    recipe.remove_stale_outputs(d, ["delta.steps"], {}, {})
+    assert left(d) == sorted(["playbook", "step1", "psi_step0", "psi_step1"]) and not (d / "eval").exists()
+    d = folder()
+    recipe.remove_stale_outputs(d, ["extension.steps"], {}, {})
+    assert left(d) == sorted(["playbook", "psi_step0", "delta_step0"])
+    d = folder()
+    recipe.remove_stale_outputs(d, ["mcts.iterations"], {}, {})
+    assert left(d) == sorted(names) and not (d / "eval").exists()
+    d = folder()
+    recipe.remove_stale_outputs(d, ["playbook.steps"], {}, {})
+    assert left(d) == []
