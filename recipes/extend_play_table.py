@@ -130,10 +130,17 @@ def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:
     return path
 
 
+KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir")
+
+
 def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
     """What ``--force`` removes: everything for a changed base (playbook, data, seed, threads), the extensions and
     every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
-    settings, and the evaluations always."""
+    settings, and the evaluations always, unless only the chain lengths or the scenarios' folder changed (an
+    evaluation is kept per chain length)."""
+    changed = [f for f in changed if f not in KEEPS_EVALUATIONS]
+    if not changed:
+        return []
     heads = {f.split(".")[0] for f in changed}
     patterns = ["eval"]
     if heads & {"playbook", "steps", "episodes", "data_dir", "seed", "run"}:

@@ -295,3 +295,22 @@ def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):
     d = folder()
     recipe.remove_stale_outputs(d, ["playbook.steps"], {}, {})
     assert left(d) == []
+    d = folder()
+    assert recipe.remove_stale_outputs(d, ["scenarios.chains"], {}, {}) == [] and (d / "eval").exists()
+
+
+def test_plan_recipe_force_keeps_evaluations_when_only_the_chain_lengths_change(tmp_path):
+    from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs
+
+    def folder():
+        (tmp_path / "checkpoints").mkdir(exist_ok=True)
+        (tmp_path / "eval").mkdir(exist_ok=True)
+        for n in ("playbook", "psi", "delta"):
+            (tmp_path / "checkpoints" / f"{n}.pt").write_text("x")
+        return tmp_path
+
+    assert remove_stale_plan_outputs(folder(), ["scenarios.chains"], {}, {}) == [] and (tmp_path / "eval").exists()
+    remove_stale_plan_outputs(folder(), ["scenarios.scenarios"], {}, {})
+    assert not (tmp_path / "eval").exists() and (tmp_path / "checkpoints" / "psi.pt").exists()
+    remove_stale_plan_outputs(folder(), ["psi.steps"], {}, {})
+    assert not (tmp_path / "checkpoints" / "psi.pt").exists() and (tmp_path / "checkpoints" / "delta.pt").exists()

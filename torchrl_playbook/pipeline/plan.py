@@ -144,9 +144,13 @@ PLAN_OUTPUTS = dict(playbook=("checkpoints/playbook.pt",), psi=("checkpoints/psi
 
 def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
     """What ``--force`` does to a planning run folder: a changed playbook field makes everything stale, a Psi or
-    GCBC field that selector and the evaluation, any other field the evaluation only."""
+    GCBC field that selector and the evaluation, any other field the evaluation only (but the chain lengths and
+    the scenarios' folder alone nothing: an evaluation is kept per chain length)."""
     import shutil
 
+    changed = [f for f in changed if f not in ("scenarios.chains", "scenarios.cache_dir")]
+    if not changed:  # evaluations are kept per chain length
+        return []
     stale = {"eval"}
     for f in changed:
         head = f.split(".")[0]
