@@ -112,3 +112,29 @@ def test_generator_refuses_bad_values_before_starting(argv, message, capsys, tmp
         collect.main(argv)
     assert exit_.value.code == 2 and message in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # no OUT.parts/ left behind
+
+
+def test_every_import_in_the_readme_resolves():
+    """The README's code shows the API; its import lines must name what the package exports."""
+    import ast
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    imports = []
+    for block in re.findall(r"```python\n(.*?)```", text, re.S):
+        lines = block.splitlines()
+        i = 0
+        while i < len(lines):
+            line = lines[i]
+            if re.match(r"\s*(from \S+ )?import ", line):
+                stmt = line
+                while stmt.count("(") > stmt.count(")"):
+                    i += 1
+                    stmt += "\n" + lines[i]
+                imports.append(stmt.strip())
+            i += 1
+    assert len(imports) >= 5
+    for stmt in imports:
+        ast.parse(stmt)
+        exec(stmt, {})  # raises ImportError naming what is missing
