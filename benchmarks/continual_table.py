@@ -86,11 +86,9 @@ def _mean_std(values: list[float]) -> str:
 
 
 def _subtask_success(summary: dict) -> dict[str, float]:
-    by: dict[str, list[bool]] = {}
-    for r in summary["results"]:
-        for name, done in r["done"].items():
-            by.setdefault(name, []).append(bool(done))
-    return {name: float(np.mean(v)) for name, v in by.items()}
+    from torchrl_playbook.planning.scenarios import subtask_success
+
+    return {name: share for name, (share, _) in subtask_success(summary).items()}
 
 
 def play_table_report(cfg: Table3Config) -> str:

@@ -22,7 +22,6 @@ goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--
 from __future__ import annotations
 
 import math
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,10 +39,11 @@ from torchrl_playbook.envs.play_table import SUBTASKS
 from torchrl_playbook.io import write_json
 from torchrl_playbook.pipeline import convert, load_data, open_run, selector_policy, train_playbook, train_psi
 from torchrl_playbook.pipeline.extend import train_extension
-from torchrl_playbook.pipeline.plan import train_delta
-from torchrl_playbook.pipeline.run import run_recipe
+from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
+from torchrl_playbook.pipeline.run import remove_matching, run_recipe
 from torchrl_playbook.planning import PsiGreedy, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+from torchrl_playbook.planning.scenarios import subtask_success
 
 TASK = "PlayTable-v1"
 STEP_SEED = 10**6
@@ -130,9 +130,6 @@ def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:
     return path
 
 
-KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir")
-
-
 def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
     """What ``--force`` removes: everything for a changed base (playbook, data, seed, threads), the extensions and
     every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
@@ -148,12 +145,7 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     if "extension" in heads:
         patterns += ["checkpoints/step*.pt", "checkpoints/psi_step[1-9]*.pt", "checkpoints/delta_step[1-9]*.pt"]
     patterns += [f"checkpoints/{h}_step*.pt" for h in ("psi", "delta") if h in heads]
-    removed = []
-    for pattern in patterns:
-        for path in run_dir.glob(pattern):
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-            removed.append(path)
-    return removed
+    return remove_matching(run_dir, patterns)
 
 
 def main(cfg: ExtendPlanConfig) -> dict:
@@ -213,15 +205,6 @@ def main(cfg: ExtendPlanConfig) -> dict:
                run.dir / "results.json", indent=1)
     run.write_timings(time.time() - start)
     return dict(rows=rows, table=table, run_dir=str(run.dir), timings=run.timings)
-
-
-def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
-    """Per goal sub-task of 1-chain scenarios: (share done, scenarios)."""
-    by: dict[str, list[bool]] = {}
-    for r in summary["results"]:
-        for s, done in r["done"].items():
-            by.setdefault(s, []).append(bool(done))
-    return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
 
 
 def play_origins(summary: dict | None, plays_per_step: list[int]) -> dict[str, list[float]]:

@@ -31,7 +31,7 @@ from torchrl_playbook.data.state_play import StatePlayData
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 from torchrl_playbook.objectives import PlayBCLoss, Psi
-from torchrl_playbook.pipeline.run import Run
+from torchrl_playbook.pipeline.run import Run, remove_matching
 from torchrl_playbook.planning.selectors import PsiGreedy
 from torchrl_playbook.planning.trajectory import TTPlanConfig
 from torchrl_playbook.training import OfflineTrainer
@@ -142,13 +142,15 @@ PLAN_OUTPUTS = dict(playbook=("checkpoints/playbook.pt",), psi=("checkpoints/psi
                     delta=("checkpoints/delta.pt",), eval=("eval",))
 
 
+KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir")
+"""config fields whose change alone stales no evaluation (each is kept per chain length)"""
+
+
 def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
     """What ``--force`` does to a planning run folder: a changed playbook field makes everything stale, a Psi or
     GCBC field that selector and the evaluation, any other field the evaluation only (but the chain lengths and
     the scenarios' folder alone nothing: an evaluation is kept per chain length)."""
-    import shutil
-
-    changed = [f for f in changed if f not in ("scenarios.chains", "scenarios.cache_dir")]
+    changed = [f for f in changed if f not in KEEPS_EVALUATIONS]
     if not changed:  # evaluations are kept per chain length
         return []
     stale = {"eval"}
@@ -158,13 +160,7 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
             stale |= set(PLAN_OUTPUTS)
         elif head in ("psi", "gcbc", "delta"):
             stale.add(head)
-    removed = []
-    for stage in stale:
-        for pattern in PLAN_OUTPUTS[stage]:
-            for path in run_dir.glob(pattern):
-                shutil.rmtree(path) if path.is_dir() else path.unlink()
-                removed.append(path)
-    return removed
+    return remove_matching(run_dir, [p for stage in stale for p in PLAN_OUTPUTS[stage]])
 
 
 def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None, name: str = "delta"):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import shutil
 from pathlib import Path
 from typing import Optional
 
@@ -25,7 +24,7 @@ from torchrl_playbook.io import atomic_save, write_json
 from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 from torchrl_playbook.objectives import PlayBCLoss, PlaybookLoss
-from torchrl_playbook.pipeline.run import Run
+from torchrl_playbook.pipeline.run import Run, remove_matching
 from torchrl_playbook.training import OfflineTrainer
 
 logger = logging.getLogger(__name__)
@@ -69,12 +68,7 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     affects and of every stage after it, so they are recomputed under the new config; returns what was removed."""
     stages = [name for name, _ in STAGE_OUTPUTS]
     first = min(stages.index(_first_stale_stage(f, old, new)) for f in changed)
-    removed = []
-    for _, patterns in STAGE_OUTPUTS[first:]:
-        for pattern in patterns:
-            for path in run_dir.glob(pattern):
-                shutil.rmtree(path) if path.is_dir() else path.unlink()
-                removed.append(path)
+    removed = remove_matching(run_dir, [p for _, patterns in STAGE_OUTPUTS[first:] for p in patterns])
     if removed:
         logger.warning("removed what the changed config makes stale: %s", ", ".join(map(str, removed)))
     return removed

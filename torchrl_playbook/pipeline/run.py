@@ -76,6 +76,19 @@ def make_logger(cfg: LoggerConfig, run_dir: Path, exp_name: str) -> Logger:
     return get_logger(cfg.backend, logger_name=str(run_dir / "metrics"), experiment_name=exp_name, **kwargs)
 
 
+def remove_matching(run_dir: Path, patterns) -> list[Path]:
+    """Delete what each glob pattern matches in ``run_dir`` (files and folders); returns the paths removed. The
+    ``--force`` rules of every recipe (what a changed config makes stale) end here."""
+    import shutil
+
+    removed = []
+    for pattern in patterns:
+        for path in Path(run_dir).glob(pattern):
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+            removed.append(path)
+    return removed
+
+
 def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None, *,
              on_force: Optional[Callable[[Path, list[str], dict, dict], None]] = None,
              hint: str = "start a new --run-dir, or pass --force to resume under the new config") -> Run:

@@ -183,6 +183,16 @@ def chain_metrics(results: list[dict], k: int) -> dict:
     return out
 
 
+def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
+    """Per goal sub-task of a summary's scenarios: (share of the scenarios asking for it where it is done, their
+    number); Table 3's cells on the 1-chains."""
+    by: dict[str, list[bool]] = {}
+    for r in summary["results"]:
+        for s, done in r["done"].items():
+            by.setdefault(s, []).append(bool(done))
+    return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
+
+
 def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
                        out: Optional[Path] = None, obs_pad_to: Optional[int] = None, progress: bool = True,
                        name: str = "") -> dict:
