@@ -81,74 +81,24 @@ def _cell(values: list[float] | None) -> str:
     return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
 
 
-def _mean_std(values: list[float]) -> str:
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
-
-
-def _subtask_success(summary: dict) -> dict[str, float]:
-    from torchrl_playbook.planning.scenarios import subtask_success
-
-    return {name: share for name, (share, _) in subtask_success(summary).items()}
-
-
 def play_table_report(cfg: Table3Config) -> str:
-    """Table 3 on PlayTable-v1: rows (step, planning sets), columns the goal sub-tasks (1-chains) and the longer
-    chains' average length; mean ± std over the runs; a sub-task in no step's data so far in italics."""
-    from torchrl_playbook.envs.play_table import SUBTASKS
+    """Table 3 on PlayTable-v1 (:func:`~torchrl_playbook.planning.continual_chain_table`) from the runs'
+    ``eval/step{i}_{planner}_k{k}.json`` and the joint runs' ``eval/mcts_k{k}.json``."""
+    from torchrl_playbook.planning import continual_chain_table
 
     runs = [Path(r) for r in cfg.play_table]
     steps = json.loads((runs[0] / "config.json").read_text())["steps"]
-    cells: dict[tuple, list[float]] = {}
-    ks: set[int] = set()
+    per_run = []
     for run in runs:
+        cells = {}
         for f in sorted((run / "eval").glob("step*_k*.json")):
             step, rest = f.stem[4:].split("_", 1)
             name, k = rest.rsplit("_k", 1)
-            summary = json.loads(f.read_text())
-            ks.add(int(k))
-            if int(k) == 1:
-                for sub, v in _subtask_success(summary).items():
-                    cells.setdefault((int(step), name, sub), []).append(v)
-            else:
-                cells.setdefault((int(step), name, f"k{k}"), []).append(summary["avg_length"])
-    for run in cfg.joint:
-        for k in sorted(ks):
-            f = Path(run) / "eval" / f"mcts_k{k}.json"
-            if f.exists():
-                summary = json.loads(f.read_text())
-                if k == 1:
-                    for sub, v in _subtask_success(summary).items():
-                        cells.setdefault(("joint", "mcts", sub), []).append(v)
-                else:
-                    cells.setdefault(("joint", "mcts", f"k{k}"), []).append(summary["avg_length"])
-    longer = sorted(k for k in ks if k > 1)
-    cols = (list(SUBTASKS) if 1 in ks else []) + [f"k{k}" for k in longer]
-    head = ["after", "planning sets"] + (list(SUBTASKS) if 1 in ks else []) + [f"k = {k} avg length" for k in longer]
-    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
-    news, learned_by = [], []  # per step: the sub-tasks it adds, and every one learned by then
-    for step in steps:
-        known = set().union(*learned_by) if learned_by else set()
-        news.append([t for t in step.split(",") if t not in known])
-        learned_by.append(known | set(news[-1]))
-    keys = sorted({(st, n) for st, n, _ in cells if st != "joint"}) + [("joint", "mcts")]
-    for step, name in keys:
-        if step != "joint":
-            learned = learned_by[step]
-            label = "init" if step == 0 else f"step {step} (+{', '.join(news[step])})"
-            sets = "all so far" if name == "mcts" else "the newest alone"
-        elif not any(k[0] == "joint" for k in cells):
-            continue
-        else:
-            label, sets = "joint (all data at once)", "one"
-        row = [label, sets]
-        for c in cols:
-            v = cells.get((step, name, c))
-            text = _mean_std(v) if v else "—"
-            row.append(f"*{text}*" if c in SUBTASKS and step != "joint" and c not in learned else text)
-        lines.append("| " + " | ".join(row) + " |")
-    table = "\n".join(lines) + (f"\n\nsuccess on the 1-chains per goal sub-task, average length of the longer chains; "
-                                f"mean ± std over runs (extension {len(runs)}, joint {len(cfg.joint)}); italics: a "
-                                "sub-task in no step's data so far")
+            cells[int(step), name, int(k)] = json.loads(f.read_text())
+        per_run.append(cells)
+    joint = [{int(f.stem.rsplit("_k", 1)[1]): json.loads(f.read_text())
+              for f in (Path(r) / "eval").glob("mcts_k*.json")} for r in cfg.joint]
+    table = continual_chain_table(steps, per_run, joint)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text(table + "\n")

@@ -81,7 +81,7 @@ def run_seed(cfg: LearningCurveConfig, seed: int) -> None:
 
 
 def report(cfg: LearningCurveConfig) -> str:
-    rows, found = [], {}
+    found = {}
     for steps in cfg.points:
         for seed in cfg.seeds:
             for f in (Path(cfg.out) / f"seed{seed}" / f"at_{steps}" / "eval").glob("*.json"):

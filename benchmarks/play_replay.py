@@ -84,7 +84,7 @@ def main(argv=None) -> None:
             in_data += did
             replayed += did & done
     env.close()
-    print(f"| sub-task | episodes doing it in the data | of those, done after the play replay |\n|---|---|---|")
+    print("| sub-task | episodes doing it in the data | of those, done after the play replay |\n|---|---|---|")
     for i, s in enumerate(SUBTASKS):
         print(f"| {s} | {int(in_data[i])} | {int(replayed[i])} |")
 

@@ -41,7 +41,7 @@ from torchrl_playbook.pipeline import convert, load_data, open_run, selector_pol
 from torchrl_playbook.pipeline.extend import train_extension
 from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
 from torchrl_playbook.pipeline.run import remove_matching, run_recipe
-from torchrl_playbook.planning import PsiGreedy, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning import PsiGreedy, continual_chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 from torchrl_playbook.planning.scenarios import subtask_success
 
@@ -193,7 +193,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
                     if not cached:
                         run.log(f"eval/step{i}/{name}/k{k}/avg_length", row[name, k]["avg_length"])
         rows.append(row)
-    table = results_table(cfg.steps, rows)
+    table = continual_chain_table(cfg.steps, [{(j, n, k): s for j, row in enumerate(rows)
+                                                  for (n, k), s in row.items()}])
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))
@@ -262,32 +263,6 @@ def plot(rows, usage: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def results_table(steps, rows) -> str:
-    """Table 3's layout: success per sub-task on the 1-chains (a sub-task in no data learned so far in italics)
-    and the average length of every other chain length."""
-    ks = sorted({k for row in rows for (_, k) in row})
-    longer = [k for k in ks if k > 1]
-    head = ["after", "planning sets"] + (list(SUBTASKS) if 1 in ks else []) + [f"k = {k} avg length" for k in longer]
-    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
-    learned: set[str] = set()
-    for i, row in enumerate(rows):
-        new = [s for s in step_subtasks(steps[i]) if s not in learned]
-        learned |= set(new)
-        for name in dict.fromkeys(n for n, _ in row):
-            label = "init" if i == 0 else f"step {i} (+{', '.join(new)})"
-            cells = [label, "all so far" if name == "mcts" else "the newest alone"]
-            if 1 in ks:
-                per = subtask_success(row[name, 1])
-                for s in SUBTASKS:
-                    v = f"{per[s][0]:.2f}" if s in per else "—"
-                    cells.append(v if s in learned else f"*{v}*")
-            cells += [f"{row[name, k]['avg_length']:.2f}" for k in longer]
-            lines.append("| " + " | ".join(cells) + " |")
-    n = sorted({row[key]["scenarios"] for row in rows for key in row})
-    lines.append(f"\n{'/'.join(map(str, n))} scenarios per chain length; italics: a sub-task in no step's data so far")
-    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,4 @@
 """Goal relabelling of state-play data: geometric distances inside the episode, rewards, other-episode goals."""
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict

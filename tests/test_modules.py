@@ -1,5 +1,4 @@
 """Maths of the playbook's modules, against float64 closed forms and brute force."""
-import math
 
 import pytest
 import torch

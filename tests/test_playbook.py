@@ -1,5 +1,4 @@
 """PlaybookLoss, play BC, conversion, the acting policy and checkpoints, on small real data."""
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict

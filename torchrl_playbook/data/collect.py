@@ -208,7 +208,7 @@ def collect(
             path.unlink()
     kept = lambda: sum(1 for m in done.values() if m["success"] or keep_failed)  # noqa: E731
     workers = workers or max(1, (os.cpu_count() or 1))
-    start, t0, resumed = time.time(), time.time(), len(done)
+    t0, resumed = time.time(), len(done)
     bar = Progress(episodes, f"{task} demos", initial=min(kept(), episodes), unit="ep")
     ctx = mp.get_context("spawn")  # SAPIEN's renderer is not fork-safe
     with ctx.Pool(workers, initializer=_worker_init, initargs=(task, exact)) as pool:

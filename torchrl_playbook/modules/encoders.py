@@ -74,19 +74,22 @@ class InputBound(nn.Module):
 
     def _init_input_bound(self) -> None:
         self.register_buffer("input_bound", torch.tensor(float("inf")))
+        self._clip: float | None = None  # the buffer's value as a float, so a forward never reads the tensor back
 
     @property
     def input_clip(self) -> float | None:
-        bound = float(self.input_bound)
-        return None if bound == float("inf") else bound
+        return self._clip
 
     @input_clip.setter
     def input_clip(self, value: float | None) -> None:
         self.input_bound.fill_(float("inf") if value is None else float(value))
+        self._clip = None if value is None else float(value)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         state_dict.setdefault(prefix + "input_bound", self.input_bound.clone())
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        bound = float(self.input_bound)
+        self._clip = None if bound == float("inf") else bound
 
 
 class EmbeddingBranch(InputBound):

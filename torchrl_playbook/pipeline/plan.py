@@ -32,7 +32,6 @@ from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 from torchrl_playbook.objectives import PlayBCLoss, Psi
 from torchrl_playbook.pipeline.run import Run, remove_matching
-from torchrl_playbook.planning.selectors import PsiGreedy
 from torchrl_playbook.planning.trajectory import TTPlanConfig
 from torchrl_playbook.training import OfflineTrainer
 

@@ -1,9 +1,9 @@
 """Goal-conditioned play selection on ``PlayTable-v1``: the sub-task chain scenarios and the selectors."""
 from torchrl_playbook.planning.scenarios import (
-    Scenario, ScenarioSet, SetGoal, chain_metrics, chain_table, evaluate_scenarios, make_scenario, make_scenarios, run_scenario,
-    scenario_env,
+    Scenario, ScenarioSet, SetGoal, chain_metrics, chain_table, continual_chain_table, evaluate_scenarios, make_scenario,
+    make_scenarios, run_scenario, scenario_env,
 )
 from torchrl_playbook.planning.selectors import PsiGreedy
 
-__all__ = ["PsiGreedy", "Scenario", "ScenarioSet", "SetGoal", "chain_metrics", "chain_table", "evaluate_scenarios", "make_scenario",
-           "make_scenarios", "run_scenario", "scenario_env"]
+__all__ = ["PsiGreedy", "Scenario", "ScenarioSet", "SetGoal", "chain_metrics", "chain_table", "continual_chain_table",
+           "evaluate_scenarios", "make_scenario", "make_scenarios", "run_scenario", "scenario_env"]

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -239,6 +239,71 @@ def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
         per = "training seeds: " + ", ".join(f"{m} {c}" for m, c in seeds.items())
     lines.append(f"\n{'/'.join(map(str, n))} scenarios per seed, {per}")
     return "\n".join(lines)
+
+
+def _mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+
+
+def continual_chain_table(steps: Sequence[str], runs: Sequence[dict], joint: Sequence[dict] = ()) -> str:
+    """The layout of the paper's Table 3 on PlayTable-v1: a row per (step, planning sets), columns the goal
+    sub-tasks of the 1-chains (success per sub-task) and the longer chains' average length; a cell is the mean ±
+    std over the runs; a sub-task in no step's data so far in italics.
+
+    Args:
+        steps: each step's sub-tasks, comma-separated (``"push_a,pull_b,stack_c"``), the base first.
+        runs: per training run, ``{(step, planner, k): summary}`` (planner ``mcts``: over every planning set so
+            far; ``mcts_newest``: the newest set alone).
+        joint: per run of the joint reference (one playbook on every step's data), ``{k: summary}``.
+    """
+    from torchrl_playbook.envs.play_table import SUBTASKS
+
+    cells: dict[tuple, list[float]] = {}
+
+    def add(row, k, summary):
+        if k == 1:
+            for sub, (share, _) in subtask_success(summary).items():
+                cells.setdefault((*row, sub), []).append(share)
+        else:
+            cells.setdefault((*row, f"k{k}"), []).append(summary["avg_length"])
+
+    ks = sorted({k for run in runs for (_, _, k) in run})
+    for run in runs:
+        for (step, name, k), summary in run.items():
+            add((step, name), k, summary)
+    for run in joint:
+        for k in ks:
+            if k in run:
+                add(("joint", "mcts"), k, run[k])
+    longer = [k for k in ks if k > 1]
+    cols = (list(SUBTASKS) if 1 in ks else []) + [f"k{k}" for k in longer]
+    head = ["after", "planning sets"] + (list(SUBTASKS) if 1 in ks else []) + [f"k = {k} avg length" for k in longer]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    news, learned_by = [], []  # per step: the sub-tasks it adds, and every one learned by then
+    for step in steps:
+        known = set().union(*learned_by) if learned_by else set()
+        news.append([t for t in (s.strip() for s in step.split(",")) if t and t not in known])
+        learned_by.append(known | set(news[-1]))
+    keys = sorted({(step, name) for step, name, _ in cells if step != "joint"})
+    keys += [("joint", "mcts")] if any(c[0] == "joint" for c in cells) else []
+    for step, name in keys:
+        if step == "joint":
+            row, learned = ["joint (all data at once)", "one"], set(SUBTASKS)
+        else:
+            row = ["init" if step == 0 else f"step {step} (+{', '.join(news[step])})",
+                   "all so far" if name == "mcts" else "the newest alone"]
+            learned = learned_by[step]
+        for c in cols:
+            v = cells.get((step, name, c))
+            text = _mean_std(v) if v else "—"
+            row.append(f"*{text}*" if c in SUBTASKS and c not in learned else text)
+        lines.append("| " + " | ".join(row) + " |")
+    n = sorted({s["scenarios"] for run in runs for s in run.values() if "scenarios" in s})
+    per = f"{'/'.join(map(str, n))} scenarios per chain length; " if n else ""
+    over = (f"mean ± std over runs (extension {len(runs)}, joint {len(joint)}); " if len(runs) > 1 or len(joint) > 1
+            else "")
+    return "\n".join(lines) + (f"\n\nsuccess on the 1-chains per goal sub-task, average length of the longer chains; "
+                               f"{per}{over}italics: a sub-task in no step's data so far")
 
 
 class SetGoal(Transform):
