@@ -3,6 +3,7 @@
     python benchmarks/loss_speed.py                       # all methods, PushCube-v1, torch's default threads
     python benchmarks/loss_speed.py --threads 1 --steps 50
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --neighbour   # beside a busy process
+    python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --autocast    # and in bf16 autocast
 
 Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
 parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
@@ -58,6 +59,11 @@ class LossSpeedConfig:
     """keep subnormal floats (the trainer flushes them to zero); compare after a long --warmup"""
     neighbour: bool = False
     """time every step beside one busy process (a one-thread matmul loop), as when jobs share the cores"""
+    autocast: bool = False
+    """also time every method with its loss under ``torch.autocast("cpu", torch.bfloat16)`` (mixed precision:
+    bf16 matrix products, on CPUs with AMX or AVX-512 BF16 many times faster than fp32's)"""
+    profile: bool = False
+    """after timing, print torch.profiler's top operators over 10 more steps of each method"""
 
 
 def main(argv=None) -> None:
@@ -88,8 +94,10 @@ def main(argv=None) -> None:
           f"{pcfg.horizon} steps, baselines {bcfg.batch_size} transitions, bc_pairs "
           f"{pcfg.batch_size * pcfg.horizon}; {'one busy neighbour process' if cfg.neighbour else 'nothing beside'}")
 
-    def time_method(method):
+    def time_method(method, autocast=False):
         module, loss_fn, sample, hooks, params = build(method)
+        if autocast:
+            loss_fn = _autocast(loss_fn)
         opt = torch.optim.Adam([q for q in module.parameters() if q.requires_grad], 3e-4)
         trainer = OfflineTrainer(method, module, loss_fn, opt, sample, cfg.warmup + cfg.steps, hooks=hooks,
                                  progress=False, log_every=10**9,
@@ -98,21 +106,42 @@ def main(argv=None) -> None:
         t = time.perf_counter()
         trainer.run()
         ms = (time.perf_counter() - t) / cfg.steps * 1e3
-        return method, params, ms
+        if cfg.profile:
+            _profile(trainer, method + (" bf16" if autocast else ""))
+        return method + (" bf16" if autocast else ""), params, ms
 
     busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
     try:
-        rows = [time_method(method) for method in cfg.methods]
+        rows = [time_method(method, a) for method in cfg.methods for a in ((False, True) if cfg.autocast else (False,))]
     finally:
         if busy is not None:
             busy.kill()
     bc_ms = next((ms for m, _, ms in rows if m == "bc"), None)
     pairs_ms = next((ms for m, _, ms in rows if m == "bc_pairs"), None)
-    print(f"{'method':10s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")
+    print(f"{'method':13s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")
     for method, params, ms in rows:
         ratio = f"{ms / bc_ms:6.1f}" if bc_ms else "     -"
         ratio_pairs = f"{ms / pairs_ms:10.2f}" if pairs_ms else "         -"
-        print(f"{method:10s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f}")
+        print(f"{method:13s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f}")
+
+
+def _profile(trainer: OfflineTrainer, name: str, steps: int = 10) -> None:
+    from torch.profiler import profile
+
+    trainer.steps += steps
+    with profile() as prof:
+        trainer.run()
+    print(f"\n{name}: torch.profiler over {steps} steps\n"
+          + prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+
+
+def _autocast(loss_fn):
+    """``loss_fn`` with its forward under bf16 autocast (the backward follows the forward's dtypes)."""
+    def fn(batch):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return loss_fn(batch)
+
+    return fn
 
 
 if __name__ == "__main__":
