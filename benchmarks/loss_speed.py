@@ -4,6 +4,7 @@
     python benchmarks/loss_speed.py --threads 1 --steps 50
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --neighbour   # beside a busy process
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --autocast    # and in bf16 autocast
+    python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --compile     # and torch.compile'd
 
 Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
 parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
@@ -62,6 +63,9 @@ class LossSpeedConfig:
     autocast: bool = False
     """also time every method with its loss under ``torch.autocast("cpu", torch.bfloat16)`` (mixed precision:
     bf16 matrix products, on CPUs with AMX or AVX-512 BF16 many times faster than fp32's)"""
+    compile: bool = False
+    """also time the playbook with its loss's NLL term under torch.compile (``--compile`` of the recipes; the
+    first steps, which compile, are among the warm-up)"""
     profile: bool = False
     """after timing, print torch.profiler's top operators over 10 more steps of each method"""
 
@@ -79,9 +83,9 @@ def main(argv=None) -> None:
     bcfg = BaselineConfig()
 
     def build(method):
-        if method == "playbook":
+        if method in ("playbook", "playbook_compiled"):
             pb = build_playbook(pcfg, demos)
-            loss = PlaybookLoss(pb, pcfg.loss)
+            loss = PlaybookLoss(pb, pcfg.loss, compile=method == "playbook_compiled")
             return pb, loss, demos.window_buffer(pcfg.horizon, pcfg.batch_size).sample, (), match
         if method == "bc_pairs":
             b = make_baseline("bc", dataclasses.replace(bcfg, hidden=pcfg.model.hidden), demos, spec)
@@ -110,19 +114,22 @@ def main(argv=None) -> None:
             _profile(trainer, method + (" bf16" if autocast else ""))
         return method + (" bf16" if autocast else ""), params, ms
 
+    methods = list(cfg.methods)
+    if cfg.compile and "playbook" in methods:
+        methods.insert(methods.index("playbook") + 1, "playbook_compiled")
     busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
     try:
-        rows = [time_method(method, a) for method in cfg.methods for a in ((False, True) if cfg.autocast else (False,))]
+        rows = [time_method(method, a) for method in methods for a in ((False, True) if cfg.autocast else (False,))]
     finally:
         if busy is not None:
             busy.kill()
     bc_ms = next((ms for m, _, ms in rows if m == "bc"), None)
     pairs_ms = next((ms for m, _, ms in rows if m == "bc_pairs"), None)
-    print(f"{'method':13s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")
+    print(f"{'method':18s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")
     for method, params, ms in rows:
         ratio = f"{ms / bc_ms:6.1f}" if bc_ms else "     -"
         ratio_pairs = f"{ms / pairs_ms:10.2f}" if pairs_ms else "         -"
-        print(f"{method:13s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f}")
+        print(f"{method:18s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f}")
 
 
 def _profile(trainer: OfflineTrainer, name: str, steps: int = 10) -> None:

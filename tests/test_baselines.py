@@ -151,7 +151,9 @@ def test_run_folder_refuses_another_config(tmp_path):
     the flags that differ (threads included: they change results); --force removes what the change makes stale
     and records the new config."""
     from torchrl_playbook.config import PlaybookBCConfig, RunConfig, replace
+    from torchrl_playbook.io import config_differences
     from torchrl_playbook.pipeline import open_run, remove_stale_outputs
+    from torchrl_playbook.pipeline.run import NOT_RESULTS
 
     run_dir = tmp_path / "run"
 
@@ -167,6 +169,11 @@ def test_run_folder_refuses_another_config(tmp_path):
     assert not (run_dir / "config.json").exists()  # nothing recorded before the data loaded
     run({"playbook": {"model": {"horizon": 5}}}, record=True)  # so another config may still start here
     run({"playbook": {"model": {"horizon": 5}}}, progress=False)  # how a run is shown is not its config
+    run({"playbook": {"model": {"horizon": 5}}, "run": {"compile": True}})  # nor whether its loss is compiled
+    # at any depth (a benchmark records a recipe's config under its own key), and absent from older records
+    old, new = {"plan": {"run": {"threads": 1}}}, {"plan": {"run": {"threads": 1, "compile": True}}}
+    assert config_differences(old, new, NOT_RESULTS) == []
+    assert config_differences(old, {"plan": {"run": {"threads": 2}}}, NOT_RESULTS) == ["plan.run.threads"]
     with pytest.raises(ConfigMismatchError, match=r"\(--playbook.horizon: 5 -> 10\); start a new --run-dir"):
         run()
     with pytest.raises(ConfigMismatchError, match=r"--threads: None -> 1"):

@@ -246,3 +246,36 @@ def test_play_bc_takes_task_and_goal_by_name():
     plain = PlayBC(D, 6, num_tasks=2, hidden=16)
     fixed = plain.td_module(task=1)(TensorDict(observation=obs, batch_size=[5]))  # a selector for one task
     torch.testing.assert_close(fixed["play_logits"], plain(obs, task=task))
+
+
+def test_compiled_loss_equals_eager_and_falls_back():
+    """PlaybookLoss(compile=True) runs its NLL term under torch.compile (inductor, a real C++ build): the same
+    loss terms and gradients as the eager loss on the same batch, within float tolerance. A backend that fails
+    leaves the eager path running, with the failure kept."""
+    from torchrl_playbook.compiled import CompiledOrEager
+
+    batch = _batch()
+    eager_pb, compiled_pb = _playbook(), _playbook()
+    eager, compiled = PlaybookLoss(eager_pb), PlaybookLoss(compiled_pb, compile=True)
+    for loss in (eager, compiled):  # plays initialized from the batch, identically
+        torch.manual_seed(3)
+        loss(batch)
+    values = {}
+    for name, loss in (("eager", eager), ("compiled", compiled)):
+        torch.manual_seed(4)
+        out = loss(batch)
+        out["loss_nll"].backward()
+        values[name] = out
+    assert compiled._nll.failed is None
+    for term in ("loss_nll", "loss_codebook", "loss_commitment", "action_scale"):
+        torch.testing.assert_close(values["compiled"][term], values["eager"][term], rtol=1e-5, atol=1e-6)
+    for (name, p), q in zip(eager_pb.named_parameters(), compiled_pb.parameters()):
+        if p.grad is not None:
+            torch.testing.assert_close(q.grad, p.grad, rtol=1e-4, atol=1e-6, msg=name)
+
+    def broken(gm, example_inputs):
+        raise RuntimeError("no backend here")
+
+    fn = CompiledOrEager(lambda x: x * 2, backend=broken)
+    assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0)) and isinstance(fn.failed, Exception)
+    assert torch.equal(fn(torch.ones(2)), torch.full((2,), 2.0))  # eager from then on

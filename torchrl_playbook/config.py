@@ -174,6 +174,9 @@ class RunConfig:
     """torch CPU threads (default: torch's choice); set one per process when jobs share the cores"""
     progress: bool = True
     """progress bars on a terminal (periodic log lines otherwise)"""
+    compile: bool = False
+    """torch.compile the playbook loss's NLL term (eager if compiling fails); the same loss within float
+    tolerance, and on 2 CPU cores no faster (results/README.md#loss-speed)"""
 
     def __post_init__(self):
         run_checks(self)

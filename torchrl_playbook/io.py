@@ -74,9 +74,10 @@ def flatten(d: dict, prefix: str = "") -> dict:
 
 def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = ()) -> list[str]:
     """Dotted names of the fields where two (nested) configs differ, e.g. ``["playbook.steps"]``;
-    fields under a name in ``ignore`` (``"run"`` ignores ``run.*``) are left out."""
+    fields under a name in ``ignore`` are left out, at any depth (``"run"`` ignores ``run.*`` and ``plan.run.*``,
+    ``"run.force"`` both ``run.force`` and ``plan.run.force``)."""
     old, new = flatten(json.loads(json.dumps(old))), flatten(json.loads(json.dumps(new)))
-    skip = lambda k: any(k == i or k.startswith(i + ".") for i in ignore)  # noqa: E731
+    skip = lambda k: any(f".{i}." in f".{k}." for i in ignore)  # noqa: E731
     return sorted(k for k in set(old) | set(new) if not skip(k) and old.get(k, "<absent>") != new.get(k, "<absent>"))
 
 

@@ -25,6 +25,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_playbook.checks import check_range, positive, run_checks
+from torchrl_playbook.compiled import CompiledOrEager
 from torchrl_playbook.modules.encoders import gaussian_log_prob, kl_to_standard_normal
 from torchrl_playbook.modules.playbook import Playbook
 
@@ -63,6 +64,9 @@ class PlaybookLoss(LossModule):
     Args:
         playbook: the networks.
         config: the weights (:class:`PlaybookLossConfig`; its defaults when None).
+        compile: run the NLL term (primitives, MCP product, log-density: the largest) under ``torch.compile``,
+            eagerly if compiling fails (:class:`~torchrl_playbook.compiled.CompiledOrEager`). Same loss within
+            float tolerance; on 2 CPU cores it does not pay (``benchmarks/loss_speed.py --compile``).
         **overrides: fields of the config to replace, e.g. ``PlaybookLoss(pb, c3=0.0)`` (ablation beta).
             ``ib_negatives`` set to the batch size gives the paper's estimate; fewer cost less (the pair term
             is O(B K)).
@@ -87,7 +91,8 @@ class PlaybookLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, playbook: Playbook, config: Optional[PlaybookLossConfig] = None, **overrides):
+    def __init__(self, playbook: Playbook, config: Optional[PlaybookLossConfig] = None, compile: bool = False,
+                 **overrides):
         super().__init__()
         self.config = dataclasses.replace(config or PlaybookLossConfig(), **overrides)
         self.playbook = playbook
@@ -95,6 +100,7 @@ class PlaybookLoss(LossModule):
         c = self.config
         self.c1, self.c2, self.c3, self.c4 = c.c1, c.c2, c.c3, c.c4
         self.ib_beta, self.vae_beta, self.ib_negatives = c.ib_beta, c.vae_beta, c.ib_negatives
+        self._nll = CompiledOrEager(self._window_nll) if compile else self._window_nll
 
     @property
     def in_keys(self):
@@ -113,18 +119,19 @@ class PlaybookLoss(LossModule):
         return dict(obs=obs, w=w, w_st=w_st, index=index, play=play, z=z, z_loc=z_loc, z_scale=z_scale)
 
     def nll_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
-        actions = tensordict.get(self.tensor_keys.action)  # [B, H, A]
-        B, H = actions.shape[:2]
-        td = TensorDict(
-            observation=tensordict.get(self.tensor_keys.window_observation),
-            play_weights=enc["w_st"].unsqueeze(1).expand(B, H, -1),
-            batch_size=[B, H],
-        )
-        dist = self.actor.get_dist(td)
-        log_prob = dist.log_prob(actions)  # [B, H]
-        scale = td.get("scale", None)
+        nll, scale = self._nll(tensordict.get(self.tensor_keys.window_observation), enc["w_st"],
+                               tensordict.get(self.tensor_keys.action))
         meta = {"action_scale": scale.mean().detach()} if scale is not None else {}
-        return -log_prob.mean(), meta
+        return nll, meta
+
+    def _window_nll(self, window_observation: torch.Tensor, play_weights: torch.Tensor, actions: torch.Tensor
+                    ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """-log pi(a_{t:t+H} | s_{t:t+H}, play) averaged over the windows' steps, and the composite's scale."""
+        B, H = actions.shape[:2]  # [B, H, A]
+        td = TensorDict(observation=window_observation, play_weights=play_weights.unsqueeze(1).expand(B, H, -1),
+                        batch_size=[B, H])
+        log_prob = self.actor.get_dist(td).log_prob(actions)  # [B, H]
+        return -log_prob.mean(), td.get("scale", None)
 
     def vq_losses(self, enc: dict) -> tuple[torch.Tensor, torch.Tensor]:
         codebook = (enc["w"].detach() - enc["play"]).pow(2).sum(-1).mean()

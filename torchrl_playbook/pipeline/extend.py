@@ -52,7 +52,7 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
     # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
-    loss = PlaybookLoss(playbook, loss_cfg, **({} if finetune else dict(c3=0.0, c4=0.0)))
+    loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, **({} if finetune else dict(c3=0.0, c4=0.0)))
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
     trainer = OfflineTrainer(name, playbook, loss, torch.optim.Adam(params, cfg.lr), sampler.sample, cfg.steps,
                              checkpoint=path, logger=run.logger, progress=run.progress,

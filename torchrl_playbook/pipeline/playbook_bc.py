@@ -88,7 +88,7 @@ def train_playbook(cfg: PlaybookTrainConfig, demos: Demonstrations, run: Run,
     ``stop_at`` ends this call early at that step (the checkpoint is kept): training in several sittings.
     """
     pb = build_playbook(cfg, demos)
-    loss = PlaybookLoss(pb, cfg.loss)
+    loss = PlaybookLoss(pb, cfg.loss, compile=run.compile)
     rb = demos.window_buffer(cfg.horizon, cfg.batch_size)
 
     def reseed(step, batch, _):

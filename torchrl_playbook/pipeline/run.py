@@ -28,7 +28,8 @@ logger = logging.getLogger(__name__)
 
 # fields of a recipe's config that change how a run is shown or stored, never its results (the thread count does:
 # floating-point sums regroup with it); which selectors a planning run evaluates changes no stage of another
-NOT_RESULTS = ("run.run_dir", "run.force", "run.progress", "logger", "selectors")
+NOT_RESULTS = ("run.run_dir", "run.force", "run.progress", "run.compile", "logger", "selectors")
+"""config fields a run folder may resume under changed (``run.compile`` changes the losses by float rounding only)"""
 
 
 @dataclass
@@ -38,6 +39,8 @@ class Run:
     dir: Path
     logger: Optional[Logger] = None
     progress: bool = True
+    compile: bool = False
+    """torch.compile the playbook loss's NLL term (``RunConfig.compile``)"""
     timings: dict = field(default_factory=dict)
     config_record: Optional[dict] = None
     """the config to record in ``config.json`` by :meth:`record_config` (None: recorded already)"""
@@ -117,7 +120,7 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     run_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(seed)
     log = make_logger(logger_cfg, run_dir, name) if logger_cfg is not None else None
-    return Run(dir=run_dir, logger=log, progress=run.progress, config_record=pending)
+    return Run(dir=run_dir, logger=log, progress=run.progress, compile=run.compile, config_record=pending)
 
 
 def run_recipe(config_type, presets: Optional[dict], main: Callable, description: str,
