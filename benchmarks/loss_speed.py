@@ -8,7 +8,8 @@
 
 Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
 parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
-``--warmup`` untimed ones. Prints ms per step, the ratio to BC's, and the hours 10,000 steps would take.
+``--warmup`` untimed ones. Prints ms per step, the ratio to BC's, the hours 10,000 steps would take, and
+the warm-up's wall time (which holds ``--compile``'s compilation).
 
     python benchmarks/loss_speed.py --methods cql --threads 1 --warmup 300 --steps 50 [--no-flush-denormal]
 
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import torch
 import tyro
 
@@ -49,7 +51,9 @@ class LossSpeedConfig:
     """methods to time; bc_pairs is BC at the playbook's width (hidden) on as many (state, action) pairs per batch
     as the playbook's windows hold (batch size x H), the yardstick of the playbook's step"""
     steps: int = 30
-    """timed optimization steps per method"""
+    """timed optimization steps per method and round"""
+    rounds: int = 1
+    """rounds of timed steps, the methods interleaved; the median round is reported"""
     warmup: int = 5
     """untimed steps before them"""
     threads: Optional[int] = None
@@ -98,38 +102,50 @@ def main(argv=None) -> None:
           f"{pcfg.horizon} steps, baselines {bcfg.batch_size} transitions, bc_pairs "
           f"{pcfg.batch_size * pcfg.horizon}; {'one busy neighbour process' if cfg.neighbour else 'nothing beside'}")
 
-    def time_method(method, autocast=False):
+    def prepare(method, autocast=False):
+        """A trainer for ``method``, warmed up; returns (label, trainer, params, warm-up seconds)."""
         module, loss_fn, sample, hooks, params = build(method)
         if autocast:
             loss_fn = _autocast(loss_fn)
         opt = torch.optim.Adam([q for q in module.parameters() if q.requires_grad], 3e-4)
-        trainer = OfflineTrainer(method, module, loss_fn, opt, sample, cfg.warmup + cfg.steps, hooks=hooks,
+        trainer = OfflineTrainer(method, module, loss_fn, opt, sample, cfg.warmup, hooks=hooks,
                                  progress=False, log_every=10**9,
                                  flush_denormal=not cfg.no_flush_denormal)
-        trainer.run(stop_at=cfg.warmup)
         t = time.perf_counter()
         trainer.run()
-        ms = (time.perf_counter() - t) / cfg.steps * 1e3
-        if cfg.profile:
-            _profile(trainer, method + (" bf16" if autocast else ""))
-        return method + (" bf16" if autocast else ""), params, ms
+        return method + (" bf16" if autocast else ""), trainer, params, time.perf_counter() - t
+
+    def time_steps(trainer) -> float:
+        trainer.steps += cfg.steps
+        t = time.perf_counter()
+        trainer.run()
+        return (time.perf_counter() - t) / cfg.steps * 1e3
 
     methods = list(cfg.methods)
     if cfg.compile and "playbook" in methods:
         methods.insert(methods.index("playbook") + 1, "playbook_compiled")
     busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
     try:
-        rows = [time_method(method, a) for method in methods for a in ((False, True) if cfg.autocast else (False,))]
+        prepared = [prepare(m, a) for m in methods for a in ((False, True) if cfg.autocast else (False,))]
+        times = {label: [] for label, *_ in prepared}
+        for _ in range(cfg.rounds):  # interleaved, so a change in what else runs falls on every method alike
+            for label, trainer, *_ in prepared:
+                times[label].append(time_steps(trainer))
+        if cfg.profile:
+            for label, trainer, *_ in prepared:
+                _profile(trainer, label)
     finally:
         if busy is not None:
             busy.kill()
-    bc_ms = next((ms for m, _, ms in rows if m == "bc"), None)
-    pairs_ms = next((ms for m, _, ms in rows if m == "bc_pairs"), None)
-    print(f"{'method':18s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s}")
-    for method, params, ms in rows:
+    rows = [(label, params, float(np.median(times[label])), warmup_s) for label, _, params, warmup_s in prepared]
+    bc_ms = next((ms for m, _, ms, _ in rows if m == "bc"), None)
+    pairs_ms = next((ms for m, _, ms, _ in rows if m == "bc_pairs"), None)
+    print(f"{'method':18s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s} "
+          f"{'warm-up s':>10s}")
+    for method, params, ms, warmup_s in rows:
         ratio = f"{ms / bc_ms:6.1f}" if bc_ms else "     -"
         ratio_pairs = f"{ms / pairs_ms:10.2f}" if pairs_ms else "         -"
-        print(f"{method:18s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f}")
+        print(f"{method:18s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f} {warmup_s:10.1f}")
 
 
 def _profile(trainer: OfflineTrainer, name: str, steps: int = 10) -> None:
