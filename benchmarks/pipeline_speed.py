@@ -10,6 +10,11 @@
 * ``scaling``: a playbook update's time, the process's peak resident memory, and how far the updates (model,
   Adam state, activations) raise it above the loaded data, as N (plays) and M (primitives) double together,
   32/16 -> 256/128, each size in its own process.
+* ``presets``: the training wall time of ``recipes/maniskill_bc.py`` under ``--preset default`` and ``--preset
+  paper`` (Table 18's 3e5 steps), projected from the update times of each preset's playbook and play BC measured
+  here (the evaluation's episodes are not included).
+
+    python benchmarks/pipeline_speed.py --parts presets --threads 1
 """
 from __future__ import annotations
 
@@ -35,7 +40,7 @@ class PipelineSpeedConfig:
     """Which parts to measure and for how long."""
 
     parts: tuple[str, ...] = ("data", "acting", "scaling")
-    """data, acting, scaling"""
+    """data, acting, scaling, presets"""
     data: str = str(ROOT / "datasets" / "PushCube-v1.h5")
     """demonstration file"""
     max_episodes: int = 200
@@ -160,6 +165,43 @@ def scaling_part(cfg: PipelineSpeedConfig, argv: list[str]) -> None:
               f"{r['peak_mib']:7.0f} | {r['growth_mib']:6.0f}")
 
 
+def play_bc_ms(hidden: int, batch_size: int, num_plays: int, demos, steps: int) -> float:
+    """Milliseconds per play-BC update on ``batch_size`` of ``demos``' states, random play labels (the network
+    and loss of the recipe; the state-play buffer's sampling left out)."""
+    from tensordict import TensorDict
+
+    from torchrl_playbook.modules.policy import PlayBC
+    from torchrl_playbook.objectives import PlayBCLoss
+
+    bc = PlayBC(demos.obs_dim, num_plays, hidden=hidden)
+    loss = PlayBCLoss(bc.td_module())
+    opt = torch.optim.Adam(bc.parameters(), 3e-4)
+    states = demos.step_buffer(batch_size).sample().get("observation")
+    batch = TensorDict(observation=states, play_index=torch.randint(num_plays, (batch_size,)), batch_size=[batch_size])
+
+    def step():
+        opt.zero_grad()
+        sum(v for k, v in loss(batch).items() if k.startswith("loss_")).backward()
+        opt.step()
+
+    return _per_call_ms(step, steps)
+
+
+def presets_part(cfg: PipelineSpeedConfig) -> None:
+    from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig, replace
+
+    for name in ("default", "paper"):
+        c = replace(PlaybookBCConfig(), PLAYBOOK_BC_PRESETS[name])
+        demos = _demos(cfg, c.playbook)
+        pb_ms = update_ms(c.playbook, demos, cfg.steps)
+        bc_ms = play_bc_ms(c.play_bc.hidden, c.play_bc.batch_size, c.playbook.model.num_plays, demos, cfg.steps)
+        tasks = len(c.data.files)
+        pb_h, bc_h = c.playbook.steps * pb_ms / 3.6e6, tasks * c.play_bc.steps * bc_ms / 3.6e6
+        print(f"preset {name}: playbook {c.playbook.steps:,} updates x {pb_ms:.1f} ms = {pb_h:.2f} h; play BC "
+              f"{c.play_bc.steps:,} updates x {tasks} tasks x {bc_ms:.2f} ms = {bc_h:.2f} h; training "
+              f"{pb_h + bc_h:.2f} h (evaluation not included)")
+
+
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     child = None
@@ -173,15 +215,17 @@ def main(argv=None) -> None:
         print(json.dumps(scaling_one(child, cfg)))
         return
     print(f"torch threads {torch.get_num_threads()}")
-    unknown = set(cfg.parts) - {"data", "acting", "scaling"}
+    unknown = set(cfg.parts) - {"data", "acting", "scaling", "presets"}
     if unknown:
-        raise SystemExit(f"--parts: unknown {sorted(unknown)}; known: data, acting, scaling")
+        raise SystemExit(f"--parts: unknown {sorted(unknown)}; known: data, acting, scaling, presets")
     if "data" in cfg.parts:
         data_part(cfg)
     if "acting" in cfg.parts:
         acting_part(cfg)
     if "scaling" in cfg.parts:
         scaling_part(cfg, argv)
+    if "presets" in cfg.parts:
+        presets_part(cfg)
 
 
 if __name__ == "__main__":
