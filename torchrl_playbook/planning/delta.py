@@ -228,21 +228,22 @@ class Delta(nn.Module):
     (:class:`LatentCodec`) turns states into latents before they are discretized."""
 
     def __init__(self, discretizer: QuantileDiscretizer, num_plays: int, cfg: Optional[DeltaConfig] = None,
-                 codec: Optional[LatentCodec] = None):
+                 codec: Optional[LatentCodec] = None, *, allowed: Optional[torch.Tensor] = None):
+        """``allowed`` [stride, width]: the local ids each position of a transition takes (position ``d``'s ids
+        start at ``d * bins``). Default: the state's positions take a bin each, the last one a play."""
         super().__init__()
         cfg = cfg or DeltaConfig()
         self.cfg, self.discretizer, self.num_plays, self.codec = cfg, discretizer, num_plays, codec
         self.obs_dim = discretizer.inner.shape[0]
         self.state_dim = codec.state_dim if codec is not None else self.obs_dim
-        self.stride = self.obs_dim + 1  # tokens per transition
-        self.vocab = self.obs_dim * cfg.bins + num_plays
-        self.width = max(cfg.bins, num_plays)
+        if allowed is None:
+            allowed = torch.zeros(self.obs_dim + 1, max(cfg.bins, num_plays), dtype=torch.bool)
+            allowed[: self.obs_dim, : cfg.bins] = True
+            allowed[self.obs_dim, :num_plays] = True
+        self.stride, self.width = allowed.shape  # tokens per transition; the heads' local outputs
+        self.vocab = int(allowed.sum())
         self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg, self.stride, self.width)
-        # position d < D takes a bin of dimension d (ids d * bins + b), position D a play (ids D * bins + p); the
-        # heads' outputs are local: bin b or play p, masked past a position's own count
-        allowed = torch.zeros(self.stride, self.width, dtype=torch.bool)
-        allowed[: self.obs_dim, : cfg.bins] = True
-        allowed[self.obs_dim, :num_plays] = True
+        # the heads' outputs are local (bin b or play p) and masked past a position's own count
         self.register_buffer("allowed", allowed)
         self.register_buffer("offset", torch.arange(self.stride) * cfg.bins)  # local -> global id
 

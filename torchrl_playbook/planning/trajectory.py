@@ -22,7 +22,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from torchrl_playbook.checks import FieldError, positive, run_checks
-from torchrl_playbook.planning.delta import GPT, Delta, DeltaConfig, QuantileDiscretizer, reorder_cache
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache
 
 
 @dataclass
@@ -53,19 +53,12 @@ class TrajectoryModel(Delta):
 
     def __init__(self, discretizer: QuantileDiscretizer, action_discretizer: QuantileDiscretizer,
                  cfg: Optional[DeltaConfig] = None):
-        nn.Module.__init__(self)
         cfg = cfg or DeltaConfig()
         if action_discretizer.bins != cfg.bins or discretizer.bins != cfg.bins:
             raise ValueError(f"both discretizers need the config's {cfg.bins} bins")
-        self.cfg, self.discretizer, self.action_discretizer = cfg, discretizer, action_discretizer
-        self.num_plays, self.codec = 0, None
-        self.obs_dim = self.state_dim = discretizer.inner.shape[0]
-        self.action_dim = action_discretizer.inner.shape[0]
-        self.stride = self.obs_dim + self.action_dim
-        self.vocab, self.width = self.stride * cfg.bins, cfg.bins
-        self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg, self.stride, self.width)
-        self.register_buffer("allowed", torch.ones(self.stride, self.width, dtype=torch.bool))
-        self.register_buffer("offset", torch.arange(self.stride) * cfg.bins)
+        D, A = discretizer.inner.shape[0], action_discretizer.inner.shape[0]
+        super().__init__(discretizer, 0, cfg, allowed=torch.ones(D + A, cfg.bins, dtype=torch.bool))
+        self.action_discretizer, self.action_dim = action_discretizer, A
 
     @classmethod
     def fit(cls, states: torch.Tensor, actions: torch.Tensor, cfg: Optional[DeltaConfig] = None
