@@ -122,7 +122,10 @@ def main(argv=None) -> None:
         return (time.perf_counter() - t) / cfg.steps * 1e3
 
     methods = list(cfg.methods)
-    if cfg.compile and "playbook" in methods:
+    if cfg.compile:
+        if "playbook" not in methods or cfg.warmup < 1:
+            raise SystemExit("--compile times the playbook compiled beside it: include playbook in --methods, and "
+                             "--warmup >= 1 (the compilation happens there)")
         methods.insert(methods.index("playbook") + 1, "playbook_compiled")
     busy = subprocess.Popen([sys.executable, "-c", BUSY]) if cfg.neighbour else None
     try:
@@ -138,14 +141,15 @@ def main(argv=None) -> None:
         if busy is not None:
             busy.kill()
     rows = [(label, params, float(np.median(times[label])), warmup_s) for label, _, params, warmup_s in prepared]
+    # ratios to the fp32 yardsticks, also for the bf16 rows
     bc_ms = next((ms for m, _, ms, _ in rows if m == "bc"), None)
     pairs_ms = next((ms for m, _, ms, _ in rows if m == "bc_pairs"), None)
-    print(f"{'method':18s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s} "
+    print(f"{'method':22s} {'params':>9s} {'ms/step':>9s} {'x BC':>6s} {'x bc_pairs':>10s} {'h/10k steps':>12s} "
           f"{'warm-up s':>10s}")
     for method, params, ms, warmup_s in rows:
         ratio = f"{ms / bc_ms:6.1f}" if bc_ms else "     -"
         ratio_pairs = f"{ms / pairs_ms:10.2f}" if pairs_ms else "         -"
-        print(f"{method:18s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f} {warmup_s:10.1f}")
+        print(f"{method:22s} {params:9d} {ms:9.1f} {ratio} {ratio_pairs} {ms * 1e4 / 3.6e6:12.2f} {warmup_s:10.1f}")
 
 
 def _profile(trainer: OfflineTrainer, name: str, steps: int = 10) -> None:

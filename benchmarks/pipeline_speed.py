@@ -12,7 +12,8 @@
   32/16 -> 256/128, each size in its own process.
 * ``presets``: the training wall time of ``recipes/maniskill_bc.py`` under ``--preset default`` and ``--preset
   paper`` (Table 18's 3e5 steps), projected from the update times of each preset's playbook and play BC measured
-  here (the evaluation's episodes are not included).
+  here on ``--data``'s states (the recipe pads both default files to the larger state; the evaluation's episodes
+  are not included).
 
     python benchmarks/pipeline_speed.py --parts presets --threads 1
 """
@@ -190,12 +191,16 @@ def play_bc_ms(hidden: int, batch_size: int, num_plays: int, demos, steps: int) 
 def presets_part(cfg: PipelineSpeedConfig) -> None:
     from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig, replace
 
+    bc_times: dict[tuple, float] = {}  # one measurement per play-BC network and batch
     for name in ("default", "paper"):
         c = replace(PlaybookBCConfig(), PLAYBOOK_BC_PRESETS[name])
         demos = _demos(cfg, c.playbook)
         pb_ms = update_ms(c.playbook, demos, cfg.steps)
-        bc_ms = play_bc_ms(c.play_bc.hidden, c.play_bc.batch_size, c.playbook.model.num_plays, demos, cfg.steps)
-        tasks = len(c.data.files)
+        key = (c.play_bc.hidden, c.play_bc.batch_size, c.playbook.model.num_plays)
+        if key not in bc_times:
+            bc_times[key] = play_bc_ms(*key, demos, 10 * cfg.steps)
+        bc_ms = bc_times[key]
+        tasks = 1 if c.play_bc.task_conditioned else len(c.data.files)  # one selector per task, or one for all
         pb_h, bc_h = c.playbook.steps * pb_ms / 3.6e6, tasks * c.play_bc.steps * bc_ms / 3.6e6
         print(f"preset {name}: playbook {c.playbook.steps:,} updates x {pb_ms:.1f} ms = {pb_h:.2f} h; play BC "
               f"{c.play_bc.steps:,} updates x {tasks} tasks x {bc_ms:.2f} ms = {bc_h:.2f} h; training "

@@ -273,6 +273,16 @@ def test_compiled_loss_equals_eager_and_falls_back():
         if p.grad is not None:
             torch.testing.assert_close(q.grad, p.grad, rtol=1e-4, atol=1e-6, msg=name)
 
+    # a copy compiles its own loss: changing the copy's primitives changes its NLL, not the original's
+    import copy
+
+    clone = copy.deepcopy(compiled)
+    with torch.no_grad():
+        for p in clone.playbook.primitives.parameters():
+            p.mul_(0.5)
+    torch.manual_seed(4)
+    assert not torch.allclose(clone(batch)["loss_nll"], values["compiled"]["loss_nll"])
+
     def broken(gm, example_inputs):
         raise RuntimeError("no backend here")
 

@@ -19,9 +19,19 @@ class CompiledOrEager:
     """
 
     def __init__(self, fn: Callable, **compile_kwargs):
-        self.fn = fn
+        self.fn, self.compile_kwargs = fn, compile_kwargs
         self.compiled = torch.compile(fn, **compile_kwargs)
         self.failed: Exception | None = None
+
+    # the compiled function closes over ``fn`` as it was: a copy (deepcopy, pickle) compiles its own ``fn`` again
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["compiled"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.compiled = torch.compile(self.fn, **self.compile_kwargs)
 
     def __call__(self, *args, **kwargs):
         if self.failed is None:
