@@ -1,4 +1,6 @@
 """PlaybookLoss, play BC, conversion, the acting policy and checkpoints, on small real data."""
+import shutil
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -248,6 +250,7 @@ def test_play_bc_takes_task_and_goal_by_name():
     torch.testing.assert_close(fixed["play_logits"], plain(obs, task=task))
 
 
+@pytest.mark.skipif(not (shutil.which("c++") or shutil.which("g++")), reason="inductor builds C++: no compiler here")
 def test_compiled_loss_equals_eager_and_falls_back():
     """PlaybookLoss(compile=True) runs its NLL term under torch.compile (inductor, a real C++ build): the same
     loss terms and gradients as the eager loss on the same batch, within float tolerance. A backend that fails
