@@ -10,12 +10,15 @@ baselines (GCBC, GC-IQL, GC-CQL: TorchRL's ``BCLoss``, ``IQLLoss``, ``CQLLoss`` 
 goals, reward 1 at the goal) train on the same data with their parameters matched to the playbook's, as in
 Table 18, and run on the same scenarios (``OUT/scenarios``) with the same step budget. TT+IQL (``tt_iql``) plans
 raw actions with a trajectory transformer trained on the same data and scores them by GC-IQL's value (its own
-GC-IQL, trained as the ``gc_iql`` column's). Writes ``OUT/table2.md`` and ``OUT/table2.png``.
+GC-IQL, trained as the ``gc_iql`` column's). Writes ``OUT/table2.md`` and ``OUT/table2.png``: after training, over
+every finished cell of the folder (a call with ``--seeds 2 --methods gc_cql`` adds its cells to the table); with
+``--report-only``, over the ``--methods`` and ``--seeds`` given.
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -165,7 +168,16 @@ def main(argv=None) -> None:
 
         for seed in cfg.seeds:
             run_seed(cfg, seed, plan_main)
-    print(report(cfg))
+        print(folder_report(cfg))
+    else:
+        print(report(cfg))
+
+
+def folder_report(cfg: Table2Config) -> str:
+    """:func:`report` over every finished cell of ``OUT``: every method, every training seed with a run folder
+    (``runs/seed{k}`` or ``runs/seed{k}_{suffix}``), not only those of ``cfg``."""
+    seeds = {int(m.group(1)) for d in (Path(cfg.out) / "runs").glob("seed*") if (m := re.match(r"seed(\d+)", d.name))}
+    return report(dataclasses.replace(cfg, methods=tuple(LABELS), seeds=tuple(sorted(seeds))))
 
 
 if __name__ == "__main__":

@@ -120,3 +120,28 @@ def test_continual_table_on_the_play_table_reads_subtasks_and_the_joint_referenc
     assert rows[3] == "| step 1 (+press_button) | all so far | 0.50 ± 0.50 | — | *—* | 1.00 ± 0.00 | 1.50 ± 0.00 |"
     assert rows[4].startswith("| step 1 (+press_button) | the newest alone |")
     assert rows[5] == "| joint (all data at once) | one | 1.00 | — | — | 0.00 | — |"
+
+
+def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
+    """benchmarks/play_table.py: after a call that trains one method on one seed, the folder's Table 2 holds
+    every method and seed finished there, not only that call's (a GC-CQL seed does not replace the table)."""
+    from play_table import Table2Config, folder_report
+
+    from torchrl_playbook.config import PlanConfig, ScenarioConfig
+
+    def cell(run, method, k, length):
+        d = tmp_path / "runs" / run / "eval"
+        d.mkdir(parents=True, exist_ok=True)
+        rows = {f"at_least_{i}": length / k for i in range(1, k + 1)}
+        (d / f"{method}_k{k}.json").write_text(json.dumps(dict(rows, avg_length=length, scenarios=4, results=[])))
+
+    for seed, length in ((0, 1.0), (1, 0.5)):
+        cell(f"seed{seed}", "psi_greedy", 3, length)
+    cell("seed0_gc_cql", "gc_cql", 3, 0.2)
+    cell("seed3_gc_cql", "gc_cql", 3, 0.4)  # a seed outside the default three
+    cfg = Table2Config(out=str(tmp_path), seeds=(3,), methods=("gc_cql",),
+                       plan=PlanConfig(scenarios=ScenarioConfig(chains=(3,))))
+    rows = folder_report(cfg).splitlines()
+    assert rows[0] == "| k = 3 | Playbook (Psi-greedy) | GC-CQL |"
+    assert rows[-3] == "| average length | 0.750 ± 0.250 | 0.300 ± 0.100 |"
+    assert (tmp_path / "table2.md").read_text().startswith(rows[0])
