@@ -176,7 +176,7 @@ class RunConfig:
     """progress bars on a terminal (periodic log lines otherwise)"""
     compile: bool = False
     """torch.compile the playbook loss's NLL term (eager if compiling fails); the same loss within float
-    tolerance, and on 2 CPU cores no faster (results/README.md#loss-speed)"""
+    tolerance, a 14% faster step at one thread after about 34 s of compiling (results/README.md#loss-speed)"""
 
     def __post_init__(self):
         run_checks(self)

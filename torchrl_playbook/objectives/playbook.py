@@ -66,7 +66,7 @@ class PlaybookLoss(LossModule):
         config: the weights (:class:`PlaybookLossConfig`; its defaults when None).
         compile: run the NLL term (primitives, MCP product, log-density: the largest) under ``torch.compile``,
             eagerly if compiling fails (:class:`~torchrl_playbook.compiled.CompiledOrEager`). Same loss within
-            float tolerance; on 2 CPU cores it does not pay (``benchmarks/loss_speed.py --compile``).
+            float tolerance; measured by ``benchmarks/loss_speed.py --compile``.
         **overrides: fields of the config to replace, e.g. ``PlaybookLoss(pb, c3=0.0)`` (ablation beta).
             ``ib_negatives`` set to the batch size gives the paper's estimate; fewer cost less (the pair term
             is O(B K)).
