@@ -143,3 +143,70 @@ def test_primitives_are_independent():
     for layer in list(prims.hidden) + [prims.out]:
         g = layer.weight.grad.abs().sum(dim=(1, 2))
         assert g[1] > 0 and torch.all(g[[0, 2, 3]] == 0)
+
+
+def test_each_primitive_is_its_own_mlp_at_any_batch_shape():
+    """The head-major batched products equal, head by head, a plain MLP with that head's weights, for
+    states of shape [D], [B, D] and [B, H, D]."""
+    torch.manual_seed(6)
+    prims = Primitives(5, 2, num_primitives=3, hidden=8, depth=2).double()
+
+    def head(m, x):
+        h = x
+        for layer in prims.hidden:
+            h = torch.nn.functional.silu(h @ layer.weight[m] + layer.bias[m])
+        loc, raw = (h @ prims.out.weight[m] + prims.out.bias[m]).chunk(2, -1)
+        return loc, prims.min_scale + (prims.max_scale - prims.min_scale) * torch.sigmoid(raw)
+
+    for shape in [(5,), (4, 5), (2, 3, 5)]:
+        obs = torch.randn(shape, dtype=torch.float64)
+        loc, scale = prims(obs)
+        assert loc.shape == scale.shape == shape[:-1] + (3, 2)
+        for m in range(3):
+            want_loc, want_scale = head(m, obs)
+            torch.testing.assert_close(loc[..., m, :], want_loc)
+            torch.testing.assert_close(scale[..., m, :], want_scale)
+
+
+@pytest.mark.parametrize("composite", ["product", "mixture"])
+def test_bounded_actor_equals_torchrl_safe_projection(composite):
+    """With a Bounded spec the composite actor clamps its actions inside the distribution; every exploration
+    type gives exactly what TorchRL's safe=True projection of the unbounded actor gives, with bounds that bind."""
+    import dataclasses
+
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import IndependentNormal, ProbabilisticActor
+
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+
+    torch.manual_seed(7)
+    pb = Playbook(dataclasses.replace(PlaybookConfig(num_plays=4, num_primitives=3, hidden=16, primitive_hidden=8),
+                                      obs_dim=6, action_dim=2, composite=composite))
+    spec = Bounded(-0.05, 0.05, shape=(2,))
+    actor = pb.composite_actor(spec=spec)
+    td = TensorDict(observation=torch.randn(64, 6), play_weights=pb.plays.plays[torch.randint(4, (64,))],
+                    batch_size=[64])
+    if composite == "product":
+        reference = ProbabilisticActor(pb.composite_module(), in_keys=["loc", "scale"], spec=spec, safe=True,
+                                       distribution_class=IndependentNormal, out_keys=["action"])
+    else:
+        reference = ProbabilisticActor(pb.composite_module(), spec=spec, safe=True, out_keys=["action"],
+                                       in_keys={"weights": "play_weights", "prim_loc": "prim_loc",
+                                                "prim_scale": "prim_scale"},
+                                       distribution_class=MixtureOfPrimitives)
+    with torch.no_grad():
+        for kind in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM, ExplorationType.MODE,
+                     ExplorationType.MEAN):
+            with set_exploration_type(kind):
+                torch.manual_seed(0)
+                ours = actor(td.clone())["action"]
+                torch.manual_seed(0)
+                theirs = reference(td.clone())["action"]
+            assert torch.equal(ours, theirs), kind
+            assert (ours.abs() == 0.05).any() and (ours.abs() <= 0.05).all(), kind
+        unbounded = pb.composite_actor().get_dist(td)
+        bounded = actor.get_dist(td)
+        a = torch.zeros(64, 2)
+        torch.testing.assert_close(bounded.log_prob(a), unbounded.log_prob(a))

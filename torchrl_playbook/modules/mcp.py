@@ -14,6 +14,7 @@ from typing import Sequence
 
 import torch
 from torch import distributions as D
+from torchrl.modules import IndependentNormal
 
 
 def mcp_composite(weights: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, eps: float = 1e-8):
@@ -32,22 +33,63 @@ def mcp_composite(weights: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor,
     return comp_loc, total.rsqrt()
 
 
-class MixtureOfPrimitives(D.MixtureSameFamily):
+class _ClampedActions:
+    """Samples, mean, mode and deterministic action clamped into [low, high] (none if ``low`` is None): what
+    TorchRL's ``safe=True`` projection does to the action for a ``Bounded`` spec, without that hook's spec
+    checks at every call. ``log_prob`` and ``entropy`` are the unclamped density's."""
+
+    low: torch.Tensor | None = None
+    high: torch.Tensor | None = None
+
+    def _clamp(self, x: torch.Tensor) -> torch.Tensor:
+        return x if self.low is None else torch.clamp(x, self.low, self.high)
+
+    def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
+        return self._clamp(super().sample(sample_shape))
+
+    def rsample(self, sample_shape=torch.Size()) -> torch.Tensor:
+        return self._clamp(super().rsample(sample_shape))
+
+    @property
+    def mean(self) -> torch.Tensor:
+        return self._clamp(super().mean)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return self._clamp(super().mode)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        return self._clamp(super().deterministic_sample)
+
+
+class BoundedNormal(_ClampedActions, IndependentNormal):
+    """TorchRL's ``IndependentNormal`` (the MCP composite's distribution), actions clamped into [low, high]."""
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, low: torch.Tensor | None = None,
+                 high: torch.Tensor | None = None):
+        super().__init__(loc, scale)
+        self.low, self.high = low, high
+
+
+class MixtureOfPrimitives(_ClampedActions, D.MixtureSameFamily):
     """Gaussian mixture of the primitives, mixing probabilities from the play weights (ablation delta).
 
     Its deterministic action is the mean of the most probable component (a mixture's mean can fall between
-    modes, which is the failure the playbook avoids).
+    modes, which is the failure the playbook avoids). ``low``/``high`` clamp actions as :class:`BoundedNormal`.
     """
 
-    def __init__(self, weights: torch.Tensor, prim_loc: torch.Tensor, prim_scale: torch.Tensor):
+    def __init__(self, weights: torch.Tensor, prim_loc: torch.Tensor, prim_scale: torch.Tensor,
+                 low: torch.Tensor | None = None, high: torch.Tensor | None = None):
         probs = weights / weights.sum(-1, keepdim=True).clamp_min(1e-8)
         super().__init__(D.Categorical(probs=probs), D.Independent(D.Normal(prim_loc, prim_scale), 1))
+        self.low, self.high = low, high
 
     @property
     def deterministic_sample(self) -> torch.Tensor:
         k = self.mixture_distribution.probs.argmax(-1)  # [...]
         loc = self.component_distribution.base_dist.loc  # [..., M, A]
-        return loc.gather(-2, k[..., None, None].expand(*k.shape, 1, loc.shape[-1])).squeeze(-2)
+        return self._clamp(loc.gather(-2, k[..., None, None].expand(*k.shape, 1, loc.shape[-1])).squeeze(-2))
 
     @property
     def mode(self) -> torch.Tensor:

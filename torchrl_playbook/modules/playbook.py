@@ -17,12 +17,13 @@ import torch
 import tyro
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.modules import IndependentNormal, ProbabilisticActor
+from torchrl.data import Bounded
+from torchrl.modules import ProbabilisticActor
 
 from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.modules.encoders import LatentMapping, StateActionEmbedding, StateVAE
 from torchrl_playbook.modules.extend import extend as _extend
-from torchrl_playbook.modules.mcp import MixtureOfPrimitives, product_composite
+from torchrl_playbook.modules.mcp import BoundedNormal, MixtureOfPrimitives, product_composite
 from torchrl_playbook.modules.plays import PlaySet
 from torchrl_playbook.modules.primitives import Primitives
 
@@ -135,6 +136,18 @@ class _Product(nn.Module):
         return product_composite(play_weights, prim_loc, prim_scale, groups)
 
 
+class _Composite(nn.Module):
+    """The primitives and their MCP product in one call."""
+
+    def __init__(self, pb: "Playbook"):
+        super().__init__()
+        self.primitives, self.product = _Primitives(pb), _Product(pb)
+
+    def forward(self, observation, play_weights):
+        prim_loc, prim_scale = self.primitives(observation)
+        return (prim_loc, prim_scale) + self.product(play_weights, prim_loc, prim_scale)
+
+
 class Playbook(nn.Module):
     """All networks of a playbook, built from a :class:`PlaybookConfig`."""
 
@@ -168,20 +181,24 @@ class Playbook(nn.Module):
             out_keys=["play_raw", "play_index", "play_weights", "action_latent"],
         )
 
-    def composite_module(self) -> TensorDictSequential:
-        """``observation``, ``play_weights`` -> ``prim_loc``, ``prim_scale`` (and ``loc``, ``scale`` for MCP)."""
-        prims = TensorDictModule(_Primitives(self), in_keys=["observation"], out_keys=["prim_loc", "prim_scale"])
+    def composite_module(self) -> TensorDictModule:
+        """``observation``, ``play_weights`` -> ``prim_loc``, ``prim_scale`` (and ``loc``, ``scale`` for MCP).
+
+        One module, not a sequence of two: acting runs it at every env step, where each TensorDict hop costs
+        about as much as the primitives' products at batch 1.
+        """
         if self.config.composite == "mixture":
-            return TensorDictSequential(prims)
-        product = TensorDictModule(_Product(self), in_keys=["play_weights", "prim_loc", "prim_scale"],
-                                   out_keys=["loc", "scale"])
-        return TensorDictSequential(prims, product)
+            return TensorDictModule(_Primitives(self), in_keys=["observation"], out_keys=["prim_loc", "prim_scale"])
+        return TensorDictModule(_Composite(self), in_keys=["observation", "play_weights"],
+                                out_keys=["prim_loc", "prim_scale", "loc", "scale"])
 
     def composite_actor(self, spec=None, module: Optional[TensorDictModule] = None) -> ProbabilisticActor:
         """The composite policy pi(a | s, w) as a ``ProbabilisticActor``.
 
         Args:
-            spec: the env's action spec; samples are then projected into its bounds (``safe=True``).
+            spec: the env's action spec. A ``Bounded`` spec's bounds clamp the sampled and the deterministic
+                action inside the distribution (what ``safe=True`` would project them to, without that hook's
+                spec checks at every step); other specs are projected by ``safe=True``.
             module: what runs before the primitives (e.g. a play scheduler that writes ``play_weights``).
         """
         composite = self.composite_module()
@@ -191,10 +208,12 @@ class Playbook(nn.Module):
             in_keys = {"weights": "play_weights", "prim_loc": "prim_loc", "prim_scale": "prim_scale"}
             dist = MixtureOfPrimitives
         else:
-            in_keys, dist = ["loc", "scale"], IndependentNormal
+            in_keys, dist = ["loc", "scale"], BoundedNormal
+        bounded = isinstance(spec, Bounded)
+        kwargs = dict(low=spec.space.low, high=spec.space.high) if bounded else {}
         return ProbabilisticActor(
-            composite, in_keys=in_keys, distribution_class=dist, spec=spec, safe=spec is not None,
-            out_keys=["action"],
+            composite, in_keys=in_keys, distribution_class=dist, distribution_kwargs=kwargs, spec=spec,
+            safe=spec is not None and not bounded, out_keys=["action"],
         )
 
     def extend(self, new_plays: int, new_primitives: int = 0, *, freeze: bool = True,

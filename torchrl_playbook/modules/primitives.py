@@ -18,7 +18,11 @@ from torchrl_playbook.modules.encoders import InputBound, Restandardize
 
 
 class BatchedLinear(nn.Module):
-    """M independent linear layers (weights [M, in, out])."""
+    """M independent linear layers (weights [M, in, out]), computed head-major: [M, n, in] -> [M, n, out].
+
+    ``baddbmm`` / ``addmm`` rather than ``einsum``: the same products without einsum's per-call planning, which at
+    batch 1 (acting, one env) cost more than the products themselves (31 against 9 us per layer).
+    """
 
     def __init__(self, num: int, in_features: int, out_features: int):
         super().__init__()
@@ -27,12 +31,14 @@ class BatchedLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(num, out_features).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-primitive input [..., M, in] -> [..., M, out]."""
-        return torch.einsum("...mi,mio->...mo", x, self.weight) + self.bias
+        """Per-primitive input [M, n, in] -> [M, n, out]."""
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
     def forward_shared(self, x: torch.Tensor) -> torch.Tensor:
-        """One input for all primitives [..., in] -> [..., M, out]."""
-        return torch.einsum("...i,mio->...mo", x, self.weight) + self.bias
+        """One input for all primitives [n, in] -> [M, n, out] (one matrix product over every head at once)."""
+        M, i, o = self.weight.shape
+        out = torch.addmm(self.bias.reshape(M * o), x, self.weight.transpose(0, 1).reshape(i, M * o))
+        return out.view(x.shape[0], M, o).transpose(0, 1)
 
 
 class Primitives(InputBound):
@@ -68,10 +74,12 @@ class Primitives(InputBound):
             observation = self.restandardize(observation)
         if self.input_clip is not None:
             observation = observation.clamp(-self.input_clip, self.input_clip)
-        h = F.silu(self.hidden[0].forward_shared(observation))  # [..., M, hidden]
+        lead = observation.shape[:-1]
+        h = F.silu(self.hidden[0].forward_shared(observation.reshape(-1, observation.shape[-1])))  # [M, n, hidden]
         for layer in self.hidden[1:]:
             h = F.silu(layer(h))
-        loc, raw_scale = self.out(h).chunk(2, -1)  # [..., M, A] each
+        out = self.out(h).transpose(0, 1)  # [n, M, 2A]
+        loc, raw_scale = out.reshape(*lead, *out.shape[1:]).chunk(2, -1)  # [..., M, A] each
         scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(raw_scale)
         return loc, scale
 
