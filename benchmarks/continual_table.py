@@ -28,6 +28,7 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import cli
+from torchrl_playbook.planning.scenarios import mean_std
 
 
 @dataclass
@@ -75,12 +76,6 @@ def step_rows(runs: list[Path], metric: str) -> dict[int, dict[str, list[float]]
     return rows
 
 
-def _cell(values: list[float] | None) -> str:
-    if not values:
-        return "—"
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
-
-
 def play_table_report(cfg: Table3Config) -> str:
     """Table 3 on PlayTable-v1 (:func:`~torchrl_playbook.planning.continual_chain_table`) from the runs'
     ``eval/step{i}_{planner}_k{k}.json`` and the joint runs' ``eval/mcts_k{k}.json``."""
@@ -118,7 +113,7 @@ def report(cfg: Table3Config) -> str:
             name = "init" if step == 0 else f"step {step} (+{tasks[step]}), {label}"
             if step == 0 and label != "extended":
                 continue  # one base for both: the extension's first row
-            lines.append(f"| {name} | " + " | ".join(_cell(cells.get(t)) for t in tasks) + " |")
+            lines.append(f"| {name} | " + " | ".join(mean_std(cells.get(t) or []) for t in tasks) + " |")
             series.setdefault(label, {})[step] = cells
     joint = {}
     for run in cfg.joint:
@@ -127,7 +122,7 @@ def report(cfg: Table3Config) -> str:
             if f.exists():
                 joint.setdefault(t, []).append(json.loads(f.read_text())[cfg.metric])
     if joint:
-        lines.append("| joint (all at once) | " + " | ".join(_cell(joint.get(t)) for t in tasks) + " |")
+        lines.append("| joint (all at once) | " + " | ".join(mean_std(joint.get(t) or []) for t in tasks) + " |")
     counts = f"runs: extension {len(ext)}, fine-tuning {len(cfg.finetune)}, joint {len(cfg.joint)}"
     table = "\n".join(lines) + f"\n\n{cfg.metric}; mean ± std over runs ({counts})"
     out = Path(cfg.out)

@@ -229,7 +229,7 @@ def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
         cells = []
         for m in methods:
             v = [s[key] for s in summaries[m]]
-            cells.append(f"{np.mean(v):.3f} ± {np.std(v):.3f}" if len(v) > 1 else f"{v[0]:.3f}" if v else "-")
+            cells.append(mean_std(v, 3, "-"))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     n = sorted({s["scenarios"] for m in methods for s in summaries[m]})
     seeds = {m: len(summaries[m]) for m in methods}
@@ -241,8 +241,14 @@ def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
     return "\n".join(lines)
 
 
-def _mean_std(values: list[float]) -> str:
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+def mean_std(values: Sequence[float], digits: int = 2, missing: str = "—") -> str:
+    """A table cell: "mean ± std" over several values (population std, as every table here), the value alone
+    for one, ``missing`` for none."""
+    if not len(values):
+        return missing
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
 
 def continual_chain_table(steps: Sequence[str], runs: Sequence[dict], joint: Sequence[dict] = ()) -> str:
@@ -295,7 +301,7 @@ def continual_chain_table(steps: Sequence[str], runs: Sequence[dict], joint: Seq
             learned = learned_by[step]
         for c in cols:
             v = cells.get((step, name, c))
-            text = _mean_std(v) if v else "—"
+            text = mean_std(v)
             row.append(f"*{text}*" if c in SUBTASKS and c not in learned else text)
         lines.append("| " + " | ".join(row) + " |")
     n = sorted({s["scenarios"] for run in runs for s in run.values() if "scenarios" in s})
