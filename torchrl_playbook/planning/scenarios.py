@@ -301,7 +301,7 @@ def continual_chain_table(steps: Sequence[str], runs: Sequence[dict], joint: Seq
             learned = learned_by[step]
         for c in cols:
             v = cells.get((step, name, c))
-            text = mean_std(v)
+            text = mean_std(v or [])
             row.append(f"*{text}*" if c in SUBTASKS and c not in learned else text)
         lines.append("| " + " | ".join(row) + " |")
     n = sorted({s["scenarios"] for run in runs for s in run.values() if "scenarios" in s})
