@@ -184,7 +184,8 @@ def test_bounded_actor_equals_torchrl_safe_projection(composite):
     torch.manual_seed(7)
     pb = Playbook(dataclasses.replace(PlaybookConfig(num_plays=4, num_primitives=3, hidden=16, primitive_hidden=8),
                                       obs_dim=6, action_dim=2, composite=composite))
-    spec = Bounded(-0.05, 0.05, shape=(2,))
+    # a batched env's spec: per-env, per-dimension bounds
+    spec = Bounded(torch.tensor([-0.05, -0.2]).expand(64, 2), torch.tensor([0.05, 0.1]).expand(64, 2), shape=(64, 2))
     actor = pb.composite_actor(spec=spec)
     td = TensorDict(observation=torch.randn(64, 6), play_weights=pb.plays.plays[torch.randint(4, (64,))],
                     batch_size=[64])
@@ -205,8 +206,10 @@ def test_bounded_actor_equals_torchrl_safe_projection(composite):
                 torch.manual_seed(0)
                 theirs = reference(td.clone())["action"]
             assert torch.equal(ours, theirs), kind
-            assert (ours.abs() == 0.05).any() and (ours.abs() <= 0.05).all(), kind
+            assert (ours == spec.space.low).any() and (ours == spec.space.high).any(), kind
+            assert ((ours >= spec.space.low) & (ours <= spec.space.high)).all(), kind
         unbounded = pb.composite_actor().get_dist(td)
         bounded = actor.get_dist(td)
         a = torch.zeros(64, 2)
         torch.testing.assert_close(bounded.log_prob(a), unbounded.log_prob(a))
+        torch.testing.assert_close(bounded.variance, unbounded.variance)

@@ -36,13 +36,18 @@ def mcp_composite(weights: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor,
 class _ClampedActions:
     """Samples, mean, mode and deterministic action clamped into [low, high] (none if ``low`` is None): what
     TorchRL's ``safe=True`` projection does to the action for a ``Bounded`` spec, without that hook's spec
-    checks at every call. ``log_prob`` and ``entropy`` are the unclamped density's."""
+    checks at every call. ``log_prob`` and ``entropy`` are the unclamped density's; an actor with
+    ``return_log_prob=True`` therefore reports the density at the clamped action (``safe=True`` reported it at
+    the sample before projecting it)."""
 
     low: torch.Tensor | None = None
     high: torch.Tensor | None = None
 
     def _clamp(self, x: torch.Tensor) -> torch.Tensor:
-        return x if self.low is None else torch.clamp(x, self.low, self.high)
+        if self.low is None:
+            return x
+        # the bounds follow the action's device, as the spec's projection does (a policy moved after it was built)
+        return torch.clamp(x, self.low.to(x.device), self.high.to(x.device))
 
     def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
         return self._clamp(super().sample(sample_shape))
@@ -94,6 +99,14 @@ class MixtureOfPrimitives(_ClampedActions, D.MixtureSameFamily):
     @property
     def mode(self) -> torch.Tensor:
         return self.deterministic_sample
+
+    @property
+    def variance(self) -> torch.Tensor:
+        # MixtureSameFamily's own reads self.mean, clamped here: the law of total variance on the unclamped mean
+        probs = self.mixture_distribution.probs[..., None]  # [..., M, 1]
+        loc, var = self.component_distribution.mean, self.component_distribution.variance  # [..., M, A]
+        mean = (probs * loc).sum(-2, keepdim=True)
+        return (probs * (var + (loc - mean).pow(2))).sum(-2)
 
 
 def product_composite(play_weights: torch.Tensor, prim_loc: torch.Tensor, prim_scale: torch.Tensor,
