@@ -128,11 +128,14 @@ def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:
     return out
 
 
-def report(cfg: Table2Config) -> str:
+def report(cfg: Table2Config, scenarios: int | None = None) -> str:
+    """Table 2 of ``cfg``'s methods and seeds (``OUT/table2.md``, ``.png``); with ``scenarios``, only the cells
+    evaluated on that many scenarios (one condition per table)."""
     out = Path(cfg.out)
     tables, bars = [], {}
     for k in cfg.plan.scenarios.chains:
-        cols = {LABELS[m]: v for m in cfg.methods if (v := _summaries(cfg, m, k))}
+        cols = {LABELS[m]: v for m in cfg.methods
+                if (v := [s for s in _summaries(cfg, m, k) if scenarios is None or s["scenarios"] == scenarios])}
         if cols:
             tables.append(chain_table(cols, k))
             bars[k] = {name: [s["avg_length"] for s in v] for name, v in cols.items()}
@@ -140,6 +143,8 @@ def report(cfg: Table2Config) -> str:
     out.mkdir(parents=True, exist_ok=True)
     suffix = f"_first{cfg.first}" if cfg.first else ""
     (out / f"table2{suffix}.md").write_text(table + "\n")
+    if not bars:
+        return table
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -174,10 +179,14 @@ def main(argv=None) -> None:
 
 
 def folder_report(cfg: Table2Config) -> str:
-    """:func:`report` over every finished cell of ``OUT``: every method, every training seed with a run folder
-    (``runs/seed{k}`` or ``runs/seed{k}_{suffix}``), not only those of ``cfg``."""
+    """:func:`report` over every finished cell of ``OUT`` on the folder's full number of scenarios (the largest
+    any cell has): every method, every training seed with a run folder (``runs/seed{k}`` or
+    ``runs/seed{k}_{suffix}``), not only those of ``cfg``. Cells on fewer scenarios (e.g. TT+IQL's first 20) stay
+    out, so one table holds one condition: ``--report-only --first N`` tables them."""
     seeds = {int(m.group(1)) for d in (Path(cfg.out) / "runs").glob("seed*") if (m := re.match(r"seed(\d+)", d.name))}
-    return report(dataclasses.replace(cfg, methods=tuple(LABELS), seeds=tuple(sorted(seeds))))
+    cfg = dataclasses.replace(cfg, methods=tuple(LABELS), seeds=tuple(sorted(seeds)), first=None)
+    counts = [s["scenarios"] for m in cfg.methods for k in cfg.plan.scenarios.chains for s in _summaries(cfg, m, k)]
+    return report(cfg, scenarios=max(counts, default=None))
 
 
 if __name__ == "__main__":

@@ -129,18 +129,21 @@ def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
 
     from torchrl_playbook.config import PlanConfig, ScenarioConfig
 
-    def cell(run, method, k, length):
+    def cell(run, method, k, length, scenarios=4):
         d = tmp_path / "runs" / run / "eval"
         d.mkdir(parents=True, exist_ok=True)
         rows = {f"at_least_{i}": length / k for i in range(1, k + 1)}
-        (d / f"{method}_k{k}.json").write_text(json.dumps(dict(rows, avg_length=length, scenarios=4, results=[])))
+        (d / f"{method}_k{k}.json").write_text(json.dumps(dict(rows, avg_length=length, scenarios=scenarios,
+                                                               results=[])))
 
     for seed, length in ((0, 1.0), (1, 0.5)):
         cell(f"seed{seed}", "psi_greedy", 3, length)
     cell("seed0_gc_cql", "gc_cql", 3, 0.2)
     cell("seed3_gc_cql", "gc_cql", 3, 0.4)  # a seed outside the default three
-    cfg = Table2Config(out=str(tmp_path), seeds=(3,), methods=("gc_cql",),
-                       plan=PlanConfig(scenarios=ScenarioConfig(chains=(3,))))
+    cell("seed0_tt_iql", "tt_iql", 3, 0.9, scenarios=2)  # on fewer scenarios: another condition, not this table
+    # the call that just finished evaluated 2 scenarios: the folder's table is still the full condition's
+    cfg = Table2Config(out=str(tmp_path), seeds=(0,), methods=("tt_iql",),
+                       plan=PlanConfig(scenarios=ScenarioConfig(chains=(3,), scenarios=2)))
     rows = folder_report(cfg).splitlines()
     assert rows[0] == "| k = 3 | Playbook (Psi-greedy) | GC-CQL |"
     assert rows[-3] == "| average length | 0.750 ± 0.250 | 0.300 ± 0.100 |"
