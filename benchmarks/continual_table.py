@@ -113,7 +113,7 @@ def report(cfg: Table3Config) -> str:
             name = "init" if step == 0 else f"step {step} (+{tasks[step]}), {label}"
             if step == 0 and label != "extended":
                 continue  # one base for both: the extension's first row
-            lines.append(f"| {name} | " + " | ".join(mean_std(cells.get(t) or []) for t in tasks) + " |")
+            lines.append(f"| {name} | " + " | ".join(mean_std(cells.get(t)) for t in tasks) + " |")
             series.setdefault(label, {})[step] = cells
     joint = {}
     for run in cfg.joint:
@@ -122,7 +122,7 @@ def report(cfg: Table3Config) -> str:
             if f.exists():
                 joint.setdefault(t, []).append(json.loads(f.read_text())[cfg.metric])
     if joint:
-        lines.append("| joint (all at once) | " + " | ".join(mean_std(joint.get(t) or []) for t in tasks) + " |")
+        lines.append("| joint (all at once) | " + " | ".join(mean_std(joint.get(t)) for t in tasks) + " |")
     counts = f"runs: extension {len(ext)}, fine-tuning {len(cfg.finetune)}, joint {len(cfg.joint)}"
     table = "\n".join(lines) + f"\n\n{cfg.metric}; mean ± std over runs ({counts})"
     out = Path(cfg.out)

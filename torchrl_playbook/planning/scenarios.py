@@ -241,10 +241,10 @@ def chain_table(summaries: dict[str, list[dict]], k: int) -> str:
     return "\n".join(lines)
 
 
-def mean_std(values: Sequence[float], digits: int = 2, missing: str = "—") -> str:
+def mean_std(values: Optional[Sequence[float]], digits: int = 2, missing: str = "—") -> str:
     """A table cell: "mean ± std" over several values (population std, as every table here), the value alone
-    for one, ``missing`` for none."""
-    if not len(values):
+    for one, ``missing`` for none (or None)."""
+    if values is None or len(values) == 0:
         return missing
     if len(values) == 1:
         return f"{values[0]:.{digits}f}"
@@ -301,7 +301,7 @@ def continual_chain_table(steps: Sequence[str], runs: Sequence[dict], joint: Seq
             learned = learned_by[step]
         for c in cols:
             v = cells.get((step, name, c))
-            text = mean_std(v or [])
+            text = mean_std(v)
             row.append(f"*{text}*" if c in SUBTASKS and c not in learned else text)
         lines.append("| " + " | ".join(row) + " |")
     n = sorted({s["scenarios"] for run in runs for s in run.values() if "scenarios" in s})
