@@ -6,7 +6,8 @@
 * ``data``: H-step windows sampled per second from the on-disk demonstration buffer (``window_buffer``), against
   the windows a playbook update consumes per second (batch size / step time), both in this process.
 * ``acting``: per env step, the Playbook+BC policy's forward against ``PushCube-v1``'s CPU env step (a rollout
-  of ``--acting-steps`` steps, each timed apart).
+  of ``--acting-steps`` steps, each timed apart); then the same computation fused into one plain function, the
+  floor that removing module overhead could reach.
 * ``scaling``: a playbook update's time, the process's peak resident memory, and how far the updates (model,
   Adam state, activations) raise it above the loaded data, as N (plays) and M (primitives) double together,
   32/16 -> 256/128, each size in its own process.
@@ -101,26 +102,16 @@ def data_part(cfg: PipelineSpeedConfig) -> None:
           f"than training consumes (its share of an update: {sample_ms / step_ms:.1%})")
 
 
-def acting_part(cfg: PipelineSpeedConfig) -> None:
-    from torchrl.envs import TransformedEnv
+def _rollout(env, act, steps: int) -> tuple[float, float]:
+    """Seconds spent in ``act`` and in ``env.step`` over ``steps`` env steps (after 3 untimed ones)."""
     from torchrl.envs.utils import step_mdp
 
-    from torchrl_playbook.envs import ManiSkillEnv
-    from torchrl_playbook.modules import Playbook, PlaybookConfig
-    from torchrl_playbook.modules.policy import PlayBC
-    from torchrl_playbook.pipeline import playbook_bc_policy
-
-    base = ManiSkillEnv("PushCube-v1")
-    pb = Playbook(dataclasses.replace(PlaybookConfig(), obs_dim=base.obs_dim, action_dim=7)).eval()
-    bc = PlayBC(base.obs_dim, pb.plays.num_plays, normalizer=pb.normalizer).eval()
-    policy = playbook_bc_policy(pb, bc, 0, base.action_spec)
-    env = TransformedEnv(base, policy.make_tensordict_primer())
     td = env.reset()
     policy_s = env_s = 0.0
     with torch.no_grad():
-        for t in range(cfg.acting_steps + 3):
+        for t in range(steps + 3):
             t0 = time.perf_counter()
-            td = policy(td)
+            td = act(td)
             t1 = time.perf_counter()
             td = env.step(td)
             t2 = time.perf_counter()
@@ -129,10 +120,50 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
                 td = env.reset()
             if t >= 3:
                 policy_s, env_s = policy_s + t1 - t0, env_s + t2 - t1
-    env.close()
+    return policy_s, env_s
+
+
+def acting_part(cfg: PipelineSpeedConfig) -> None:
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_playbook.envs import ManiSkillEnv
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.modules.mcp import product_composite
+    from torchrl_playbook.modules.policy import PlayBC
+    from torchrl_playbook.pipeline import playbook_bc_policy
+
+    base = ManiSkillEnv("PushCube-v1")
+    pb = Playbook(dataclasses.replace(PlaybookConfig(), obs_dim=base.obs_dim, action_dim=7)).eval()
+    bc = PlayBC(base.obs_dim, pb.plays.num_plays, normalizer=pb.normalizer).eval()
+    policy = playbook_bc_policy(pb, bc, 0, base.action_spec)
+    env = TransformedEnv(base, policy.make_tensordict_primer())
+    low, high = base.action_spec.space.low, base.action_spec.space.high
+
+    def fused(td):
+        """The actor's deterministic computation as one plain function: no modules, no distribution (a floor
+        for what removing overhead could reach, not an API)."""
+        obs = td.get("observation")
+        shape = obs.shape[:-1]
+        index, left = td.get("play_index").reshape(shape), td.get("play_steps_left").reshape(shape)
+        new = left <= 0
+        if new.any():
+            chosen = bc(obs).argmax(-1)
+            index, left = torch.where(new, chosen, index), torch.where(new, torch.full_like(left, pb.horizon), left)
+        weights = pb.plays.weights_from_index(index)
+        loc, scale = product_composite(weights, *pb.primitives(pb.normalizer(obs)), pb.primitives.group_sizes)
+        td.set("play_index", index), td.set("play_weights", weights), td.set("loc", loc), td.set("scale", scale)
+        td.set("action", loc.clamp(low, high))
+        td.set(("next", "play_index"), index), td.set(("next", "play_steps_left"), (left - 1).unsqueeze(-1))
+        return td
+
     n = cfg.acting_steps
+    policy_s, env_s = _rollout(env, policy, n)
     print(f"acting: policy forward {policy_s / n * 1e3:.2f} ms per env step (a new play every H steps), env step "
           f"{env_s / n * 1e3:.2f} ms: the policy costs {policy_s / env_s:.1%} of the env step")
+    policy_s, env_s = _rollout(env, fused, n)
+    print(f"acting, the same computation fused into one plain function: {policy_s / n * 1e3:.2f} ms per env step, "
+          f"env step {env_s / n * 1e3:.2f} ms: {policy_s / env_s:.1%} of the env step")
+    env.close()
 
 
 def scaling_one(size: str, cfg: PipelineSpeedConfig) -> dict:
