@@ -219,3 +219,24 @@ def test_chunked_drop_short_storage_length_and_samplers(tmp_path, monkeypatch):
             assert torch.equal(s["observation"][j], obs[r]) and torch.equal(s["action"][j], data["action"][r])
             seen.add(r)
     assert seen == set(range(demos.num_steps))
+
+
+def test_second_conversion_into_the_same_folder_leaves_the_first_intact(tmp_path):
+    """Converting into a folder that holds an earlier, smaller conversion writes files of the new size (no warning
+    of a grown file) and does not rewrite the earlier storage's rows under it (its files were mapped, not shared)."""
+    import warnings
+
+    paths, raw = _files(tmp_path)
+    one = load_demonstrations(paths[:1], min_length=H, scratch_dir=tmp_path / "one")
+    both = load_demonstrations(paths, min_length=H, scratch_dir=tmp_path / "both")
+    first = convert(_playbook(one), one, scratch_dir=tmp_path / "sp")
+    before = first.storage[: first.num_windows].clone()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        second = convert(_playbook(both), both, scratch_dir=tmp_path / "sp")
+    assert second.num_windows > first.num_windows
+    after = first.storage[: first.num_windows]
+    for key in before.keys(True, True):
+        assert torch.equal(after[key], before[key]), key
+    # the second conversion is whole: its task-1 windows (rows past the first storage's length) are there
+    assert second.storage[: second.num_windows]["task"].tolist() == [0] * 7 + [1] * 5

@@ -39,6 +39,22 @@ logger = logging.getLogger(__name__)
 _CHUNK_STEPS = 16384
 
 
+def scratch_folder(scratch_dir: Optional[str | os.PathLike], prefix: str) -> Path:
+    """The folder a storage is written into anew: a new temporary one, or ``scratch_dir`` rid of the memory-mapped
+    files (``*.memmap``) an earlier storage left there, and nothing else.
+
+    Rewriting those files in place would be seen through every memory map still open on them (an earlier
+    conversion of the same run, say), and TensorDict refuses to grow one for a larger storage from its 0.17 on.
+    Unlinked, they stay readable by whoever has them mapped, and the new storage gets files of its own size.
+    """
+    if not scratch_dir:
+        return Path(tempfile.mkdtemp(prefix=prefix))
+    folder = Path(scratch_dir)
+    for old in folder.rglob("*.memmap"):
+        old.unlink()
+    return folder
+
+
 class _RunningMoments:
     """Streaming mean / std in float64 (sums of x and x^2 over chunks)."""
 
@@ -197,7 +213,8 @@ def load_demonstrations(
         obs_pad_to: zero-pad observations to this size (default: the largest in the files).
         action_dim: expected action dimension (e.g. ``env.action_dim``); a mismatch is an error.
         min_length: shortest acceptable episode (use the window H); shorter ones raise unless ``drop_short``.
-        scratch_dir: folder of the memory-mapped storage (default: a new temporary folder).
+        scratch_dir: folder of the memory-mapped storage (default: a new temporary folder); the ``*.memmap`` files
+            of an earlier storage there are replaced (:func:`scratch_folder`).
         max_episodes_per_file: read at most this many episodes of each file.
         require_metadata: every file must have its JSON, checked by
             :func:`~torchrl_playbook.data.trajectories.check_metadata` against ``control_mode``, ``obs_mode`` and
@@ -230,8 +247,7 @@ def load_demonstrations(
     if obs_dim < raw_obs_dim:
         raise ValueError(f"obs_pad_to={obs_pad_to} is smaller than the largest observation ({raw_obs_dim})")
     capacity = sum(s[1] for s in shapes)  # an upper bound; rows past num_steps are never sampled
-    scratch_dir = Path(scratch_dir) if scratch_dir is not None else Path(tempfile.mkdtemp(prefix="playbook_demos_"))
-    storage = LazyMemmapStorage(capacity, scratch_dir=scratch_dir, existsok=True)
+    storage = LazyMemmapStorage(capacity, scratch_dir=scratch_folder(scratch_dir, "playbook_demos_"), existsok=True)
 
     obs_m, act_m = _RunningMoments(obs_dim), _RunningMoments(next(iter(act_dims)))
     cursor, episode, lengths = 0, 0, []

@@ -10,16 +10,14 @@ state-play sequences from it with a ``SliceSampler`` on ``episode`` (non-overlap
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
 
-from torchrl_playbook.data.buffer import Demonstrations
+from torchrl_playbook.data.buffer import Demonstrations, scratch_folder
 
 
 @dataclass
@@ -86,8 +84,7 @@ def convert(playbook, demos: Demonstrations, *, scratch_dir: Optional[str | os.P
     rows, episode, step = torch.cat(rows), torch.cat(episode), torch.cat(step)
     last = torch.ones_like(rows, dtype=torch.bool)
     last[:-1] = episode[1:] != episode[:-1]
-    scratch_dir = Path(scratch_dir) if scratch_dir else Path(tempfile.mkdtemp(prefix="playbook_stateplay_"))
-    storage = LazyMemmapStorage(len(rows), scratch_dir=scratch_dir, existsok=True)
+    storage = LazyMemmapStorage(len(rows), scratch_dir=scratch_folder(scratch_dir, "playbook_stateplay_"), existsok=True)
     was_training = playbook.training
     playbook.eval()
     embed = playbook.embedding_module()
