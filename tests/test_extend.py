@@ -184,39 +184,6 @@ def test_embedding_unchanged_on_old_dimensions():
     assert torch.equal(w1[:, 4:], torch.full((64, 2), 0.5))
 
 
-
-def test_old_offset_starts_the_growth_off_the_old_primitives():
-    """With ``old_offset`` the new plays start at sigmoid(offset) on the old primitives and w there at
-    sigmoid(frozen logit + offset), so a new-task window is matched to a new play; the old plays' composites and
-    the new dimensions of w are those of the plain extension."""
-    pb, plain = _trained().eval(), _trained().eval()
-    batch = _batch(seed=3)
-    obs = torch.rand(50, D, generator=torch.Generator().manual_seed(7))
-    w0, *_ = pb.embedding(batch["observation"], batch["action"])
-    loc0, scale0, _, _ = _old_play_composites(pb, 6, obs)
-    torch.manual_seed(1)
-    extend(pb, 3, 2, old_offset=-4.0)
-    torch.manual_seed(1)
-    extend(plain, 3, 2)
-    offset = torch.tensor(-4.0)
-    plays = pb.plays.plays.detach()
-    torch.testing.assert_close(plays[6:, :4], torch.sigmoid(offset).expand(3, 4))
-    assert torch.equal(plays[6:, 4:], plain.plays.plays.detach()[6:, 4:])
-    w1, *_ = pb.embedding(batch["observation"], batch["action"])
-    torch.testing.assert_close(w1[:, :4], torch.sigmoid(w0.logit() + offset), rtol=1e-4, atol=1e-6)
-    assert torch.equal(w1[:, 4:], torch.full((64, 2), 0.5))
-    loc1, scale1, _, _ = _old_play_composites(pb, 6, obs)
-    assert torch.equal(loc1, loc0) and torch.equal(scale1, scale0)
-    assert bool((pb.plays.nearest(w1) >= 6).all())  # the windows go to the new plays
-
-    def new_primitives_share(p):
-        """Share of the new plays' composite precision (weight / sigma^2) held by the new primitives."""
-        pscale = _old_play_composites(p, 9, obs)[3][6:]
-        precision = p.plays.plays.detach()[6:, None, :, None] / pscale ** 2  # [3, S, M, A]
-        return float(precision[..., 4:, :].sum() / precision.sum())
-
-    assert new_primitives_share(pb) > 0.9 and new_primitives_share(plain) < 0.6
-
 # -- (2) an optimizer step moves the new parameters and no frozen value ------------------------------------------
 @pytest.mark.parametrize("make_opt", [
     lambda new, pb: torch.optim.Adam(new, 1e-2, weight_decay=0.1),

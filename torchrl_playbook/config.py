@@ -347,10 +347,6 @@ class ExtensionConfig:
     base_input_clip: Optional[float] = None
     """bound the standardized inputs of the networks frozen at each step to +-this (a new task's states can lie
     thousands of std out under the statistics they were trained with); None: unbounded"""
-    old_offset: Optional[float] = None
-    """start each step's growth off the existing primitives: the new embedding branch adds this logit to every
-    existing primitive's weight and the new plays start at sigmoid(this) on them (e.g. -4); None: the branch
-    starts at zero, the new plays uniform"""
 
     def __post_init__(self):
         run_checks(self)

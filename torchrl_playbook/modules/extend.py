@@ -65,7 +65,7 @@ __all__ = ["extend", "last_extension_parameters"]
 
 def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, freeze: bool = True,
            obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
-           base_input_clip: float | None = None, old_offset: float | None = None) -> list[nn.Parameter]:
+           base_input_clip: float | None = None) -> list[nn.Parameter]:
     """Grow ``playbook`` in place by ``new_plays`` plays and ``new_primitives`` primitives (continual play learning).
 
     Args:
@@ -84,12 +84,6 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
             so a new task's states far outside the statistics they were trained under reach them bounded. Not
             saved in checkpoints (set it again after loading); old tasks' outputs change only on states beyond
             the bound.
-        old_offset: start the growth off the existing primitives: the new branch's last bias is this logit on
-            every existing dimension of w (so w there starts at sigmoid(frozen logit + offset)) and the new plays
-            start at sigmoid(offset) on them. For a new task whose states the frozen primitives never saw, whose
-            confident outputs would otherwise hold most of every new play's composite precision (e.g. -4). None:
-            the branch starts at exactly zero (w unchanged on the old dimensions) and new plays uniform in
-            (0.1, 0.9) everywhere. The old plays' composites are unchanged either way.
 
     Returns:
         the new parameters, in the order plays, primitives, embedding branch; build the optimizer over them.
@@ -103,16 +97,10 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
         emb, prims = playbook.embedding, playbook.primitives
         for net in [emb, *emb.branches, prims, *prims.extra]:
             net.input_clip = float(base_input_clip)
-    M = playbook.plays.num_primitives
     new = playbook.plays.grow(new_plays, new_primitives)
     if new_primitives:
         new += playbook.primitives.grow(new_primitives)
     new += playbook.embedding.grow(new_primitives)
-    if old_offset is not None:
-        with torch.no_grad():
-            playbook.embedding.branches[-1].projection[-1].bias[:M] = old_offset
-            if not playbook.plays.fixed_one_hot:
-                playbook.plays.extra[-1][:, :M] = old_offset  # the block holds logits
     if obs_stats is not None:
         norm = playbook.normalizer
         added = [playbook.embedding.branches[-1].restandardize]
