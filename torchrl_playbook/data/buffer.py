@@ -41,7 +41,8 @@ _CHUNK_STEPS = 16384
 
 def scratch_folder(scratch_dir: Optional[str | os.PathLike], prefix: str) -> Path:
     """The folder a storage is written into anew: a new temporary one, or ``scratch_dir`` rid of the memory-mapped
-    files (``*.memmap``) an earlier storage left there, and nothing else.
+    files (``*.memmap``, at any depth: nested keys are subfolders) an earlier storage left there, and nothing else.
+    So ``scratch_dir`` is the storage's own folder, never one that holds other storages.
 
     Rewriting those files in place would be seen through every memory map still open on them (an earlier
     conversion of the same run, say), and TensorDict refuses to grow one for a larger storage from its 0.17 on.
