@@ -47,7 +47,7 @@ def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, fi
     obs = demos.storage[:20]["observation"]
     before = {n: p.detach().clone() for n, p in pb.named_parameters()}
     loc0, scale0 = _composites(pb, 6, obs)
-    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=25, batch_size=16)
+    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=25, batch_size=16, reseed_every=5)  # re-seeding too
     train_extension(ext, pb, demos, [demos], run, "step1", PlaybookLossConfig(), finetune=finetune)
     after = dict(pb.named_parameters())
     changed = {n for n in before if not torch.equal(before[n], after[n].detach())}
@@ -60,6 +60,22 @@ def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, fi
         assert torch.equal(loc, loc0) and torch.equal(scale, scale0)  # the old plays act as before
         new = [n for n in after if n not in before]
         assert new and pb.plays.num_plays == 8 and pb.primitives.num_primitives == 5
+
+
+@pytest.mark.parametrize("every, expected", [(5, [5, 10, 15, 20, 25]), (0, [])])
+def test_an_extension_reseeds_its_dead_plays(tmp_path, push_demos, monkeypatch, every, expected):
+    """As the base playbook's training does: without it, the step's unused new plays stay dead and a new task's
+    windows can all end on one play."""
+    from torchrl_playbook.modules.plays import PlaySet
+
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    steps, real = [], PlaySet.reseed_dead
+    monkeypatch.setattr(PlaySet, "reseed_dead", lambda self, w, *a, **k: steps.append(len(steps)) or real(self, w))
+    frozen = pb.plays.free.detach().clone()
+    ext = ExtensionConfig(new_plays=3, new_primitives=1, steps=25, batch_size=16, reseed_every=every)
+    train_extension(ext, pb, demos, [], run, "step1", PlaybookLossConfig())
+    assert len(steps) == len(expected)
+    assert torch.equal(pb.plays.free, frozen)  # re-seeding moves new plays only
 
 
 def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):

@@ -347,6 +347,9 @@ class ExtensionConfig:
     base_input_clip: Optional[float] = None
     """bound the standardized inputs of the networks frozen at each step to +-this (a new task's states can lie
     thousands of std out under the statistics they were trained with); None: unbounded"""
+    reseed_every: int = 1000
+    """steps between re-seeding the step's dead new plays onto its data, as the base playbook's training does
+    (0: never)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -355,6 +358,7 @@ class ExtensionConfig:
         positive(self, "new_plays", "steps", "batch_size")
         check_range(self, "new_primitives", 0, integer=True)
         check_range(self, "distill_steps", 0, integer=True)
+        check_range(self, "reseed_every", 0, integer=True)
         check_range(self, "lr", 0, lo_open=True)
         check_range(self, "keep_old", 0, 1, lo_open=True)
         if self.base_input_clip is not None:

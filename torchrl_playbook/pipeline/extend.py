@@ -22,6 +22,7 @@ from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
+from torchrl_playbook.pipeline.playbook_bc import reseed_hook
 from torchrl_playbook.pipeline.run import Run
 from torchrl_playbook.training import OfflineTrainer
 
@@ -56,6 +57,7 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
     trainer = OfflineTrainer(name, playbook, loss, torch.optim.Adam(params, cfg.lr), sampler.sample, cfg.steps,
                              checkpoint=path, logger=run.logger, progress=run.progress,
+                             hooks=(reseed_hook(loss, cfg.reseed_every, cfg.steps),),
                              checkpoint_every=max(1, min(1000, cfg.steps // 10)))
     trainer.run()
     return playbook.eval()

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 
@@ -81,6 +81,19 @@ def build_playbook(cfg: PlaybookTrainConfig, demos: Demonstrations) -> Playbook:
     return pb
 
 
+def reseed_hook(loss: PlaybookLoss, every: int, last_step: float) -> Callable:
+    """A trainer hook re-seeding the dead plays every ``every`` steps (0: never) up to ``last_step``, onto the
+    batch's raw play vectors (:meth:`~torchrl_playbook.modules.plays.PlaySet.reseed_dead`; frozen plays stay)."""
+
+    def reseed(step, batch, _):
+        if every and step % every == 0 and step <= last_step:
+            n = loss.reseed_dead_plays(batch)
+            if n:
+                logger.info("step %d: re-seeded %d dead plays", step, n)
+
+    return reseed
+
+
 def train_playbook(cfg: PlaybookTrainConfig, demos: Demonstrations, run: Run,
                    stop_at: Optional[int] = None) -> Playbook:
     """Stage 2: train (or resume) a playbook on ``demos``; returned in eval mode when training is complete.
@@ -91,12 +104,7 @@ def train_playbook(cfg: PlaybookTrainConfig, demos: Demonstrations, run: Run,
     loss = PlaybookLoss(pb, cfg.loss, compile=run.compile)
     rb = demos.window_buffer(cfg.horizon, cfg.batch_size)
 
-    def reseed(step, batch, _):
-        if cfg.reseed_every and step % cfg.reseed_every == 0 and step <= cfg.reseed_until * cfg.steps:
-            n = loss.reseed_dead_plays(batch)
-            if n:
-                logger.info("step %d: re-seeded %d dead plays", step, n)
-
+    reseed = reseed_hook(loss, cfg.reseed_every, cfg.reseed_until * cfg.steps)
     trainer = OfflineTrainer("playbook", pb, loss, torch.optim.Adam(pb.parameters(), cfg.lr), rb.sample, cfg.steps,
                              checkpoint=run.dir / "checkpoints" / "playbook.pt", hooks=(reseed,), logger=run.logger,
                              progress=run.progress, checkpoint_every=min(1000, max(1, cfg.steps // 10)))
