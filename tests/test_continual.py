@@ -78,6 +78,19 @@ def test_an_extension_reseeds_its_dead_plays(tmp_path, push_demos, monkeypatch, 
     assert torch.equal(pb.plays.free, frozen)  # re-seeding moves new plays only
 
 
+def test_an_extension_trains_in_training_mode(tmp_path, push_demos):
+    """The playbook arrives in eval mode from its training; the extension's steps must count play usage (what
+    re-seeding reads) and sample z^a, as the base training does."""
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    assert not pb.training
+    usage = pb.plays.usage.clone()
+    ext = ExtensionConfig(new_plays=3, new_primitives=1, steps=10, batch_size=16, reseed_every=0)
+    train_extension(ext, pb, demos, [], run, "step1", PlaybookLossConfig())
+    grown = torch.cat([usage * 6 / 9, usage.new_full((3,), 1 / 9)])
+    assert not torch.allclose(pb.plays.usage, grown)  # counted over the 10 steps
+    assert not pb.training  # returned in eval mode
+
+
 def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
     small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4, buffer="small")
