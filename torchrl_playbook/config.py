@@ -347,9 +347,9 @@ class ExtensionConfig:
     base_input_clip: Optional[float] = None
     """bound the standardized inputs of the networks frozen at each step to +-this (a new task's states can lie
     thousands of std out under the statistics they were trained with); None: unbounded"""
-    reseed_every: int = 1000
+    reseed_every: int = 0
     """steps between re-seeding the step's dead new plays onto its data, as the base playbook's training does
-    (0: never)"""
+    (0: never; measured harmful here: each re-seeding moves windows onto untrained plays, results/README.md)"""
 
     def __post_init__(self):
         run_checks(self)
