@@ -64,8 +64,8 @@ def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, fi
 
 @pytest.mark.parametrize("every, expected", [(5, [5, 10, 15, 20, 25]), (0, [])])
 def test_an_extension_reseeds_its_dead_plays(tmp_path, push_demos, monkeypatch, every, expected):
-    """As the base playbook's training does: without it, the step's unused new plays stay dead and a new task's
-    windows can all end on one play."""
+    """``reseed_every`` re-seeds dead new plays on the base training's schedule (off by default: measured
+    harmful for extension) and never moves a frozen play."""
     from torchrl_playbook.modules.plays import PlaySet
 
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
