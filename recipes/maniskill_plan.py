@@ -6,6 +6,7 @@ and evaluate the selectors on sub-task chains.
     python recipes/maniskill_plan.py --preset smoke         # a minute, end to end
     python recipes/maniskill_plan.py --selectors psi_greedy --scenarios.chains 1 2 3 --scenarios.scenarios 200
     python recipes/maniskill_plan.py --selectors psi_greedy gcbc beam mcts   # and the planners with Delta
+    python recipes/maniskill_plan.py --selectors psi_policy beam --beam.value v   # IQL's own policy; V as value
 
 Everything lands in the run folder (``torchrl_playbook.pipeline.run``): started again with the same ``--run-dir``
 it resumes every stage and refuses a changed config unless ``--force``. Scenarios are described in
@@ -24,7 +25,7 @@ from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs, train_delt
 from torchrl_playbook.pipeline.run import run_recipe
 from torchrl_playbook.planning.beam import BeamSearchPlanner
 from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
-from torchrl_playbook.planning import PsiGreedy, chain_table, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning import PsiGreedy, PsiPolicy, chain_table, evaluate_scenarios, make_scenarios
 
 
 def main(cfg: PlanConfig) -> dict:
@@ -38,11 +39,14 @@ def main(cfg: PlanConfig) -> dict:
     with run.stage("convert"):
         state_play = convert(playbook, demos, run)
     selectors = {}
-    if {"psi_greedy", "beam", "mcts"} & set(cfg.selectors):
+    if {"psi_greedy", "psi_policy", "beam", "mcts"} & set(cfg.selectors):
         with run.stage("psi"):
-            greedy = PsiGreedy(train_psi(cfg.psi, state_play, playbook, run))
+            psi = train_psi(cfg.psi, state_play, playbook, run)
+        greedy = PsiGreedy(psi)
         if "psi_greedy" in cfg.selectors:
             selectors["psi_greedy"] = greedy
+        if "psi_policy" in cfg.selectors:
+            selectors["psi_policy"] = PsiPolicy(psi)
     planners = {"beam", "mcts"} & set(cfg.selectors)
     guided = ("beam" in planners and cfg.beam.proposal == "policy") or ("mcts" in planners and cfg.mcts.prior == "policy")
     gcbc = None
@@ -56,9 +60,11 @@ def main(cfg: PlanConfig) -> dict:
             delta = train_delta(cfg.delta, state_play, run, playbook)
         policy = None if gcbc is None else (lambda s, g: gcbc(s, goal=g))
         if "beam" in cfg.selectors:
-            selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam, policy=policy)
+            selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam, policy=policy,
+                                                  state_value=psi.distance_value)
         if "mcts" in cfg.selectors:
-            selectors["mcts"] = MCTSPlanner([PlanningSet(delta, greedy.q_values, policy=policy)], cfg.mcts)
+            selectors["mcts"] = MCTSPlanner([PlanningSet(delta, greedy.q_values, policy=policy,
+                                                         state_value=psi.distance_value)], cfg.mcts)
     cache = Path(cfg.scenarios.cache_dir or run.dir / "scenarios")
     with run.stage("scenarios"):
         sets = {k: make_scenarios(k, cfg.scenarios.scenarios, path=cache / f"k{k}_n{cfg.scenarios.scenarios}.pt",

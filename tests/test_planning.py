@@ -4,6 +4,7 @@ import itertools
 import pytest
 import torch
 
+from torchrl_playbook.checks import FieldError
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
 from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache
 
@@ -129,6 +130,38 @@ def test_beam_search_returns_the_best_enumerable_sequence():
     assert len(narrow.plan(start, goal)[1]) == 3
 
 
+def test_planners_score_states_by_psis_v_with_value_v():
+    """With ``value="v"`` beam search and MCTS rank imagined states by the given V(s, g), not by max over plays of
+    Q: here Q points at one cell and V at another, and each planner's plan ends where its value says."""
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+    toy = _ToyDelta()
+    goal = torch.tensor([9.0])
+    q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731  best near the goal, cell 9
+    v = lambda s, g: -(s[:, 0] - 3.0).abs()  # noqa: E731  best at cell 3
+    start = torch.tensor([2.0])
+    by_q = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3))
+    by_v = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, value="v"), state_value=v)
+    end_q = by_q.plan(start, goal)[2][-1:]  # three plays from 2 end on odd cells: best max Q is -1 (5, 7, 9, 11)
+    assert float(q(end_q, goal[None]).max()) == -1.0 and end_q.item() != 3.0
+    assert by_v.plan(start, goal)[2][-1].item() == 3.0
+    with pytest.raises(ValueError, match="state value"):
+        BeamSearchPlanner(toy, q, BeamConfig(value="v"))
+    with pytest.raises(FieldError, match="value"):
+        BeamConfig(value="q")
+    grid = _GridDelta([[1, 0], [0, 1]])
+    q2 = lambda s, g: torch.cat([-(s + m.float() - g).abs().sum(-1, keepdim=True) for m in grid.moves], -1)  # noqa: E731
+    v2 = lambda s, g: -(s - torch.tensor([0.0, 2.0])).abs().sum(-1)  # noqa: E731  V wants (0, 2); Q wants the goal (2, 0)
+    cfg = MCTSConfig(iterations=40, depth=2)
+    steps_q, _ = MCTSPlanner([PlanningSet(grid, q2)], cfg).plan(torch.zeros(2), torch.tensor([2.0, 0.0]))
+    steps_v, states_v = MCTSPlanner([PlanningSet(grid, q2, state_value=v2)], MCTSConfig(iterations=40, depth=2, value="v")
+                                    ).plan(torch.zeros(2), torch.tensor([2.0, 0.0]))
+    assert steps_q[0] == (0, 0) and steps_v[0] == (0, 1), (steps_q, steps_v)  # toward x by Q, toward y by V
+    assert states_v[-1].tolist() == [0.0, 2.0]
+    with pytest.raises(ValueError, match="state value"):
+        MCTSPlanner([PlanningSet(grid, q2)], MCTSConfig(value="v"))
+
+
 def test_beam_search_puts_the_context_before_the_current_state():
     delta = _delta(transitions=5).eval()
     seen = []
@@ -201,7 +234,7 @@ def test_mcts_mixes_two_planning_sets_when_only_the_mix_reaches_the_goal():
 
 
 def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
-    """Psi-greedy, Playbook+GCBC, beam search and MCTS (small untrained models) act in PlayTable-v1 through a
+    """Psi-greedy, Psi's policy, Playbook+GCBC, beam search and MCTS (small untrained models) act in PlayTable-v1 through a
     SyncDataCollector, the goal supplied by SetGoal; each holds its play for H steps."""
     try:  # torchrl >= 0.11 names it Collector
         from torchrl.collectors import Collector as SyncDataCollector
@@ -214,7 +247,7 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     from torchrl_playbook.modules.policy import PlayBC
     from torchrl_playbook.objectives.psi import Psi, PsiConfig
     from torchrl_playbook.pipeline import selector_policy
-    from torchrl_playbook.planning import PsiGreedy, SetGoal
+    from torchrl_playbook.planning import PsiGreedy, PsiPolicy, SetGoal
     from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 
     torch.manual_seed(0)
@@ -224,7 +257,8 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     greedy = PsiGreedy(Psi(D, N, PsiConfig(hidden=16, depth=1)).eval())
     # 5 transitions: beam search's horizon of 2 plus the current state leave room for a context of 2
     delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=5)).eval()
-    selectors = dict(psi_greedy=greedy, gcbc=PlayBC(D, N, goal_dim=D, hidden=16).eval(),
+    selectors = dict(psi_greedy=greedy, psi_policy=PsiPolicy(greedy.psi),
+                     gcbc=PlayBC(D, N, goal_dim=D, hidden=16).eval(),
                      beam=BeamSearchPlanner(delta, greedy.q_values, BeamConfig(width=4, expansion=2, horizon=2)),
                      mcts=MCTSPlanner([PlanningSet(delta, greedy.q_values)], MCTSConfig(iterations=3, depth=2)))
     goal = torch.zeros(D)

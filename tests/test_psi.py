@@ -60,19 +60,14 @@ def test_psi_ranks_a_state_near_the_goal_above_a_far_one(variant):
     assert psi.q_values(near, goal).shape == (5, 2)
 
 
-@pytest.mark.parametrize("variant", ["discrete", "continuous"])
-def test_psi_greedy_picks_the_play_that_moves_toward_the_goal(variant):
-    """Play 1 advances one cell along a line, play 0 stays; Psi-greedy must choose play 1 toward a goal ahead."""
-    from torchrl_playbook.planning import PsiGreedy
-
-    torch.manual_seed(0)
+def _stay_or_advance(p_advance: float, episodes: int = 60, windows: int = 12) -> StatePlayData:
+    """Play 1 advances one cell along a line (0.1 per cell), play 0 stays; each window advances with p_advance."""
     g = torch.Generator().manual_seed(3)
-    episodes, windows = 60, 12
     rows = []
     for e in range(episodes):
         pos = 0
         for w in range(windows):
-            play = int(torch.rand((), generator=g) < 0.6)
+            play = int(torch.rand((), generator=g) < p_advance)
             rows.append((e, w, pos, play, pos + play))
             pos += play
     e, w, pos, play, nxt = (torch.tensor(c) for c in zip(*rows))
@@ -82,14 +77,24 @@ def test_psi_greedy_picks_the_play_that_moves_toward_the_goal(variant):
                     batch_size=[len(rows)])
     storage = LazyTensorStorage(len(rows))
     storage.set(torch.arange(len(rows)), td)
-    data = StatePlayData(storage=storage, num_windows=len(rows), num_plays=2, horizon=10, tasks=["t"])
-    rb = goal_buffer(data, 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
+    return StatePlayData(storage=storage, num_windows=len(rows), num_plays=2, horizon=10, tasks=["t"])
+
+
+HERE = torch.tensor([[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
+AHEAD = HERE + torch.tensor([0.1, 0.0])  # one cell ahead
+
+
+@pytest.mark.parametrize("variant", ["discrete", "continuous"])
+def test_psi_greedy_picks_the_play_that_moves_toward_the_goal(variant):
+    """Psi-greedy must choose the advancing play toward a goal one cell ahead, though the data stays more often."""
+    from torchrl_playbook.planning import PsiGreedy
+
+    torch.manual_seed(0)
+    rb = goal_buffer(_stay_or_advance(0.4), 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
     psi = _psi(variant)
     _train(psi, rb, 600)
-    here = torch.tensor([[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
-    goal = here + torch.tensor([0.1, 0.0])  # one cell ahead
     greedy = PsiGreedy(psi.eval()).td_module()
-    chosen = greedy(TensorDict(observation=here, goal=goal, batch_size=[3]))["play_index"]
+    chosen = greedy(TensorDict(observation=HERE, goal=AHEAD, batch_size=[3]))["play_index"]
     assert chosen.tolist() == [1, 1, 1]
     # the Q it ranks by is the trained one: at the data's plays it matches the TD target r + gamma (1 - d) V(s', g)
     batch = rb.sample()
@@ -99,6 +104,24 @@ def test_psi_greedy_picks_the_play_that_moves_toward_the_goal(variant):
         target = (nxt["reward"].reshape(-1) + 0.99 * (~nxt["done"].reshape(-1)).float()
                   * psi.distance_value(nxt["observation"], nxt["goal"]))
     assert (q - target).abs().mean() < 0.05, (q - target).abs().mean()
+
+
+def test_psi_policy_weights_the_data_by_advantage():
+    """IQL's actor over plays is advantage-weighted regression: toward a goal one cell ahead it advances, though
+    the data stays more often (plain goal-conditioned BC would stay). One window is worth about 1 - gamma = 0.01
+    of advantage, so the weighting shows at a high temperature; at the default 10 it is nearly BC."""
+    from torchrl_playbook.planning import PsiPolicy
+
+    torch.manual_seed(0)
+    rb = goal_buffer(_stay_or_advance(0.4), 256, p=0.3, other_episode=0.1, generator=torch.Generator().manual_seed(1))
+    chosen = {}
+    for temperature in (10.0, 1000.0):
+        psi = Psi(obs_dim=2, num_plays=2, cfg=PsiConfig(hidden=64, tau=0.05, temperature=temperature))
+        _train(psi, rb, 600)
+        actor = PsiPolicy(psi.eval()).td_module()
+        chosen[temperature] = actor(TensorDict(observation=HERE, goal=AHEAD, batch_size=[3]))["play_logits"].argmax(-1)
+    assert chosen[1000.0].tolist() == [1, 1, 1], chosen
+    assert chosen[10.0].tolist() == [0, 0, 0], chosen
 
 
 @pytest.mark.slow

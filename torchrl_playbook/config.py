@@ -366,7 +366,7 @@ class ExtensionConfig:
 
 
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
-SELECTORS = ("psi_greedy", "gcbc", "beam", "mcts")
+SELECTORS = ("psi_greedy", "psi_policy", "gcbc", "beam", "mcts")
 
 
 @dataclass
@@ -382,8 +382,9 @@ class PlanConfig:
     mcts: MCTSConfig = field(default_factory=MCTSConfig)
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     selectors: tuple[Literal[SELECTORS], ...] = ("psi_greedy", "gcbc")  # type: ignore[valid-type]
-    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), gcbc (goal-conditioned play BC), beam (beam
-    search with Delta and Psi), mcts (MCTS with the one planning set {Delta, Psi})"""
+    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), psi_policy (Psi's IQL actor over plays), gcbc
+    (goal-conditioned play BC), beam (beam search with Delta and Psi), mcts (MCTS with the one planning set
+    {Delta, Psi})"""
     replan_every: Optional[int] = None
     """steps a chosen play is held before the selector chooses again (default: the playbook's window H)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)

@@ -156,6 +156,13 @@ class Psi(nn.Module):
         q = torch.stack(values).min(0).values
         return q if self.variant == "discrete" else q.squeeze(-1)
 
+    def play_logits(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The logits over plays of IQL's own policy, [..., N] (discrete variant): advantage-weighted regression
+        on the data's plays, so unlike argmax Q it never prefers a play the data did not take where it is."""
+        if self.variant != "discrete":
+            raise ValueError("play_logits needs the discrete Psi (psi.variant = 'discrete')")
+        return self.actor.module[0].module(observation, goal)
+
     @torch.no_grad()
     def distance_value(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """V(s, g): higher is nearer the goal."""

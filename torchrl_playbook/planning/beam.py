@@ -11,6 +11,10 @@ transformer, with its key-value cache reordered as beams are pruned. Scores (``s
 * ``"max"``: the best such value along the imagined sequence;
 * ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code).
 
+A state's value (``value``, for ``"last"`` and ``"max"``): ``"max_q"``, max over plays of Q(s, g, .), or ``"v"``,
+IQL's V(s, g), the expectile of Q over the plays the data took (no play the data never took in such a state
+enters it; ``state_value`` passed to the planner).
+
 Proposals (``proposal``): the plays each beam expands are sampled from Delta's play probabilities (the paper's), or
 from a goal-conditioned play policy's at the beam's newest state (``"policy"``: Playbook+GCBC, passed as
 ``policy(states, goals) -> logits``), so the search refines what that policy would do.
@@ -43,6 +47,8 @@ class BeamConfig:
     """plays imagined ahead"""
     score: Literal["last", "max", "first"] = "last"
     """how a sequence is scored by Psi (module docstring)"""
+    value: Literal["max_q", "v"] = "max_q"
+    """a state's value toward the goal: max over plays of Psi's Q, or IQL's V (module docstring)"""
     context: int = 2
     """earlier transitions given to Delta before the current state (fewer where Delta's block is shorter than
     context + horizon + 1 transitions)"""
@@ -59,26 +65,37 @@ class BeamConfig:
             raise FieldError(self, "context", f"must be >= 0, got {self.context}")
         if self.proposal not in ("delta", "policy"):
             raise FieldError(self, "proposal", f"must be 'delta' or 'policy', got {self.proposal!r}")
+        if self.value not in ("max_q", "v"):
+            raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
 
 
 class BeamSearchPlanner(nn.Module):
     """A play selector (``observation``, ``goal`` -> ``play_index``) planning with ``delta`` and ``q_values``.
 
     ``q_values(states [B, D], goals [B, D]) -> [B, N]`` is Psi's Q (:meth:`PsiGreedy.q_values`); ``policy(states,
-    goals) -> [B, N]`` logits, the proposal of ``cfg.proposal = "policy"``.
+    goals) -> [B, N]`` logits, the proposal of ``cfg.proposal = "policy"``; ``state_value(states, goals) -> [B]``
+    is Psi's V (:meth:`~torchrl_playbook.objectives.Psi.distance_value`), the state value of ``cfg.value = "v"``.
     """
 
-    def __init__(self, delta: Delta, q_values, cfg: Optional[BeamConfig] = None, generator=None, policy=None):
+    def __init__(self, delta: Delta, q_values, cfg: Optional[BeamConfig] = None, generator=None, policy=None,
+                 state_value=None):
         super().__init__()
         self.delta, self.q_values, self.cfg, self.generator = delta, q_values, cfg or BeamConfig(), generator
         if self.cfg.proposal == "policy" and policy is None:
             raise ValueError("beam.proposal = 'policy' needs the goal-conditioned play policy (Playbook+GCBC)")
-        self.policy = policy
+        if self.cfg.value == "v" and state_value is None:
+            raise ValueError("beam.value = 'v' needs Psi's state value V(s, g) (state_value=psi.distance_value)")
+        self.policy, self.state_value = policy, state_value
         if self.cfg.horizon + 1 > delta.max_transitions():
             raise ValueError(f"a horizon of {self.cfg.horizon} plays needs {self.cfg.horizon + 1} transitions; Delta "
                              f"attends to {delta.max_transitions()}")
         self.context = min(self.cfg.context, delta.max_transitions() - self.cfg.horizon - 1)
         """earlier transitions used (the config's, as far as Delta's block allows)"""
+
+    def _value(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        if self.cfg.value == "v":
+            return self.state_value(states, goals)
+        return self.q_values(states, goals).max(-1).values
 
     @torch.no_grad()
     def plan(self, state: torch.Tensor, goal: torch.Tensor, context: Optional[tuple[torch.Tensor, torch.Tensor]] = None
@@ -120,7 +137,7 @@ class BeamSearchPlanner(nn.Module):
             pos += 1 + D
             new_state = delta.decode_state(tok)
             states = torch.cat([states, new_state[:, None]], 1)
-            value = self.q_values(new_state, goal[None].expand(len(new_state), S)).max(-1).values
+            value = self._value(new_state, goal[None].expand(len(new_state), S))
             best_along = torch.maximum(best_along, value)
             score = {"last": value, "max": best_along, "first": first_score}[cfg.score]
             keep = torch.topk(score, min(cfg.width, len(score))).indices

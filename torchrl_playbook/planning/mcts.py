@@ -6,7 +6,8 @@ on the mean value below it), then a play of that set by PUCT with Delta_i's play
 state as the prior (or, with ``prior="policy"``, a goal-conditioned play policy's, as AlphaZero's policy
 network); an unexpanded (set, play) is expanded by sampling the next state from Delta_i, and the
 walk stops there or at ``depth``. The leaf's value is Psi_i's distance to the goal, max over plays of
-Q_i(s_leaf, g, .), backed up along the path. After ``iterations`` searches the plan follows, from the root, the
+Q_i(s_leaf, g, .) (or, with ``value="v"``, IQL's V_i(s_leaf, g), which no play the data never took enters),
+backed up along the path. After ``iterations`` searches the plan follows, from the root, the
 child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
 from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
@@ -35,6 +36,9 @@ class MCTSConfig:
     prior: Literal["delta", "policy"] = "delta"
     """PUCT's prior over a set's plays: Delta's play probabilities, or a goal-conditioned play policy's
     (Playbook+GCBC; a planning set's ``policy``), as AlphaZero's policy network"""
+    value: Literal["max_q", "v"] = "max_q"
+    """a leaf's value toward the goal: max over plays of Psi_i's Q, or IQL's V_i (a planning set's
+    ``state_value``)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -43,17 +47,21 @@ class MCTSConfig:
         positive(self, "iterations", "depth")
         if self.prior not in ("delta", "policy"):
             raise FieldError(self, "prior", f"must be 'delta' or 'policy', got {self.prior!r}")
+        if self.value not in ("max_q", "v"):
+            raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
 
 
 @dataclass
 class PlanningSet:
     """One {Delta, Psi} pair: ``q_values(states, goals) -> [B, N_i]`` over its own plays, numbered from ``offset``
-    in the playbook; ``policy(states, goals) -> [B, N_i]`` logits, the prior of ``MCTSConfig.prior = "policy"``."""
+    in the playbook; ``policy(states, goals) -> [B, N_i]`` logits, the prior of ``MCTSConfig.prior = "policy"``;
+    ``state_value(states, goals) -> [B]``, Psi_i's V, the leaf value of ``MCTSConfig.value = "v"``."""
 
     delta: object
     q_values: Callable
     offset: int = 0
     policy: Optional[Callable] = None
+    state_value: Optional[Callable] = None
 
 
 @dataclass
@@ -81,6 +89,8 @@ class MCTSPlanner(nn.Module):
         self.sets, self.cfg, self.generator = list(sets), cfg or MCTSConfig(), generator
         if self.cfg.prior == "policy" and any(s.policy is None for s in self.sets):
             raise ValueError("mcts.prior = 'policy' needs every planning set's goal-conditioned play policy")
+        if self.cfg.value == "v" and any(s.state_value is None for s in self.sets):
+            raise ValueError("mcts.value = 'v' needs every planning set's state value V(s, g) (state_value=)")
 
     def _prior(self, node: _Node, i: int, goal: torch.Tensor) -> torch.Tensor:
         if i not in node.priors:
@@ -138,7 +148,10 @@ class MCTSPlanner(nn.Module):
                 if new:
                     break
             leaf_set = self.sets[sets[-1]]
-            value = float(leaf_set.q_values(node.state[None], goal[None]).max())
+            if self.cfg.value == "v":
+                value = float(leaf_set.state_value(node.state[None], goal[None])[0])
+            else:
+                value = float(leaf_set.q_values(node.state[None], goal[None]).max())
             for depth, n in enumerate(path):
                 n.visits += 1
                 n.value_sum += value

@@ -3,6 +3,8 @@
 ``play_index`` or ``play_logits``.
 
 * :class:`PsiGreedy`: the play with the highest Q(s, g, play) of Psi;
+* :class:`PsiPolicy`: IQL's own policy over plays (Psi's actor, advantage-weighted regression on the data's
+  plays); argmax Q also ranks plays the data never took in a state, whose Q nothing trained;
 * Playbook+GCBC: :class:`~torchrl_playbook.modules.policy.PlayBC` with ``goal_dim`` set, trained by
   :func:`torchrl_playbook.pipeline.plan.train_gcbc`.
 """
@@ -12,7 +14,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_playbook.modules.policy import PLAY_INDEX
+from torchrl_playbook.modules.policy import PLAY_INDEX, PLAY_LOGITS
 from torchrl_playbook.objectives.psi import Psi
 
 
@@ -32,3 +34,18 @@ class PsiGreedy(nn.Module):
     def td_module(self) -> TensorDictModule:
         """``observation``, ``goal`` -> ``play_index``."""
         return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])
+
+
+class PsiPolicy(nn.Module):
+    """Psi's IQL actor over plays: ``play_logits`` (argmax when acting deterministically, as for Playbook+GCBC)."""
+
+    def __init__(self, psi: Psi):
+        super().__init__()
+        self.psi = psi
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.psi.play_logits(observation, goal)
+
+    def td_module(self) -> TensorDictModule:
+        """``observation``, ``goal`` -> ``play_logits``."""
+        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_LOGITS])

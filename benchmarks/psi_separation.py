@@ -1,0 +1,99 @@
+"""How well does a trained Psi tell the plays apart? Its Q(s, g, .) on relabelled state-play windows of a
+maniskill_plan run folder, by how far the goal is (eta windows ahead, as the relabelling draws it), beside
+Playbook+GCBC's choice on the same windows.
+
+    python benchmarks/psi_separation.py --run-dir results/play_table/runs/seed0_pb30k --samples 4000
+
+Per goal distance it prints: the mean Q of the play the data used; what discounting says that Q should be
+(gamma ** (eta - 1): the goal is reached at the end of the eta-th window); the mean spread of Q over the plays
+(max - min); the median gap between the best two plays; V(s, g); how often argmax Q, IQL's own policy (its actor,
+advantage-weighted regression) and GCBC choose the data's play.
+With reward 1 at the goal and gamma 0.99 per window, one window nearer is worth about 0.01 of Q: a Q less
+precise than that ranks the plausible plays close to arbitrarily.
+"""
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
+from torchrl_playbook.data.goals import goal_buffer
+from torchrl_playbook.io import read_json
+from torchrl_playbook.modules.policy import PlayBC
+from torchrl_playbook.objectives import Psi
+from torchrl_playbook.objectives.psi import PsiConfig
+from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
+from torchrl_playbook.training.trainer import load_checkpoint
+
+BUCKETS = ((1, 1), (2, 3), (4, 7), (8, 15), (16, 10**9))
+
+
+@dataclass
+class SeparationConfig:
+    """Psi's play separation on a planning run's own data."""
+
+    run_dir: str = "results/play_table/runs/seed0_pb30k"
+    """a maniskill_plan run folder with checkpoints/playbook.pt, psi.pt and (optionally) gcbc.pt"""
+    samples: int = 4000
+    """relabelled windows drawn (same-episode goals only)"""
+    seed: int = 0
+
+
+def main(argv=None) -> None:
+    cfg = cli(SeparationConfig, argv=argv, description=__doc__)
+    torch.manual_seed(cfg.seed)
+    run_dir = Path(cfg.run_dir)
+    config = read_json(run_dir / "config.json")
+    pb_cfg = PlaybookTrainConfig()
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Run(dir=Path(tmp), progress=False)
+        demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
+        playbook = build_playbook(pb_cfg, demos)
+        playbook.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "playbook.pt")["module"])
+        playbook.eval()
+        state_play = convert(playbook, demos, run)
+        psi_model = PsiConfig(**config["psi"]["model"])
+        psi = Psi(demos.obs_dim, state_play.num_plays, psi_model, normalizer=playbook.normalizer,
+                  play_weights=playbook.plays.weights_from_index(torch.arange(state_play.num_plays)).detach())
+        psi.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "psi.pt")["module"])
+        psi.eval()
+        gcbc = None
+        if (run_dir / "checkpoints" / "gcbc.pt").exists():
+            gcbc = PlayBC(demos.obs_dim, state_play.num_plays, goal_dim=demos.obs_dim,
+                          hidden=config["gcbc"]["hidden"], normalizer=playbook.normalizer)
+            gcbc.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "gcbc.pt")["module"])
+            gcbc.eval()
+        batch = goal_buffer(state_play, cfg.samples, p=config["psi"]["goal_p"], other_episode=0.0).sample()
+        with torch.no_grad():
+            q = psi.q_values(batch["observation"], batch["goal"])
+            v = psi.distance_value(batch["observation"], batch["goal"])
+            actor_choice = psi.play_logits(batch["observation"], batch["goal"]).argmax(-1)
+            bc_choice = None if gcbc is None else gcbc(batch["observation"], goal=batch["goal"]).argmax(-1)
+    played, eta = batch["play_index"].long(), batch["goal_steps"]
+    top2 = q.topk(2, -1).values
+    gamma = psi_model.gamma
+    print(f"{run_dir}: Psi trained {load_checkpoint(run_dir / 'checkpoints' / 'psi.pt')['step']} steps, "
+          f"{cfg.samples} windows, {state_play.num_plays} plays\n")
+    print("| goal windows ahead | windows | Q of the data's play | gamma^(eta-1) | Q spread over plays | "
+          "best-two gap (median) | V(s, g) | argmax Q = data's play | IQL actor = data's play | "
+          "GCBC = data's play |\n|---|---|---|---|---|---|---|---|---|---|")
+    for lo, hi in BUCKETS:
+        m = (eta >= lo) & (eta <= hi)
+        if not m.any():
+            continue
+        qd = q[m].gather(-1, played[m, None]).squeeze(-1)
+        ideal = gamma ** (eta[m].float() - 1)
+        agree = (q[m].argmax(-1) == played[m]).float().mean()
+        actor = (actor_choice[m] == played[m]).float().mean()
+        bc = "—" if bc_choice is None else f"{(bc_choice[m] == played[m]).float().mean():.3f}"
+        label = f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi < 10**9 else f">= {lo}")
+        print(f"| {label} | {int(m.sum())} | {qd.mean():.4f} | {ideal.mean():.4f} | "
+              f"{(q[m].max(-1).values - q[m].min(-1).values).mean():.4f} | "
+              f"{(top2[m, 0] - top2[m, 1]).median():.4f} | {v[m].mean():.4f} | {agree:.3f} | {actor:.3f} | {bc} |")
+
+
+if __name__ == "__main__":
+    main()
