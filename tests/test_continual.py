@@ -80,7 +80,7 @@ def test_an_extension_reseeds_its_dead_plays(tmp_path, push_demos, monkeypatch, 
 
 def test_an_extension_trains_in_training_mode(tmp_path, push_demos):
     """The playbook arrives in eval mode from its training; the extension's steps must count play usage (what
-    re-seeding reads) and sample z^a, as the base training does."""
+    re-seeding reads), as the base training does."""
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
     assert not pb.training
     usage = pb.plays.usage.clone()
@@ -89,6 +89,22 @@ def test_an_extension_trains_in_training_mode(tmp_path, push_demos):
     grown = torch.cat([usage * 6 / 9, usage.new_full((3,), 1 / 9)])
     assert not torch.allclose(pb.plays.usage, grown)  # counted over the 10 steps
     assert not pb.training  # returned in eval mode
+
+
+@pytest.mark.parametrize("frozen_latent, finetune, sampled", [("mean", False, False), ("sample", False, True),
+                                                               ("mean", True, True)])
+def test_a_frozen_action_encoder_gives_its_mean_latent(tmp_path, push_demos, frozen_latent, finetune, sampled):
+    """While an extension trains, the frozen action encoder runs in eval mode (z^a its mean) by default; with
+    ``frozen_latent="sample"``, or when fine-tuning (nothing frozen), z^a is sampled as in the base training."""
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    seen = []
+    pb.embedding.action_encoder.register_forward_hook(lambda m, i, o: seen.append(m.training))
+    latents = []
+    pb.embedding.register_forward_hook(lambda m, i, o: latents.append(torch.equal(o[1], o[2])))  # z^a == its loc
+    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=4, batch_size=16, frozen_latent=frozen_latent)
+    train_extension(ext, pb, demos, [], run, "step1", PlaybookLossConfig(), finetune=finetune)
+    assert seen and set(seen) == {sampled}
+    assert latents and set(latents) == {not sampled}
 
 
 def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):

@@ -347,6 +347,9 @@ class ExtensionConfig:
     base_input_clip: Optional[float] = None
     """bound the standardized inputs of the networks frozen at each step to +-this (a new task's states can lie
     thousands of std out under the statistics they were trained with); None: unbounded"""
+    frozen_latent: Literal["mean", "sample"] = "mean"
+    """z^a of the frozen action encoder while a step trains: its mean (frozen networks run deterministically), or
+    a sample as in the base training (it then only adds noise to the frozen part of w)"""
     reseed_every: int = 0
     """steps between re-seeding the step's dead new plays onto its data, as the base playbook's training does
     (0: never; measured harmful here: each re-seeding moves windows onto untrained plays, results/README.md)"""
@@ -359,6 +362,8 @@ class ExtensionConfig:
         check_range(self, "new_primitives", 0, integer=True)
         check_range(self, "distill_steps", 0, integer=True)
         check_range(self, "reseed_every", 0, integer=True)
+        if self.frozen_latent not in ("mean", "sample"):
+            raise FieldError(self, "frozen_latent", f"must be 'mean' or 'sample', got {self.frozen_latent!r}")
         check_range(self, "lr", 0, lo_open=True)
         check_range(self, "keep_old", 0, 1, lo_open=True)
         if self.base_input_clip is not None:

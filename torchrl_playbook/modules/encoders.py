@@ -149,10 +149,11 @@ class StateActionEmbedding(InputBound):
     def forward(self, observation: torch.Tensor, action: torch.Tensor):
         """observation [..., D], action [..., H, A] -> (w, z^a, z^a loc, z^a scale).
 
-        z^a is a reparameterized sample in training mode and the mean in eval mode (conversion, acting).
+        z^a is a reparameterized sample while the action encoder is in training mode and the mean in eval mode
+        (conversion, acting; a frozen encoder during continual play learning).
         """
         z_loc, z_scale = self.action_encoder(action.flatten(-2))
-        z = z_loc + z_scale * torch.randn_like(z_loc) if self.training else z_loc
+        z = z_loc + z_scale * torch.randn_like(z_loc) if self.action_encoder.training else z_loc
         own = observation if self.input_clip is None else observation.clamp(-self.input_clip, self.input_clip)
         logits = self.projection(torch.cat([self.state_encoder(own), z], -1))
         if len(self.branches):

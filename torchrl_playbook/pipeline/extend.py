@@ -55,7 +55,9 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
     loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, **({} if finetune else dict(c3=0.0, c4=0.0)))
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
-    playbook.train()  # a trained playbook comes in eval mode: plays would count no usage, z^a would not be sampled
+    playbook.train()  # a trained playbook comes in eval mode: plays would count no usage
+    if not finetune and cfg.frozen_latent == "mean":
+        playbook.embedding.action_encoder.eval()
     trainer = OfflineTrainer(name, playbook, loss, torch.optim.Adam(params, cfg.lr), sampler.sample, cfg.steps,
                              checkpoint=path, logger=run.logger, progress=run.progress,
                              hooks=(reseed_hook(loss, cfg.reseed_every, cfg.steps),),
