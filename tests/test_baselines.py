@@ -174,6 +174,15 @@ def test_run_folder_refuses_another_config(tmp_path):
     old, new = {"plan": {"run": {"threads": 1}}}, {"plan": {"run": {"threads": 1, "compile": True}}}
     assert config_differences(old, new, NOT_RESULTS) == []
     assert config_differences(old, {"plan": {"run": {"threads": 2}}}, NOT_RESULTS) == ["plan.run.threads"]
+    # a field the code gained after the folder was recorded: unchanged at its default, a change otherwise
+    recorded = json.loads((run_dir / "config.json").read_text())
+    del recorded["playbook"]["loss"]["c1"]
+    (run_dir / "config.json").write_text(json.dumps(recorded))
+    run({"playbook": {"model": {"horizon": 5}}})
+    with pytest.raises(ConfigMismatchError, match=r"--playbook.c1: '<absent>' -> 2.0"):
+        run({"playbook": {"model": {"horizon": 5}, "loss": {"c1": 2.0}}})
+    assert config_differences({"a": 1}, {"a": 1, "b": 0}, defaults={"a": 5, "b": 0}) == []
+    assert config_differences({"a": 1}, {"a": 1, "b": 3}, defaults={"a": 5, "b": 0}) == ["b"]
     with pytest.raises(ConfigMismatchError, match=r"\(--playbook.horizon: 5 -> 10\); start a new --run-dir"):
         run()
     with pytest.raises(ConfigMismatchError, match=r"--threads: None -> 1"):

@@ -93,6 +93,16 @@ def remove_matching(run_dir: Path, patterns) -> list[Path]:
     return removed
 
 
+def _defaults(config) -> Optional[dict]:
+    """Every field's default of a recipe's config dataclass (None for a dict, or one that needs arguments)."""
+    if isinstance(config, dict):
+        return None
+    try:
+        return to_dict(type(config)())
+    except TypeError:
+        return None
+
+
 def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None, *,
              on_force: Optional[Callable[[Path, list[str], dict, dict], None]] = None,
              hint: str = "start a new --run-dir, or pass --force to resume under the new config") -> Run:
@@ -108,7 +118,7 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     run_dir = Path(run.run_dir or f"runs/{name}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     record = config if isinstance(config, dict) else to_dict(config)
     compared = compare_config(run_dir / "config.json", record, ignore=NOT_RESULTS, force=run.force, hint=hint,
-                              name_of=lambda field: flag_name(config, field))
+                              name_of=lambda field: flag_name(config, field), defaults=_defaults(config))
     pending = record
     if compared is not None:
         changed, recorded = compared
