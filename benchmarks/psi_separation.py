@@ -80,7 +80,7 @@ def main(argv=None) -> None:
     print("| goal windows ahead | windows | Q of the data's play | gamma^(eta-1) | Q spread over plays | "
           "best-two gap (median) | V(s, g) | argmax Q = data's play | IQL actor = data's play | "
           "GCBC = data's play |\n|---|---|---|---|---|---|---|---|---|---|")
-    for lo, hi in BUCKETS:
+    for lo, hi in BUCKETS + ((1, 10**9),):
         m = (eta >= lo) & (eta <= hi)
         if not m.any():
             continue
@@ -89,7 +89,7 @@ def main(argv=None) -> None:
         agree = (q[m].argmax(-1) == played[m]).float().mean()
         actor = (actor_choice[m] == played[m]).float().mean()
         bc = "—" if bc_choice is None else f"{(bc_choice[m] == played[m]).float().mean():.3f}"
-        label = f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi < 10**9 else f">= {lo}")
+        label = f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi < 10**9 else (f">= {lo}" if lo > 1 else "all"))
         print(f"| {label} | {int(m.sum())} | {qd.mean():.4f} | {ideal.mean():.4f} | "
               f"{(q[m].max(-1).values - q[m].min(-1).values).mean():.4f} | "
               f"{(top2[m, 0] - top2[m, 1]).median():.4f} | {v[m].mean():.4f} | {agree:.3f} | {actor:.3f} | {bc} |")
