@@ -23,9 +23,9 @@ from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
 from torchrl_playbook.data.goals import goal_buffer
 from torchrl_playbook.io import read_json
 from torchrl_playbook.modules.policy import PlayBC
-from torchrl_playbook.objectives import Psi
 from torchrl_playbook.objectives.psi import PsiConfig
 from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
+from torchrl_playbook.pipeline.plan import build_psi
 from torchrl_playbook.training.trainer import load_checkpoint
 
 BUCKETS = ((1, 1), (2, 3), (4, 7), (8, 15), (16, 10**9))
@@ -56,9 +56,9 @@ def main(argv=None) -> None:
         playbook.eval()
         state_play = convert(playbook, demos, run)
         psi_model = PsiConfig(**config["psi"]["model"])
-        psi = Psi(demos.obs_dim, state_play.num_plays, psi_model, normalizer=playbook.normalizer,
-                  play_weights=playbook.plays.weights_from_index(torch.arange(state_play.num_plays)).detach())
-        psi.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "psi.pt")["module"])
+        psi = build_psi(psi_model, state_play.num_plays, playbook)
+        psi_ckpt = load_checkpoint(run_dir / "checkpoints" / "psi.pt")
+        psi.load_state_dict(psi_ckpt["module"])
         psi.eval()
         gcbc = None
         if (run_dir / "checkpoints" / "gcbc.pt").exists():
@@ -75,7 +75,7 @@ def main(argv=None) -> None:
     played, eta = batch["play_index"].long(), batch["goal_steps"]
     top2 = q.topk(2, -1).values
     gamma = psi_model.gamma
-    print(f"{run_dir}: Psi trained {load_checkpoint(run_dir / 'checkpoints' / 'psi.pt')['step']} steps, "
+    print(f"{run_dir}: Psi trained {psi_ckpt['step']} steps, "
           f"{cfg.samples} windows, {state_play.num_plays} plays\n")
     print("| goal windows ahead | windows | Q of the data's play | gamma^(eta-1) | Q spread over plays | "
           "best-two gap (median) | V(s, g) | argmax Q = data's play | IQL actor = data's play | "

@@ -158,7 +158,7 @@ class Psi(nn.Module):
 
     def play_logits(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """The logits over plays of IQL's own policy, [..., N] (discrete variant): advantage-weighted regression
-        on the data's plays, so unlike argmax Q it never prefers a play the data did not take where it is."""
+        fitted on the data's plays only, where argmax Q also ranks plays by values nothing trained."""
         if self.variant != "discrete":
             raise ValueError("play_logits needs the discrete Psi (psi.variant = 'discrete')")
         return self.actor.module[0].module(observation, goal)

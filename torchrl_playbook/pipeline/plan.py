@@ -36,11 +36,15 @@ from torchrl_playbook.planning.trajectory import TTPlanConfig
 from torchrl_playbook.training import OfflineTrainer
 
 
+def build_psi(model_cfg, num_plays: int, playbook: Playbook) -> Psi:
+    """An untrained Psi over the first ``num_plays`` plays of ``playbook``, with its normalization."""
+    weights = playbook.plays.weights_from_index(torch.arange(num_plays)).detach()
+    return Psi(playbook.config.obs_dim, num_plays, model_cfg, normalizer=playbook.normalizer, play_weights=weights)
+
+
 def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run, name: str = "psi") -> Psi:
     """Stage 1: Psi on ``state_play`` with relabelled goals (``checkpoints/{name}.pt``); returned in eval mode."""
-    weights = playbook.plays.weights_from_index(torch.arange(state_play.num_plays)).detach()
-    psi = Psi(playbook.config.obs_dim, state_play.num_plays, cfg.model, normalizer=playbook.normalizer,
-              play_weights=weights)
+    psi = build_psi(cfg.model, state_play.num_plays, playbook)
     rb = goal_buffer(state_play, cfg.batch_size, p=cfg.goal_p, other_episode=cfg.other_episode)
     trainer = OfflineTrainer(name, psi, psi.loss_fn, torch.optim.Adam(psi.loss.parameters(), cfg.lr), rb.sample,
                              cfg.steps, checkpoint=run.dir / "checkpoints" / f"{name}.pt",

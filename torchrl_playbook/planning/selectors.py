@@ -18,12 +18,24 @@ from torchrl_playbook.modules.policy import PLAY_INDEX, PLAY_LOGITS
 from torchrl_playbook.objectives.psi import Psi
 
 
-class PsiGreedy(nn.Module):
-    """argmax over plays of Psi's Q(s, g, .)."""
+class _PsiSelector(nn.Module):
+    """A selector reading Psi: ``observation``, ``goal`` -> ``out_key``."""
+
+    out_key: str
 
     def __init__(self, psi: Psi):
         super().__init__()
         self.psi = psi
+
+    def td_module(self) -> TensorDictModule:
+        """``observation``, ``goal`` -> :attr:`out_key`."""
+        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[self.out_key])
+
+
+class PsiGreedy(_PsiSelector):
+    """argmax over plays of Psi's Q(s, g, .): ``play_index``."""
+
+    out_key = PLAY_INDEX
 
     def q_values(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.psi.q_values(observation, goal)
@@ -31,21 +43,11 @@ class PsiGreedy(nn.Module):
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.q_values(observation, goal).argmax(-1)
 
-    def td_module(self) -> TensorDictModule:
-        """``observation``, ``goal`` -> ``play_index``."""
-        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])
 
-
-class PsiPolicy(nn.Module):
+class PsiPolicy(_PsiSelector):
     """Psi's IQL actor over plays: ``play_logits`` (argmax when acting deterministically, as for Playbook+GCBC)."""
 
-    def __init__(self, psi: Psi):
-        super().__init__()
-        self.psi = psi
+    out_key = PLAY_LOGITS
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.psi.play_logits(observation, goal)
-
-    def td_module(self) -> TensorDictModule:
-        """``observation``, ``goal`` -> ``play_logits``."""
-        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_LOGITS])
