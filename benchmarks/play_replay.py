@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
 from torchrl_playbook.envs import ManiSkillEnv
 from torchrl_playbook.envs.play_table import SUBTASKS
 from torchrl_playbook.io import read_json
@@ -56,7 +56,7 @@ def main(argv=None) -> None:
     run_dir = Path(cfg.run_dir)
     config = read_json(run_dir / "config.json")
     data = DataConfig.from_dict(config["data"])
-    pb_cfg = PlaybookTrainConfig()
+    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])  # the model the run recorded
     demos = load_data(data, Run(dir=Path("/tmp/play_replay")), pb_cfg.horizon)
     playbook = build_playbook(pb_cfg, demos)
     playbook.load_state_dict(torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=True)["module"])

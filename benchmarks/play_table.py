@@ -34,10 +34,10 @@ from torchrl_playbook.pipeline import (
 )
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 
-PLAYBOOK_METHODS = ("psi_greedy", "psi_policy", "gcbc", "beam", "mcts")
+PLAYBOOK_METHODS = ("psi_greedy", "psi_policy", "psi_bcq", "gcbc", "beam", "mcts")
 BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql", "tt_iql": "iql"}
-LABELS = dict(psi_greedy="Playbook (Psi-greedy)", psi_policy="Playbook (Psi's policy)", gcbc="Playbook+GCBC", beam="Playbook (beam)",
-              mcts="Playbook (MCTS)", gc_bc="GCBC", gc_iql="GC-IQL",
+LABELS = dict(psi_greedy="Playbook (Psi-greedy)", psi_policy="Playbook (Psi's policy)", psi_bcq="Playbook (Psi-BCQ)",
+              gcbc="Playbook+GCBC", beam="Playbook (beam)", mcts="Playbook (MCTS)", gc_bc="GCBC", gc_iql="GC-IQL",
               gc_cql="GC-CQL", tt_iql="TT+IQL")
 
 
@@ -48,7 +48,7 @@ class Table2Config:
     seeds: tuple[int, ...] = (0, 1, 2)
     """training seeds"""
     methods: tuple[str, ...] = PLAYBOOK_METHODS + tuple(BASELINES)
-    """columns: psi_greedy, psi_policy, gcbc, beam, mcts (Playbook), gc_bc, gc_iql, gc_cql, tt_iql (raw actions)"""
+    """columns: psi_greedy, psi_policy, psi_bcq, gcbc, beam, mcts (Playbook), gc_bc, gc_iql, gc_cql, tt_iql (raw actions)"""
     out: str = "results/play_table"
     """output folder"""
     threads: int | None = None

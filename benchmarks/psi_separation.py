@@ -6,8 +6,9 @@ Playbook+GCBC's choice on the same windows.
 
 Per goal distance it prints: the mean Q of the play the data used; what discounting says that Q should be
 (gamma ** (eta - 1): the goal is reached at the end of the eta-th window); the mean spread of Q over the plays
-(max - min); the median gap between the best two plays; V(s, g); how often argmax Q, IQL's own policy (its actor,
-advantage-weighted regression) and GCBC choose the data's play.
+(max - min); the median gap between the best two plays; V(s, g); how often argmax Q, Psi-BCQ (argmax Q among the
+plays the actor supports), IQL's own policy (its actor, advantage-weighted regression) and GCBC choose the data's
+play.
 With reward 1 at the goal and gamma 0.99 per window, one window nearer is worth about 0.01 of Q: a Q less
 precise than that ranks the plausible plays close to arbitrarily.
 """
@@ -19,13 +20,14 @@ from pathlib import Path
 
 import torch
 
-from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
 from torchrl_playbook.data.goals import goal_buffer
 from torchrl_playbook.io import read_json
 from torchrl_playbook.modules.policy import PlayBC
 from torchrl_playbook.objectives.psi import PsiConfig
 from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
 from torchrl_playbook.pipeline.plan import build_psi
+from torchrl_playbook.planning import PsiBCQ
 from torchrl_playbook.training.trainer import load_checkpoint
 
 BUCKETS = ((1, 1), (2, 3), (4, 7), (8, 15), (16, 10**9))
@@ -39,6 +41,8 @@ class SeparationConfig:
     """a maniskill_plan run folder with checkpoints/playbook.pt, psi.pt and (optionally) gcbc.pt"""
     samples: int = 4000
     """relabelled windows drawn (same-episode goals only)"""
+    bcq_threshold: float = 0.3
+    """Psi-BCQ's support threshold"""
     seed: int = 0
 
 
@@ -47,7 +51,7 @@ def main(argv=None) -> None:
     torch.manual_seed(cfg.seed)
     run_dir = Path(cfg.run_dir)
     config = read_json(run_dir / "config.json")
-    pb_cfg = PlaybookTrainConfig()
+    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])  # the model the run recorded
     with tempfile.TemporaryDirectory() as tmp:
         run = Run(dir=Path(tmp), progress=False)
         demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
@@ -71,6 +75,7 @@ def main(argv=None) -> None:
             q = psi.q_values(batch["observation"], batch["goal"])
             v = psi.distance_value(batch["observation"], batch["goal"])
             actor_choice = psi.play_logits(batch["observation"], batch["goal"]).argmax(-1)
+            bcq_choice = PsiBCQ(psi, cfg.bcq_threshold)(batch["observation"], batch["goal"])
             bc_choice = None if gcbc is None else gcbc(batch["observation"], goal=batch["goal"]).argmax(-1)
     played, eta = batch["play_index"].long(), batch["goal_steps"]
     top2 = q.topk(2, -1).values
@@ -78,8 +83,8 @@ def main(argv=None) -> None:
     print(f"{run_dir}: Psi trained {psi_ckpt['step']} steps, "
           f"{cfg.samples} windows, {state_play.num_plays} plays\n")
     print("| goal windows ahead | windows | Q of the data's play | gamma^(eta-1) | Q spread over plays | "
-          "best-two gap (median) | V(s, g) | argmax Q = data's play | IQL actor = data's play | "
-          "GCBC = data's play |\n|---|---|---|---|---|---|---|---|---|---|")
+          "best-two gap (median) | V(s, g) | argmax Q = data's play | Psi-BCQ = data's play | "
+          "IQL actor = data's play | GCBC = data's play |\n|---|---|---|---|---|---|---|---|---|---|---|")
     for lo, hi in BUCKETS + ((1, 10**9),):
         m = (eta >= lo) & (eta <= hi)
         if not m.any():
@@ -88,11 +93,13 @@ def main(argv=None) -> None:
         ideal = gamma ** (eta[m].float() - 1)
         agree = (q[m].argmax(-1) == played[m]).float().mean()
         actor = (actor_choice[m] == played[m]).float().mean()
+        bcq = (bcq_choice[m] == played[m]).float().mean()
         bc = "—" if bc_choice is None else f"{(bc_choice[m] == played[m]).float().mean():.3f}"
         label = f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi < 10**9 else (f">= {lo}" if lo > 1 else "all"))
         print(f"| {label} | {int(m.sum())} | {qd.mean():.4f} | {ideal.mean():.4f} | "
               f"{(q[m].max(-1).values - q[m].min(-1).values).mean():.4f} | "
-              f"{(top2[m, 0] - top2[m, 1]).median():.4f} | {v[m].mean():.4f} | {agree:.3f} | {actor:.3f} | {bc} |")
+              f"{(top2[m, 0] - top2[m, 1]).median():.4f} | {v[m].mean():.4f} | {agree:.3f} | {bcq:.3f} | "
+              f"{actor:.3f} | {bc} |")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ and evaluate the selectors on sub-task chains.
     python recipes/maniskill_plan.py --selectors psi_greedy --scenarios.chains 1 2 3 --scenarios.scenarios 200
     python recipes/maniskill_plan.py --selectors psi_greedy gcbc beam mcts   # and the planners with Delta
     python recipes/maniskill_plan.py --selectors psi_policy beam --beam.value v   # IQL's own policy; V as value
+    python recipes/maniskill_plan.py --selectors psi_bcq --psi.conservative 0.01  # Q among supported plays; CQL term
 
 Everything lands in the run folder (``torchrl_playbook.pipeline.run``): started again with the same ``--run-dir``
 it resumes every stage and refuses a changed config unless ``--force``. Scenarios are described in
@@ -25,7 +26,7 @@ from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs, train_delt
 from torchrl_playbook.pipeline.run import run_recipe
 from torchrl_playbook.planning.beam import BeamSearchPlanner
 from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
-from torchrl_playbook.planning import PsiGreedy, PsiPolicy, chain_table, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning import PsiBCQ, PsiGreedy, PsiPolicy, chain_table, evaluate_scenarios, make_scenarios
 
 
 def main(cfg: PlanConfig) -> dict:
@@ -39,7 +40,7 @@ def main(cfg: PlanConfig) -> dict:
     with run.stage("convert"):
         state_play = convert(playbook, demos, run)
     selectors = {}
-    if {"psi_greedy", "psi_policy", "beam", "mcts"} & set(cfg.selectors):
+    if {"psi_greedy", "psi_policy", "psi_bcq", "beam", "mcts"} & set(cfg.selectors):
         with run.stage("psi"):
             psi = train_psi(cfg.psi, state_play, playbook, run)
         greedy = PsiGreedy(psi)
@@ -47,6 +48,8 @@ def main(cfg: PlanConfig) -> dict:
             selectors["psi_greedy"] = greedy
         if "psi_policy" in cfg.selectors:
             selectors["psi_policy"] = PsiPolicy(psi)
+        if "psi_bcq" in cfg.selectors:
+            selectors["psi_bcq"] = PsiBCQ(psi, cfg.bcq_threshold)
     planners = {"beam", "mcts"} & set(cfg.selectors)
     guided = ("beam" in planners and cfg.beam.proposal == "policy") or ("mcts" in planners and cfg.mcts.prior == "policy")
     gcbc = None

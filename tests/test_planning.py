@@ -247,7 +247,7 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     from torchrl_playbook.modules.policy import PlayBC
     from torchrl_playbook.objectives.psi import Psi, PsiConfig
     from torchrl_playbook.pipeline import selector_policy
-    from torchrl_playbook.planning import PsiGreedy, PsiPolicy, SetGoal
+    from torchrl_playbook.planning import PsiBCQ, PsiGreedy, PsiPolicy, SetGoal
     from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 
     torch.manual_seed(0)
@@ -257,7 +257,7 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     greedy = PsiGreedy(Psi(D, N, PsiConfig(hidden=16, depth=1)).eval())
     # 5 transitions: beam search's horizon of 2 plus the current state leave room for a context of 2
     delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=5)).eval()
-    selectors = dict(psi_greedy=greedy, psi_policy=PsiPolicy(greedy.psi),
+    selectors = dict(psi_greedy=greedy, psi_policy=PsiPolicy(greedy.psi), psi_bcq=PsiBCQ(greedy.psi),
                      gcbc=PlayBC(D, N, goal_dim=D, hidden=16).eval(),
                      beam=BeamSearchPlanner(delta, greedy.q_values, BeamConfig(width=4, expansion=2, horizon=2)),
                      mcts=MCTSPlanner([PlanningSet(delta, greedy.q_values)], MCTSConfig(iterations=3, depth=2)))

@@ -60,8 +60,9 @@ def test_psi_ranks_a_state_near_the_goal_above_a_far_one(variant):
     assert psi.q_values(near, goal).shape == (5, 2)
 
 
-def _stay_or_advance(p_advance: float, episodes: int = 60, windows: int = 12) -> StatePlayData:
-    """Play 1 advances one cell along a line (0.1 per cell), play 0 stays; each window advances with p_advance."""
+def _stay_or_advance(p_advance: float, episodes: int = 60, windows: int = 12, num_plays: int = 2) -> StatePlayData:
+    """Play 1 advances one cell along a line (0.1 per cell), play 0 stays; each window advances with p_advance.
+    Plays from 2 on exist but the data never takes them."""
     g = torch.Generator().manual_seed(3)
     rows = []
     for e in range(episodes):
@@ -77,7 +78,7 @@ def _stay_or_advance(p_advance: float, episodes: int = 60, windows: int = 12) ->
                     batch_size=[len(rows)])
     storage = LazyTensorStorage(len(rows))
     storage.set(torch.arange(len(rows)), td)
-    return StatePlayData(storage=storage, num_windows=len(rows), num_plays=2, horizon=10, tasks=["t"])
+    return StatePlayData(storage=storage, num_windows=len(rows), num_plays=num_plays, horizon=10, tasks=["t"])
 
 
 HERE = torch.tensor([[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
@@ -122,6 +123,69 @@ def test_psi_policy_weights_the_data_by_advantage():
         chosen[temperature] = actor(TensorDict(observation=HERE, goal=AHEAD, batch_size=[3]))["play_logits"].argmax(-1)
     assert chosen[1000.0].tolist() == [1, 1, 1], chosen
     assert chosen[10.0].tolist() == [0, 0, 0], chosen
+
+
+def _last_q_bias(psi):
+    """The output bias of every trained (and target) copy of Psi's Q network, [copies, N]."""
+    for params in (psi.loss.qvalue_network_params, psi.loss.target_qvalue_network_params):
+        yield params["module", "net", str(len(psi.qvalue.module.net) - 1), "bias"]
+
+
+def test_psi_bcq_picks_by_q_among_the_plays_the_actor_supports():
+    """Play 2 is never in the data; its Q is raised above every other play's by hand, as an extrapolation can be.
+    Psi-greedy then takes it; PsiBCQ (threshold 0.3) still advances toward a goal one cell ahead (the data advances
+    40% of the time, stays 60%: both supported); threshold 1 is the actor's argmax, which stays like the data."""
+    from torchrl_playbook.planning import PsiBCQ, PsiGreedy
+
+    torch.manual_seed(0)
+    rb = goal_buffer(_stay_or_advance(0.4, num_plays=3), 256, p=0.3, other_episode=0.1,
+                     generator=torch.Generator().manual_seed(1))
+    psi = Psi(obs_dim=2, num_plays=3, cfg=PsiConfig(hidden=64, tau=0.05))
+    _train(psi, rb, 600)
+    psi.eval()
+    with torch.no_grad():
+        for bias in _last_q_bias(psi):
+            bias[..., 2] += 10.0
+    td = TensorDict(observation=HERE, goal=AHEAD, batch_size=[3])
+    assert PsiGreedy(psi).td_module()(td.clone())["play_index"].tolist() == [2, 2, 2]
+    assert PsiBCQ(psi, 0.3).td_module()(td.clone())["play_index"].tolist() == [1, 1, 1]
+    assert PsiBCQ(psi, 1.0).td_module()(td.clone())["play_index"].tolist() == [0, 0, 0]
+    assert PsiBCQ(psi, 0.0).td_module()(td.clone())["play_index"].tolist() == [2, 2, 2]
+    with pytest.raises(ValueError, match="threshold"):
+        PsiBCQ(psi, 1.5)
+
+
+def test_a_conservative_psi_ranks_a_play_the_data_never_took_below_those_it_did():
+    """Play 2 is never in the data and starts with the highest Q (its output bias raised by 2, as an
+    extrapolation can be). Plain IQL never trains that output and keeps it first; CQL's term over plays pushes it
+    below the data's plays and keeps their ranking: toward a goal ahead, advancing stays first. The term trains
+    the loss's own Q copies."""
+    argmax = {}
+    for conservative in (0.0, 0.01):
+        torch.manual_seed(0)
+        rb = goal_buffer(_stay_or_advance(0.4, num_plays=3), 256, p=0.3, other_episode=0.1,
+                         generator=torch.Generator().manual_seed(1))
+        psi = Psi(obs_dim=2, num_plays=3, cfg=PsiConfig(hidden=64, tau=0.05, conservative=conservative))
+        with torch.no_grad():
+            for bias in _last_q_bias(psi):
+                bias[..., 2] += 2.0
+        if conservative:
+            batch = rb.sample()
+            out = psi.loss_fn(batch)
+            assert torch.isclose(out["loss_conservative"], conservative * psi.conservative_term(batch))
+            out["loss_conservative"].backward()
+            assert next(_last_q_bias(psi)).grad is not None  # the trained copies, not self.qvalue's own parameters
+        else:
+            assert "loss_conservative" not in psi.loss_fn(rb.sample()).keys()
+        _train(psi, rb, 600)
+        psi.eval()
+        with torch.no_grad():
+            argmax[conservative] = [psi.q_values(HERE, goal).argmax(-1).tolist()
+                                    for goal in (AHEAD, HERE + torch.tensor([0.3, 0.0]))]
+    assert argmax[0.0] == [[2, 2, 2]] * 2, argmax
+    assert argmax[0.01] == [[1, 1, 1]] * 2, argmax
+    with pytest.raises(ValueError, match="conservative"):
+        PsiConfig(variant="continuous", conservative=0.1)
 
 
 @pytest.mark.slow

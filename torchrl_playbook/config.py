@@ -371,7 +371,7 @@ class ExtensionConfig:
 
 
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
-SELECTORS = ("psi_greedy", "psi_policy", "gcbc", "beam", "mcts")
+SELECTORS = ("psi_greedy", "psi_policy", "psi_bcq", "gcbc", "beam", "mcts")
 
 
 @dataclass
@@ -387,9 +387,12 @@ class PlanConfig:
     mcts: MCTSConfig = field(default_factory=MCTSConfig)
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     selectors: tuple[Literal[SELECTORS], ...] = ("psi_greedy", "gcbc")  # type: ignore[valid-type]
-    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), psi_policy (Psi's IQL actor over plays), gcbc
-    (goal-conditioned play BC), beam (beam search with Delta and Psi), mcts (MCTS with the one planning set
-    {Delta, Psi})"""
+    """play selectors to evaluate: psi_greedy (argmax of Psi's Q), psi_policy (Psi's IQL actor over plays), psi_bcq
+    (argmax Q among the plays Psi's actor supports), gcbc (goal-conditioned play BC), beam (beam search with Delta
+    and Psi), mcts (MCTS with the one planning set {Delta, Psi})"""
+    bcq_threshold: float = 0.3
+    """psi_bcq: a play is supported where its probability under Psi's actor is at least this times the most
+    probable play's (discrete BCQ's value)"""
     replan_every: Optional[int] = None
     """steps a chosen play is held before the selector chooses again (default: the playbook's window H)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
@@ -404,6 +407,7 @@ class PlanConfig:
         if not self.selectors:
             raise FieldError(self, "selectors", "must name at least one selector")
         positive(self, "replan_every", optional=True)
+        check_range(self, "bcq_threshold", 0, 1)
 
 
 PLAN_PRESETS = {

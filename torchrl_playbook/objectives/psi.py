@@ -9,6 +9,10 @@ Two variants (``PsiConfig.variant``):
 * ``"continuous"`` (the official code's): TorchRL's ``IQLLoss``; the action is the play's weight vector in
   [0, 1]^M, Q(s, g, w) takes it as an input, the actor is a squashed Gaussian over weight vectors; a play's value
   is Q at its own weights.
+
+Q is fitted only at the plays the data took in a state; ``PsiConfig.conservative`` adds CQL's term over plays
+(Kumar et al. 2020, discrete form: logsumexp of Q over plays minus Q of the data's play) so that plays the data
+never took there rank below those it did.
 """
 from __future__ import annotations
 
@@ -46,6 +50,9 @@ class PsiConfig:
     variant: Literal["discrete", "continuous"] = "discrete"
     """discrete: DiscreteIQLLoss over play indices; continuous: IQLLoss over the plays' weight vectors (module
     docstring)"""
+    conservative: float = 0.0
+    """weight of CQL's term over plays added to the Q loss (discrete variant; 0: plain IQL). A data play's Q
+    shifts by up to about half this weight, against about 1 - gamma between plays one window apart"""
 
     def __post_init__(self):
         run_checks(self)
@@ -58,6 +65,9 @@ class PsiConfig:
         check_range(self, "tau", 0, 1, lo_open=True)
         if self.variant not in ("discrete", "continuous"):
             raise FieldError(self, "variant", f"must be 'discrete' or 'continuous', got {self.variant!r}")
+        check_range(self, "conservative", 0)
+        if self.conservative > 0 and self.variant != "discrete":
+            raise FieldError(self, "conservative", "CQL's term over plays needs variant 'discrete'")
 
 
 class _GoalNet(nn.Module):
@@ -94,7 +104,7 @@ class Psi(nn.Module):
                  normalizer: Optional[nn.Module] = None, play_weights: Optional[torch.Tensor] = None):
         super().__init__()
         cfg = cfg or PsiConfig()
-        self.num_plays, self.variant = num_plays, cfg.variant
+        self.num_plays, self.variant, self.conservative = num_plays, cfg.variant, cfg.conservative
         keys = ["observation", "goal"]
         self.value = TensorDictModule(_GoalNet(obs_dim, 1, cfg, normalizer), keys, ["state_value"])
         if cfg.variant == "discrete":
@@ -132,7 +142,23 @@ class Psi(nn.Module):
         return batch
 
     def loss_fn(self, batch: TensorDictBase) -> TensorDictBase:
-        return self.loss(self.prepare(batch))
+        """IQL's losses on ``batch`` and, with ``conservative`` > 0, ``loss_conservative``."""
+        out = self.loss(self.prepare(batch))
+        if self.conservative > 0:
+            out.set("loss_conservative", self.conservative * self.conservative_term(batch))
+        return out
+
+    def conservative_term(self, batch: TensorDictBase) -> torch.Tensor:
+        """CQL's term over plays, on the Q networks the loss trains: logsumexp_p Q(s, g, p) - Q(s, g, data's play),
+        summed over the Q copies (as IQL sums their TD losses) and averaged over the batch."""
+        index = batch.get("play_index").long().unsqueeze(-1)
+        params = self.loss.qvalue_network_params
+        terms = []
+        for i in range(params.shape[0]):
+            with params[i].to_module(self.qvalue):
+                q = self.qvalue.module(batch.get("observation"), batch.get("goal"))
+            terms.append(torch.logsumexp(q, -1) - q.gather(-1, index).squeeze(-1))
+        return torch.stack(terms).sum(0).mean()
 
     def q_values(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """Q(s, g, play) for every play, [..., N]: the minimum over IQL's target Q networks, the value its actor

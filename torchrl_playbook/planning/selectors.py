@@ -5,6 +5,7 @@
 * :class:`PsiGreedy`: the play with the highest Q(s, g, play) of Psi;
 * :class:`PsiPolicy`: IQL's own policy over plays (Psi's actor, advantage-weighted regression on the data's
   plays); argmax Q also ranks plays the data never took in a state, whose Q nothing trained;
+* :class:`PsiBCQ`: argmax Q among the plays Psi's actor supports (discrete BCQ's filter, Fujimoto et al. 2019);
 * Playbook+GCBC: :class:`~torchrl_playbook.modules.policy.PlayBC` with ``goal_dim`` set, trained by
   :func:`torchrl_playbook.pipeline.plan.train_gcbc`.
 """
@@ -51,3 +52,22 @@ class PsiPolicy(_PsiSelector):
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.psi.play_logits(observation, goal)
+
+
+class PsiBCQ(PsiGreedy):
+    """argmax of Q(s, g, .) among the plays whose probability under Psi's actor is at least ``threshold`` times the
+    most probable play's (discrete BCQ's filter; its paper's threshold is 0.3): Q chooses, but only among plays
+    the data takes in such a state, so plays whose Q nothing trained are never picked. ``threshold`` 0 is
+    :class:`PsiGreedy`, 1 the actor's argmax."""
+
+    def __init__(self, psi: Psi, threshold: float = 0.3):
+        super().__init__(psi)
+        if not 0 <= threshold <= 1:
+            raise ValueError(f"PsiBCQ's threshold must lie in [0, 1], got {threshold}")
+        self.threshold = threshold
+
+    def q_values(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Q with the plays the actor does not support at -inf."""
+        logits = self.psi.play_logits(observation, goal)
+        supported = logits - logits.max(-1, keepdim=True).values >= torch.log(torch.tensor(self.threshold))
+        return self.psi.q_values(observation, goal).masked_fill(~supported, float("-inf"))
