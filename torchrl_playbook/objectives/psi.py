@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Literal, Optional
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, OneHot
@@ -187,7 +187,8 @@ class Psi(nn.Module):
         fitted on the data's plays only, where argmax Q also ranks plays by values nothing trained."""
         if self.variant != "discrete":
             raise ValueError("play_logits needs the discrete Psi (psi.variant = 'discrete')")
-        return self.actor.module[0].module(observation, goal)
+        inputs = TensorDict(observation=observation, goal=goal, batch_size=observation.shape[:-1])
+        return self.actor.get_dist_params(inputs).get("logits")
 
     @torch.no_grad()
     def distance_value(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
