@@ -151,14 +151,17 @@ class Psi(nn.Module):
     def conservative_term(self, batch: TensorDictBase) -> torch.Tensor:
         """CQL's term over plays, on the Q networks the loss trains: logsumexp_p Q(s, g, p) - Q(s, g, data's play),
         summed over the Q copies (as IQL sums their TD losses) and averaged over the batch."""
-        index = batch.get("play_index").long().unsqueeze(-1)
-        params = self.loss.qvalue_network_params
-        terms = []
+        q = self._q_copies(self.loss.qvalue_network_params, batch.get("observation"), batch.get("goal"))
+        index = batch.get("play_index").long()[..., None].expand(*q.shape[:-1], 1)
+        return (torch.logsumexp(q, -1) - q.gather(-1, index).squeeze(-1)).sum(0).mean()
+
+    def _q_copies(self, params: TensorDictBase, *inputs: torch.Tensor) -> torch.Tensor:
+        """The Q network under each of the stacked parameter copies ``params``, stacked: [copies, ...]."""
+        values = []
         for i in range(params.shape[0]):
             with params[i].to_module(self.qvalue):
-                q = self.qvalue.module(batch.get("observation"), batch.get("goal"))
-            terms.append(torch.logsumexp(q, -1) - q.gather(-1, index).squeeze(-1))
-        return torch.stack(terms).sum(0).mean()
+                values.append(self.qvalue.module(*inputs))
+        return torch.stack(values)
 
     def q_values(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """Q(s, g, play) for every play, [..., N]: the minimum over IQL's target Q networks, the value its actor
@@ -174,12 +177,7 @@ class Psi(nn.Module):
             inputs = (observation.unsqueeze(-2).expand(*batch, N, observation.shape[-1]),
                       goal.unsqueeze(-2).expand(*batch, N, goal.shape[-1]),
                       self.play_weights.expand(*batch, *self.play_weights.shape))
-        params = self.loss.target_qvalue_network_params
-        values = []
-        for i in range(params.shape[0]):
-            with params[i].to_module(self.qvalue):
-                values.append(self.qvalue.module(*inputs))
-        q = torch.stack(values).min(0).values
+        q = self._q_copies(self.loss.target_qvalue_network_params, *inputs).min(0).values
         return q if self.variant == "discrete" else q.squeeze(-1)
 
     def play_logits(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
