@@ -167,6 +167,53 @@ def test_scenario_is_reproduced_from_its_seed_and_evaluated():
         env.close()
 
 
+def test_a_killed_scenario_evaluation_resumes_exactly(tmp_path):
+    """A policy that samples from torch's RNG (as the planners do through Delta) is killed in the third of three
+    scenarios; started again, the evaluation skips the two it finished and ends with every outcome, and the
+    actions, of an uninterrupted run."""
+    from torchrl_playbook.planning import evaluate_scenarios, make_scenarios
+
+    scenarios = make_scenarios(1, 3, progress=False)
+
+    class Random(TensorDictModuleBase):
+        in_keys, out_keys = ["observation"], ["action"]
+
+        def __init__(self, die_at=None):
+            super().__init__()
+            self.calls, self.die_at, self.actions = 0, die_at, []
+
+        def forward(self, td):
+            self.calls += 1
+            if self.calls == self.die_at:
+                raise KeyboardInterrupt
+            td["action"] = torch.rand(1, 7) * 2 - 1
+            self.actions.append(td["action"].clone())
+            return td
+
+    def evaluate(policy, out):
+        return evaluate_scenarios(lambda env: policy, scenarios, budget_per_subtask=4, out=out, progress=False)
+
+    torch.manual_seed(0)
+    whole = Random()
+    expected = evaluate(whole, tmp_path / "whole.json")
+    torch.manual_seed(0)
+    out = tmp_path / "killed.json"
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(Random(die_at=2 * 4 + 2), out)  # two scenarios of 4 steps, then one step into the third
+    partial = Path(str(out) + ".partial.pt")
+    assert not out.exists() and len(torch.load(partial, weights_only=True)["results"]) == 2
+    torch.manual_seed(123)  # what the restored RNG state must undo
+    rest = Random()
+    resumed = evaluate(rest, out)
+    assert resumed == expected and not partial.exists()
+    assert len(rest.actions) == 4 and all(torch.equal(a, b) for a, b in zip(rest.actions, whole.actions[8:]))
+    # a partial file of another budget is refused, naming it
+    other = tmp_path / "other.json"
+    torch.save(dict(k=1, budget_per_subtask=9, seeds=[], results=[], rng=None), str(other) + ".partial.pt")
+    with pytest.raises(ValueError, match="other.json.partial.pt"):
+        evaluate(Random(), other)
+
+
 @pytest.mark.slow
 def test_plan_recipe_smoke_and_resume(tmp_path):
     """recipes/maniskill_plan.py end to end on the shipped play data (smoke sizes), then resumed unchanged."""
@@ -302,18 +349,35 @@ def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):
     assert recipe.remove_stale_outputs(d, ["scenarios.chains"], {}, {}) == [] and (d / "eval").exists()
 
 
-def test_plan_recipe_force_keeps_evaluations_when_only_the_chain_lengths_change(tmp_path):
-    from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs
+def test_plan_recipe_force_removes_only_what_a_change_makes_stale(tmp_path):
+    from torchrl_playbook.pipeline.plan import SELECTOR_INPUTS, remove_stale_plan_outputs
 
     def folder():
         (tmp_path / "checkpoints").mkdir(exist_ok=True)
         (tmp_path / "eval").mkdir(exist_ok=True)
-        for n in ("playbook", "psi", "delta"):
+        for n in ("playbook", "psi", "gcbc", "delta"):
             (tmp_path / "checkpoints" / f"{n}.pt").write_text("x")
+        for name in SELECTOR_INPUTS:
+            (tmp_path / "eval" / f"{name}_k3.json").write_text("{}")
+        (tmp_path / "eval" / "mcts_k2.json.partial.pt").write_text("x")
         return tmp_path
 
-    assert remove_stale_plan_outputs(folder(), ["scenarios.chains"], {}, {}) == [] and (tmp_path / "eval").exists()
-    remove_stale_plan_outputs(folder(), ["scenarios.scenarios"], {}, {})
-    assert not (tmp_path / "eval").exists() and (tmp_path / "checkpoints" / "psi.pt").exists()
-    remove_stale_plan_outputs(folder(), ["psi.steps"], {}, {})
-    assert not (tmp_path / "checkpoints" / "psi.pt").exists() and (tmp_path / "checkpoints" / "delta.pt").exists()
+    def left(forced, old=None, new=None):
+        remove_stale_plan_outputs(folder(), forced, old or {}, new or {})
+        ckpts = sorted(p.stem for p in (tmp_path / "checkpoints").glob("*.pt"))
+        evals = sorted(p.name.split("_k")[0] for p in (tmp_path / "eval").glob("*")) if (tmp_path / "eval").exists() else []
+        return ckpts, evals
+
+    every = ["delta", "gcbc", "playbook", "psi"]
+    assert left(["scenarios.chains"]) == (every, sorted([*SELECTOR_INPUTS, "mcts"]))  # kept per chain length
+    assert left(["scenarios.scenarios"]) == (every, [])
+    assert left(["playbook.steps"]) == ([], [])
+    assert left(["psi.steps"]) == (["delta", "gcbc", "playbook"], ["gcbc"])
+    assert left(["delta.steps"]) == (["gcbc", "playbook", "psi"], ["gcbc", "psi_bcq", "psi_greedy", "psi_policy"])
+    assert left(["bcq_threshold"]) == (every, ["beam", "gcbc", "mcts", "mcts", "psi_greedy", "psi_policy"])
+    assert left(["mcts.iterations"]) == (every, ["beam", "gcbc", "psi_bcq", "psi_greedy", "psi_policy"])
+    guided = ["beam", "mcts", "psi_bcq", "psi_greedy", "psi_policy"]
+    assert left(["gcbc.steps"]) == (["delta", "playbook", "psi"], sorted(guided + ["mcts"]))
+    # beam search guided by GCBC (its proposal) reads it: a GCBC change stales it too
+    assert left(["gcbc.steps"], {"beam.proposal": "delta"}, {"beam.proposal": "policy"}) == (
+        ["delta", "playbook", "psi"], ["mcts", "mcts", "psi_bcq", "psi_greedy", "psi_policy"])

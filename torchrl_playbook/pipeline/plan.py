@@ -142,28 +142,44 @@ def gc_baseline_policy(baseline: Baseline, demos: Demonstrations, spec) -> GoalC
 
 # what each stage of recipes/maniskill_plan.py leaves in its run folder, and what a changed field makes stale
 PLAN_OUTPUTS = dict(playbook=("checkpoints/playbook.pt",), psi=("checkpoints/psi.pt",), gcbc=("checkpoints/gcbc.pt",),
-                    delta=("checkpoints/delta.pt",), eval=("eval",))
+                    delta=("checkpoints/delta.pt",))
 
+SELECTOR_INPUTS = dict(psi_greedy={"psi"}, psi_policy={"psi"}, psi_bcq={"psi", "bcq_threshold"}, gcbc={"gcbc"},
+                       beam={"psi", "delta", "beam"}, mcts={"psi", "delta", "mcts"})
+"""the config heads each selector's evaluation (``eval/{selector}_k*.json``) depends on, besides the playbook"""
 
 KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir")
 """config fields whose change alone stales no evaluation (each is kept per chain length)"""
 
 
 def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
-    """What ``--force`` does to a planning run folder: a changed playbook field makes everything stale, a Psi or
-    GCBC field that selector and the evaluation, any other field the evaluation only (but the chain lengths and
-    the scenarios' folder alone nothing: an evaluation is kept per chain length)."""
+    """What ``--force`` does to a planning run folder: a changed playbook, data or seed field makes everything
+    stale; a Psi, GCBC or Delta field that checkpoint and the evaluations of the selectors that read it
+    (:data:`SELECTOR_INPUTS`; beam search and MCTS read GCBC too where they are guided by it); a selector's own
+    settings (``beam.*``, ``mcts.*``, ``bcq_threshold``) its evaluations only; any other field (the scenarios'
+    number or budget, ``replan_every``) every evaluation. The chain lengths and the scenarios' folder alone stale
+    nothing: an evaluation is kept per chain length. ``old``, ``new``: the recorded and the new config, flattened."""
     changed = [f for f in changed if f not in KEEPS_EVALUATIONS]
-    if not changed:  # evaluations are kept per chain length
+    if not changed:
         return []
-    stale = {"eval"}
+    inputs = {name: set(heads) for name, heads in SELECTOR_INPUTS.items()}
+    for name, field in (("beam", "beam.proposal"), ("mcts", "mcts.prior")):
+        if "policy" in (old.get(field), new.get(field)):
+            inputs[name].add("gcbc")
+    stages, selectors = set(), set()
     for f in changed:
         head = f.split(".")[0]
         if head in ("playbook", "data", "seed", "run"):
-            stale |= set(PLAN_OUTPUTS)
-        elif head in ("psi", "gcbc", "delta"):
-            stale.add(head)
-    return remove_matching(run_dir, [p for stage in stale for p in PLAN_OUTPUTS[stage]])
+            return remove_matching(run_dir, [p for paths in PLAN_OUTPUTS.values() for p in paths] + ["eval"])
+        if head in ("psi", "gcbc", "delta"):
+            stages.add(head)
+        if head in ("psi", "gcbc", "delta", "beam", "mcts", "bcq_threshold"):
+            selectors |= {name for name, heads in inputs.items() if head in heads}
+        else:
+            selectors |= set(inputs)
+    patterns = [p for stage in stages for p in PLAN_OUTPUTS[stage]]
+    patterns += [f"eval/{name}_k*.json*" for name in sorted(selectors)]
+    return remove_matching(run_dir, patterns)
 
 
 def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None, name: str = "delta"):

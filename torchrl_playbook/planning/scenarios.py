@@ -197,25 +197,48 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
                        out: Optional[Path] = None, obs_pad_to: Optional[int] = None, progress: bool = True,
                        name: str = "") -> dict:
     """Run ``make_policy(env)`` on every scenario (one episode each); the summary (:func:`chain_metrics` plus every
-    scenario's outcome) is cached as ``out`` (JSON) and read back from there when it exists."""
+    scenario's outcome) is cached as ``out`` (JSON) and read back from there when it exists.
+
+    With ``out``, each finished scenario is also kept in ``OUT.partial.pt`` with every RNG's state after it (a
+    planner samples from Delta), so a killed evaluation started again skips the scenarios it finished and goes on
+    exactly as it would have: each scenario runs in a freshly built scene. A partial file of other scenarios or
+    another budget is an error naming it."""
     if out is not None and Path(out).exists():
         return read_json(out, "delete it to evaluate again")
-    env = scenario_env(obs_pad_to)
-    try:
-        policy = make_policy(env)
-        results = []
-        bar = Progress(len(scenarios.scenarios), f"{name or 'policy'} k={scenarios.k}", unit="scenario",
-                       enabled=progress)
-        for s in scenarios.scenarios:
-            results.append(run_scenario(policy, env, s, budget_per_subtask))
-            bar.update(1)
-        bar.close()
-    finally:
-        env.close()
+    from torchrl_playbook.training.trainer import rng_state, set_rng_state
+
+    partial = None if out is None else Path(str(out) + ".partial.pt")
+    seeds = [s.seed for s in scenarios.scenarios]
+    results = []
+    if partial is not None and partial.exists():
+        saved = torch.load(partial, weights_only=True)
+        if saved["k"] != scenarios.k or saved["budget_per_subtask"] != budget_per_subtask or \
+                saved["seeds"] != seeds[: len(saved["seeds"])]:
+            raise ValueError(f"{partial}: a partial evaluation of other scenarios or another budget; delete it to "
+                             "evaluate from the first scenario")
+        results = saved["results"]
+        set_rng_state(saved["rng"])
+        logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
+    if len(results) < len(seeds):
+        env = scenario_env(obs_pad_to)
+        try:
+            policy = make_policy(env)
+            bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", unit="scenario", enabled=progress)
+            bar.update(len(results))
+            for s in scenarios.scenarios[len(results):]:
+                results.append(run_scenario(policy, env, s, budget_per_subtask))
+                bar.update(1)
+                if partial is not None:
+                    atomic_save(dict(k=scenarios.k, budget_per_subtask=budget_per_subtask,
+                                     seeds=seeds[: len(results)], results=results, rng=rng_state()), partial)
+            bar.close()
+        finally:
+            env.close()
     summary = dict(chain_metrics(results, scenarios.k), k=scenarios.k, budget_per_subtask=budget_per_subtask,
                    results=results)
     if out is not None:
         write_json(summary, out)
+        partial.unlink(missing_ok=True)
     return summary
 
 
