@@ -107,6 +107,25 @@ def test_a_frozen_action_encoder_gives_its_mean_latent(tmp_path, push_demos, fro
     assert latents and set(latents) == {not sampled}
 
 
+def test_only_wholly_frozen_modules_leave_training_mode(tmp_path, push_demos):
+    """During an extension step the plays (their new block trains, and they count usage) and the primitives (a new
+    group) stay in training mode; the frozen state VAE, IB model and original embedding parts run in eval mode."""
+    from torchrl_playbook.pipeline.extend import frozen_modules_to_eval
+
+    _, _, _, pb = _setup(tmp_path, push_demos)
+    pb.extend(2, 1)
+    pb.train()
+    named = frozen_modules_to_eval(pb)
+    assert {"state_vae", "latent_mapping", "embedding.action_encoder", "embedding.state_encoder",
+            "embedding.projection", "primitives.hidden", "primitives.out"} <= set(named)
+    assert pb.plays.training and pb.primitives.training and pb.embedding.training
+    assert pb.embedding.branches[0].training and pb.primitives.extra[0].training
+    assert not pb.state_vae.training and not pb.embedding.action_encoder.training
+    pb.train()
+    assert "embedding.action_encoder" not in frozen_modules_to_eval(pb, keep_training=pb.embedding.action_encoder)
+    assert pb.embedding.action_encoder.training and pb.embedding.action_encoder.net.training
+
+
 def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
     small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4, buffer="small")

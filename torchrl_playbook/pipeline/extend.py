@@ -56,14 +56,31 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, **({} if finetune else dict(c3=0.0, c4=0.0)))
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
     playbook.train()  # a trained playbook comes in eval mode: plays would count no usage
-    if not finetune and cfg.frozen_latent == "mean":
-        playbook.embedding.action_encoder.eval()
+    if not finetune:
+        keep = playbook.embedding.action_encoder if cfg.frozen_latent == "sample" else None
+        frozen_modules_to_eval(playbook, keep_training=keep)
     trainer = OfflineTrainer(name, playbook, loss, torch.optim.Adam(params, cfg.lr), sampler.sample, cfg.steps,
                              checkpoint=path, logger=run.logger, progress=run.progress,
                              hooks=(reseed_hook(loss, cfg.reseed_every, cfg.steps),),
                              checkpoint_every=max(1, min(1000, cfg.steps // 10)))
     trainer.run()
     return playbook.eval()
+
+
+def frozen_modules_to_eval(module: torch.nn.Module, keep_training: torch.nn.Module | None = None) -> list[str]:
+    """Put every submodule whose parameters are all frozen in eval mode, as frozen layers usually run (a frozen
+    encoder's sample only adds noise), except ``keep_training`` and what it holds; returns their names. A module
+    holding a trainable parameter anywhere below it (the play set with its new block, the primitives with their
+    new group) stays in training mode: the plays count their usage there."""
+    skip = set() if keep_training is None else {id(m) for m in keep_training.modules()}
+    named = []
+    for name, m in module.named_modules():
+        params = list(m.parameters())
+        if id(m) in skip or not params or any(p.requires_grad for p in params):
+            continue
+        m.eval()
+        named.append(name)
+    return named
 
 
 def summed_logits(playbook: Playbook, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
