@@ -5,6 +5,7 @@
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --neighbour   # beside a busy process
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --autocast    # and in bf16 autocast
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --compile     # and torch.compile'd
+    python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --breakdown   # the step's parts alone
 
 Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
 parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
@@ -72,6 +73,9 @@ class LossSpeedConfig:
     first steps, which compile, are among the warm-up)"""
     profile: bool = False
     """after timing, print torch.profiler's top operators over 10 more steps of each method"""
+    breakdown: bool = False
+    """after timing, time each part of the playbook's step alone (forward and backward of every loss term on one
+    batch, the primitives alone, Adam's step) beside bc_pairs' whole step, in ms and as a share of BC's step"""
 
 
 def main(argv=None) -> None:
@@ -137,6 +141,11 @@ def main(argv=None) -> None:
         if cfg.profile:
             for label, trainer, *_ in prepared:
                 _profile(trainer, label)
+        if cfg.breakdown:
+            if not {"playbook", "bc_pairs"} <= set(methods):
+                raise SystemExit("--breakdown compares the playbook's parts with bc_pairs: include both in --methods")
+            trainers = {label: trainer for label, trainer, *_ in prepared}
+            _breakdown(trainers["playbook"], trainers["bc_pairs"], cfg.steps, max(1, cfg.rounds))
     finally:
         if busy is not None:
             busy.kill()
@@ -160,6 +169,60 @@ def _profile(trainer: OfflineTrainer, name: str, steps: int = 10) -> None:
         trainer.run()
     print(f"\n{name}: torch.profiler over {steps} steps\n"
           + prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+
+
+def _breakdown(playbook: OfflineTrainer, bc: OfflineTrainer, steps: int, rounds: int) -> None:
+    """Each part of the playbook's step alone on one batch (forward + backward, gradients cleared), the median of
+    ``rounds`` rounds of ``steps`` calls, the parts interleaved; and bc_pairs' whole step."""
+    loss, pb = playbook.loss_fn, playbook.module
+    batch = playbook.sample()
+    M, width = pb.primitives.num_primitives, pb.primitives.hidden[0].weight.shape[-1]
+    states = pb.normalizer(batch.get(("window", "observation")).flatten(0, 1))
+
+    def backward(value):
+        value.backward()
+        pb.zero_grad(set_to_none=True)
+
+    def nll():  # primitives, MCP product, log-density, from the batch's quantized plays
+        enc = loss.encode(batch)
+        backward(loss.nll_loss(batch, dict(enc, w_st=enc["w_st"].detach()))[0])
+
+    def primitives_only():
+        loc, scale = pb.primitives(states)
+        backward(loc.sum() + scale.sum())
+
+    def adam():
+        for p in pb.parameters():
+            p.grad = torch.zeros_like(p)
+        playbook.optimizer.step()
+        pb.zero_grad(set_to_none=True)
+
+    parts = {
+        "whole step (sample, loss, backward, Adam)": lambda: (setattr(playbook, "steps", playbook.steps + 1),
+                                                               playbook.run()),
+        "loss forward + backward": lambda: backward(total(loss(batch))),
+        "embedding + quantization (codebook, commitment)": lambda: backward(sum(loss.vq_losses(loss.encode(batch)))),
+        "NLL: primitives, MCP product, log-density": nll,
+        f"primitives alone ({M} heads x {width} on {states.shape[0]} states)": primitives_only,
+        "IB pair term": lambda: backward(loss.ib_loss(batch, loss.encode(batch))[0]),
+        "state VAE": lambda: backward(loss.vae_loss(batch)[0]),
+        "Adam step": adam,
+        "bc_pairs: whole step": lambda: (setattr(bc, "steps", bc.steps + 1), bc.run()),
+    }
+    from torchrl_playbook.objectives.playbook import total_loss as total
+
+    times = {name: [] for name in parts}
+    for _ in range(rounds):
+        for name, fn in parts.items():
+            fn()  # warm
+            t = time.perf_counter()
+            for _ in range(steps):
+                fn()
+            times[name].append((time.perf_counter() - t) / steps * 1e3)
+    bc_ms = float(np.median(times["bc_pairs: whole step"]))
+    print(f"\nthe playbook's step by part (ms, median of {rounds} rounds of {steps}; x bc_pairs' whole step)")
+    for name, t in times.items():
+        print(f"  {name:58s} {np.median(t):8.1f} {np.median(t) / bc_ms:6.2f}")
 
 
 def _autocast(loss_fn):
