@@ -34,7 +34,7 @@ import tyro
 
 from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
 from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
-from torchrl_playbook.objectives import PlaybookLoss
+from torchrl_playbook.objectives import PlaybookLoss, total_loss
 from torchrl_playbook.pipeline import Run, build_playbook, load_data
 from torchrl_playbook.training import OfflineTrainer
 
@@ -200,7 +200,7 @@ def _breakdown(playbook: OfflineTrainer, bc: OfflineTrainer, steps: int, rounds:
     parts = {
         "whole step (sample, loss, backward, Adam)": lambda: (setattr(playbook, "steps", playbook.steps + 1),
                                                                playbook.run()),
-        "loss forward + backward": lambda: backward(total(loss(batch))),
+        "loss forward + backward": lambda: backward(total_loss(loss(batch))),
         "embedding + quantization (codebook, commitment)": lambda: backward(sum(loss.vq_losses(loss.encode(batch)))),
         "NLL: primitives, MCP product, log-density": nll,
         f"primitives alone ({M} heads x {width} on {states.shape[0]} states)": primitives_only,
@@ -209,8 +209,6 @@ def _breakdown(playbook: OfflineTrainer, bc: OfflineTrainer, steps: int, rounds:
         "Adam step": adam,
         "bc_pairs: whole step": lambda: (setattr(bc, "steps", bc.steps + 1), bc.run()),
     }
-    from torchrl_playbook.objectives.playbook import total_loss as total
-
     times = {name: [] for name in parts}
     for _ in range(rounds):
         for name, fn in parts.items():

@@ -31,6 +31,7 @@ from torchrl.envs.utils import step_mdp
 
 from torchrl_playbook.io import atomic_save, read_json, write_json
 from torchrl_playbook.progress import Progress
+from torchrl_playbook.training.trainer import rng_state, set_rng_state
 
 logger = logging.getLogger(__name__)
 
@@ -205,8 +206,6 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
     another budget is an error naming it."""
     if out is not None and Path(out).exists():
         return read_json(out, "delete it to evaluate again")
-    from torchrl_playbook.training.trainer import rng_state, set_rng_state
-
     partial = None if out is None else Path(str(out) + ".partial.pt")
     seeds = [s.seed for s in scenarios.scenarios]
     results = []
@@ -223,8 +222,8 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
         env = scenario_env(obs_pad_to)
         try:
             policy = make_policy(env)
-            bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", unit="scenario", enabled=progress)
-            bar.update(len(results))
+            bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", initial=len(results), unit="scenario",
+                           enabled=progress)
             for s in scenarios.scenarios[len(results):]:
                 results.append(run_scenario(policy, env, s, budget_per_subtask))
                 bar.update(1)
