@@ -185,12 +185,22 @@ class RunConfig:
         positive(self, "threads", optional=True)
 
 
+MAIN_JOB_STEPS = 16_000
+"""The main job's playbook steps (and Table 18's, every method): what keeps ``recipes/maniskill_bc.py`` within
+15 minutes on 2 CPU cores with a margin (18,000 took 910 s). The learning curve still rises at 30,000 steps
+(results/README.md#learning-curve-of-the-main-job), so the time, not a plateau, sets it."""
+
+
+def main_job_playbook() -> PlaybookTrainConfig:
+    return PlaybookTrainConfig(steps=MAIN_JOB_STEPS)
+
+
 @dataclass
 class PlaybookBCConfig:
     """Train a playbook on demonstrations, convert them, train play BC, evaluate in ManiSkill."""
 
     data: DataConfig = field(default_factory=DataConfig)
-    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    playbook: PlaybookTrainConfig = field(default_factory=main_job_playbook)
     play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)

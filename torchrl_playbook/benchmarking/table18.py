@@ -34,8 +34,8 @@ import torch
 from torchrl_playbook.baselines import METHODS, BaselineConfig
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import (
-    MAX_EVAL_SEED, DataConfig, EvalConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig,
-    check_window_stride, cli,
+    MAIN_JOB_STEPS, MAX_EVAL_SEED, DataConfig, EvalConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig,
+    RunConfig, check_window_stride, cli, main_job_playbook,
 )
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.data import TrajectoryFileError
@@ -72,9 +72,10 @@ class Table18Config:
     """output folder"""
     quick: bool = False
     """a smoke-sized run: 1 seed, short training, 10 episodes (overrides the sizes below)"""
-    playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
+    playbook: PlaybookTrainConfig = field(default_factory=main_job_playbook)
     play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
-    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    baseline: BaselineConfig = field(default_factory=lambda: BaselineConfig(steps=MAIN_JOB_STEPS))
+    """the baselines' training (as many steps as the playbook's by default)"""
     max_episodes_per_file: Optional[int] = None
     """read at most this many demonstrations per task"""
     progress: bool = True
