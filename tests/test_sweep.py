@@ -1,6 +1,7 @@
 """A sweep on local Ray Tune: two real trials of the main recipe (smoke-sized), then a resume that reruns none."""
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -44,14 +45,18 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
 
 
 @pytest.mark.slow
-def test_table18_cells_run_as_a_sweep_on_local_ray_and_resume(tmp_path):
-    """Two BC cells (two seeds) as two Tune trials into the usual cell cache; a second run trains nothing."""
+def test_table18_cells_run_as_a_sweep_on_local_ray_and_resume(tmp_path, monkeypatch):
+    """Two BC cells (two seeds) as two Tune trials into the usual cell cache; a second run trains nothing. The
+    output folder is given relative to the working directory, which Tune changes in its trials."""
     from torchrl_playbook.benchmarking import table18
 
+    data_dir = str(Path(__file__).resolve().parents[1] / "datasets")
+    monkeypatch.chdir(tmp_path)
     argv = ["--ray", "--cpus", "2", "--methods", "bc", "--tasks", "PushCube-v1", "--seeds", "0", "1",
-            "--episodes", "1", "--baseline.steps", "20", "--max-episodes-per-file", "20", "--out", str(tmp_path),
-            "--no-progress"]
+            "--episodes", "1", "--baseline.steps", "20", "--max-episodes-per-file", "20", "--out", "out",
+            "--data-dir", data_dir, "--no-progress"]
     table18.main(argv)
+    tmp_path = tmp_path / "out"
     cells = sorted(p.name for p in (tmp_path / "cells").iterdir())
     assert cells == ["bc__PushCube-v1__0.json", "bc__PushCube-v1__1.json"]
     for seed in (0, 1):

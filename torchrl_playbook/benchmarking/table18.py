@@ -325,11 +325,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         if cfg.ray and jobs:
             from torchrl_playbook.benchmarking.sweep import run_on_tune
 
-            # absolute paths: Tune may start trials in their own working directories
+            # absolute paths, resolved here: Tune starts trials in their own working directories
+            root = out.resolve()
             worker_cfg = dataclasses.replace(cfg, progress=False, data_dir=str(Path(cfg.data_dir).resolve()),
-                                             out=str(out.resolve()))
-            run_on_tune(jobs, lambda job: run_job(worker_cfg, out.resolve(), job, match, cfg.cpus_per_trial),
-                        out.resolve() / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
+                                             out=str(root))
+            run_on_tune(jobs, lambda job: run_job(worker_cfg, root, job, match, cfg.cpus_per_trial),
+                        root / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
                         gpus_per_trial=cfg.gpus_per_trial)
         else:
             for job in jobs:
