@@ -41,14 +41,20 @@ def _composites(pb, plays, obs):
     return td["loc"].clone(), td["scale"].clone()
 
 
-@pytest.mark.parametrize("finetune", [False, True])
-def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, finetune):
+@pytest.mark.parametrize("finetune, isolate", [(False, False), (True, False), (False, True)])
+def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, finetune, isolate):
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
     obs = demos.storage[:20]["observation"]
     before = {n: p.detach().clone() for n, p in pb.named_parameters()}
     loc0, scale0 = _composites(pb, 6, obs)
-    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=25, batch_size=16, reseed_every=5)  # re-seeding too
+    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=25, batch_size=16, reseed_every=5,  # re-seeding too
+                          isolate=isolate)
     train_extension(ext, pb, demos, [demos], run, "step1", PlaybookLossConfig(), finetune=finetune)
+    plays = pb.plays.plays.detach()
+    if isolate:  # trained, the new plays still weigh the old primitives exactly 0
+        assert torch.equal(plays[6:, :4], torch.zeros(2, 4)) and (plays[6:, 4:] > 0).all()
+    else:
+        assert (plays[6:, :4] > 0).all()
     after = dict(pb.named_parameters())
     changed = {n for n in before if not torch.equal(before[n], after[n].detach())}
     if finetune:
@@ -60,6 +66,11 @@ def test_training_an_extension_changes_no_frozen_tensor(tmp_path, push_demos, fi
         assert torch.equal(loc, loc0) and torch.equal(scale, scale0)  # the old plays act as before
         new = [n for n in after if n not in before]
         assert new and pb.plays.num_plays == 8 and pb.primitives.num_primitives == 5
+
+
+def test_isolation_needs_new_primitives():
+    with pytest.raises(ValueError, match="isolate.*new_primitives >= 1"):
+        ExtensionConfig(new_primitives=0, isolate=True)
 
 
 @pytest.mark.parametrize("every, expected", [(5, [5, 10, 15, 20, 25]), (0, [])])

@@ -121,6 +121,64 @@ def test_base_input_clip_bounds_the_base_networks_only():
     assert fresh.primitives.input_clip == 3.0
 
 
+def test_isolated_plays_compose_only_their_own_primitives():
+    pb = _trained()
+    N, M = 6, 4
+    obs = torch.rand(30, D, generator=torch.Generator().manual_seed(11))
+    loc0, scale0, _, _ = _old_play_composites(pb, N, obs)
+    extend(pb, 3, 2, isolate=True)
+    plays = pb.plays.plays.detach()
+    assert torch.equal(plays[N:, :M], torch.zeros(3, M)) and (plays[N:, M:] > 0).all()
+    loc1, scale1, _, _ = _old_play_composites(pb, N, obs)
+    assert torch.equal(loc1, loc0) and torch.equal(scale1, scale0)  # the old plays as before
+    new_loc = _old_play_composites(pb, N + 3, obs)[0][N:]
+    with torch.no_grad():  # frozen heads gone wild (a new task's states): the isolated plays do not see it
+        pb.primitives.out.bias.add_(100.0)
+    assert torch.equal(_old_play_composites(pb, N + 3, obs)[0][N:], new_loc)
+    assert not torch.equal(_old_play_composites(pb, N, obs)[0], loc0)
+    # quantization: an isolated play is measured on its own primitives' dimensions only
+    w = torch.full((1, M + 2), 0.5)
+    w[0, M:] = pb.plays.plays[N + 1, M:].detach()
+    assert int(pb.plays.nearest(w)) == N + 1
+    w[0, :M] = pb.plays.plays[2, :M].detach()  # on an old play too: that one still pays for w's new dimensions
+    assert int(pb.plays.nearest(w)) == N + 1
+    # the layout travels with the checkpoint
+    fresh = Playbook(PlaybookConfig(**pb.config_dict()))
+    fresh.load_state_dict(pb.state_dict())
+    assert torch.equal(fresh.plays.plays, pb.plays.plays) and fresh.plays.isolated
+    with pytest.raises(ValueError, match="new_primitives"):
+        extend(pb, 2, 0, isolate=True)
+
+
+def test_an_isolated_growth_starts_on_the_data():
+    pb = _trained()
+    batch = _batch(seed=5)
+    pb.eval()
+    w0 = pb.embedding(batch["observation"], batch["action"])[0]
+    old_plays = pb.plays.plays.detach().clone()
+    extend(pb, 3, 2, isolate=True)
+    w1 = pb.embedding(batch["observation"], batch["action"])[0]
+    assert torch.equal(w1[:, :4], w0)  # the old dimensions as before
+    assert (w1[:, 4:].std(0) > 0).all()  # the new ones vary with the window (not all sigmoid(0) = 0.5)
+    pb.train()
+    loss = PlaybookLoss(pb, c3=0.0, c4=0.0)
+    loss(batch)  # the first training forward places the new plays on this batch's w
+    plays = pb.plays.plays.detach()
+    assert torch.equal(plays[:6, :4], old_plays)
+    w = pb.embedding(pb.normalizer(batch["observation"]), batch["action"])[0].detach()
+    gap = (plays[6:, None, 4:] - w[None, :, 4:]).abs().amax(-1).min(-1).values  # each new play is some window's w
+    assert (gap < 1e-3).all()
+
+
+def test_a_checkpoint_without_the_support_mask_loads_unisolated():
+    pb = _trained()
+    extend(pb, 3, 2)
+    state = {k: v for k, v in pb.state_dict().items() if k != "plays.support"}
+    fresh = Playbook(PlaybookConfig(**pb.config_dict()))
+    fresh.load_state_dict(state)
+    assert not fresh.plays.isolated and torch.equal(fresh.plays.plays, pb.plays.plays)
+
+
 def test_fixed_one_hot_old_plays_unchanged():
     pb = _trained(num_plays=4, fixed_one_hot=True)
     obs = torch.rand(20, D, generator=torch.Generator().manual_seed(8))

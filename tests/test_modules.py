@@ -69,8 +69,8 @@ def test_quantization_nearest_and_straight_through():
     plays = PlaySet(7, 4)
     w = torch.rand(50, 4, requires_grad=True)
     q, index, play = plays(w)
-    brute = torch.cdist(w.detach(), plays.plays.detach()).argmin(-1)
-    assert torch.equal(index, brute)
+    d = torch.cdist(w.detach(), plays.plays.detach())  # plays placed on w can coincide: compare distances
+    torch.testing.assert_close(d.gather(-1, index[:, None]).squeeze(-1), d.min(-1).values)
     torch.testing.assert_close(q, plays.plays[index])  # forward value: the play
     c = torch.randn(50, 4)
     (q * c).sum().backward()

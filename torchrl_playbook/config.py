@@ -357,6 +357,9 @@ class ExtensionConfig:
     base_input_clip: Optional[float] = None
     """bound the standardized inputs of the networks frozen at each step to +-this (a new task's states can lie
     thousands of std out under the statistics they were trained with); None: unbounded"""
+    isolate: bool = False
+    """the new plays weigh the earlier primitives exactly 0: their composites use the step's new primitives only
+    (for a new task whose states the frozen primitives never saw; needs new_primitives >= 1)"""
     frozen_latent: Literal["mean", "sample"] = "mean"
     """z^a of the frozen action encoder while a step trains: its mean (frozen networks run deterministically), or
     a sample as in the base training (it then only adds noise to the frozen part of w)"""
@@ -378,6 +381,9 @@ class ExtensionConfig:
         check_range(self, "keep_old", 0, 1, lo_open=True)
         if self.base_input_clip is not None:
             check_range(self, "base_input_clip", 0, lo_open=True)
+        if self.isolate and not self.new_primitives:
+            raise FieldError(self, "isolate", "isolated plays compose only the step's new primitives: needs "
+                             "new_primitives >= 1, got 0")
 
 
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)

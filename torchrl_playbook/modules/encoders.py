@@ -188,13 +188,22 @@ class StateActionEmbedding(InputBound):
                                self.horizon, num_outputs, self.action_encoder.net[-1].out_features // 2,
                                first.out_features).to(device=ref.device, dtype=ref.dtype)
 
-    def grow(self, new_outputs: int) -> list[nn.Parameter]:
+    def grow(self, new_outputs: int, spread_new: bool = False) -> list[nn.Parameter]:
         """Add a new embedding model (:class:`EmbeddingBranch`) over M + ``new_outputs`` dimensions.
 
         The original networks are left as they are (same parameter objects); the branch starts at zero, so w on
-        the old dimensions is unchanged and the new dimensions start at sigmoid(0) = 0.5. Returns its parameters.
+        the old dimensions is unchanged and the new dimensions start at sigmoid(0) = 0.5. With ``spread_new``
+        the branch's rows for the new dimensions start as a freshly initialized layer instead, so w varies there
+        from the first step and plays placed on a batch's w start apart (the old dimensions still start at 0).
+        Returns its parameters.
         """
-        branch = self._branch(self.num_outputs + new_outputs)
+        M = self.num_outputs
+        branch = self._branch(M + new_outputs)
+        if spread_new and new_outputs:
+            fresh = nn.Linear(branch.projection[-1].in_features, new_outputs)
+            with torch.no_grad():
+                branch.projection[-1].weight[M:] = fresh.weight
+                branch.projection[-1].bias[M:] = fresh.bias
         self.branches.append(branch)
         return list(branch.parameters())
 

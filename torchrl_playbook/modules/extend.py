@@ -65,7 +65,7 @@ __all__ = ["extend", "last_extension_parameters"]
 
 def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, freeze: bool = True,
            obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
-           base_input_clip: float | None = None) -> list[nn.Parameter]:
+           base_input_clip: float | None = None, isolate: bool = False) -> list[nn.Parameter]:
     """Grow ``playbook`` in place by ``new_plays`` plays and ``new_primitives`` primitives (continual play learning).
 
     Args:
@@ -84,6 +84,11 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
             so a new task's states far outside the statistics they were trained under reach them bounded. Not
             saved in checkpoints (set it again after loading); old tasks' outputs change only on states beyond
             the bound.
+        isolate: the new plays weigh every earlier primitive exactly 0 (a constant block, as the old plays weigh
+            the new primitives), so their composites are products of the new primitives alone and frozen heads
+            fed states unlike their training data cannot dominate them; needs ``new_primitives >= 1``. The
+            growth then starts as a base playbook does: the branch's new dimensions from a fresh layer (w varies
+            there; its old dimensions still start at 0) and the new plays on the first training batch's w.
 
     Returns:
         the new parameters, in the order plays, primitives, embedding branch; build the optimizer over them.
@@ -97,10 +102,14 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
         emb, prims = playbook.embedding, playbook.primitives
         for net in [emb, *emb.branches, prims, *prims.extra]:
             net.input_clip = float(base_input_clip)
-    new = playbook.plays.grow(new_plays, new_primitives)
+    if isolate and not new_primitives:
+        raise ValueError("isolate needs new_primitives >= 1: isolated plays compose only the new primitives")
+    new = playbook.plays.grow(new_plays, new_primitives, isolated=isolate)
     if new_primitives:
         new += playbook.primitives.grow(new_primitives)
-    new += playbook.embedding.grow(new_primitives)
+    new += playbook.embedding.grow(new_primitives, spread_new=isolate)
+    if isolate:  # the new plays are placed on the first training batch's w, as a base playbook's plays are
+        playbook.plays.initialized.fill_(False)
     if obs_stats is not None:
         norm = playbook.normalizer
         added = [playbook.embedding.branches[-1].restandardize]

@@ -218,11 +218,11 @@ class Playbook(nn.Module):
 
     def extend(self, new_plays: int, new_primitives: int = 0, *, freeze: bool = True,
                obs_stats: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
-               base_input_clip: Optional[float] = None) -> list[nn.Parameter]:
+               base_input_clip: Optional[float] = None, isolate: bool = False) -> list[nn.Parameter]:
         """Grow plays, primitives and the embedding's output together for continual play learning; returns the new
         parameters to optimize (see :func:`~torchrl_playbook.modules.extend.extend`)."""
         return _extend(self, new_plays, new_primitives, freeze=freeze, obs_stats=obs_stats,
-                       base_input_clip=base_input_clip)
+                       base_input_clip=base_input_clip, isolate=isolate)
 
     @torch.no_grad()
     def set_normalization(self, loc: torch.Tensor, scale: torch.Tensor) -> None:

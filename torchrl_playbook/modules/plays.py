@@ -58,6 +58,9 @@ class PlaySet(nn.Module):
         self.usage_decay = usage_decay
         self.register_buffer("usage", torch.full((num_plays,), 1.0 / num_plays))
         self.register_buffer("initialized", torch.tensor(fixed_one_hot))
+        # 1 where a play may weigh a primitive; 0 for an isolated block's plays on the primitives before it
+        self.register_buffer("support", torch.ones(num_plays, num_primitives))
+        self._isolated: bool | None = False  # cached: any zero in support (None: look again)
         self.extra = nn.ParameterList()  # play blocks added by grow(): [n_k, M_k] logits each
 
     @property
@@ -76,7 +79,14 @@ class PlaySet(nn.Module):
         if len(self.extra) == 0:
             return torch.sigmoid(self.free)
         M = self.extra[-1].shape[1]
-        return torch.cat([F.pad(torch.sigmoid(p), (0, M - p.shape[1])) for p in self._blocks()], 0)
+        return torch.cat([F.pad(torch.sigmoid(p), (0, M - p.shape[1])) for p in self._blocks()], 0) * self.support
+
+    @property
+    def isolated(self) -> bool:
+        """Whether some plays weigh only part of the primitives (an isolated :meth:`grow`)."""
+        if self._isolated is None:
+            self._isolated = bool((self.support == 0).any())
+        return self._isolated
 
     def _blocks(self) -> list[nn.Parameter]:
         """The play parameter blocks, old first: ``free`` then those added by :meth:`grow`."""
@@ -102,7 +112,10 @@ class PlaySet(nn.Module):
     def nearest(self, w: torch.Tensor) -> torch.Tensor:
         """Index of the nearest play, [...] long (eq. 1)."""
         plays = self.plays
-        d = w.pow(2).sum(-1, keepdim=True) - 2 * w @ plays.T + plays.pow(2).sum(-1)  # [..., N]
+        if self.isolated:  # an isolated play is measured on the primitives it weighs only
+            d = w.pow(2) @ self.support.T - 2 * w @ plays.T + plays.pow(2).sum(-1)
+        else:
+            d = w.pow(2).sum(-1, keepdim=True) - 2 * w @ plays.T + plays.pow(2).sum(-1)  # [..., N]
         return d.argmin(-1)
 
     def weights_from_index(self, index: torch.Tensor) -> torch.Tensor:
@@ -137,8 +150,8 @@ class PlaySet(nn.Module):
         pick = torch.randint(len(w), (self.num_plays,), device=w.device)
         if len(self.extra) == 0:
             self.free.copy_(_logit(w[pick]))
-        else:  # a grown set: only the blocks that are trained
-            rows = torch.nonzero(self._trainable_rows()).flatten()
+        else:  # a grown set: only the newest block (an isolated growth), never the plays learned before
+            rows = torch.arange(self.num_plays - len(self.extra[-1]), self.num_plays, device=w.device)
             self._set_logits(rows, _logit(w[pick[rows]]))
         self.initialized.fill_(True)
 
@@ -181,7 +194,7 @@ class PlaySet(nn.Module):
         return torch.exp(-(p * torch.log(p.clamp_min(1e-12))).sum())
 
     @torch.no_grad()
-    def grow(self, new_plays: int, new_primitives: int = 0) -> list[nn.Parameter]:
+    def grow(self, new_plays: int, new_primitives: int = 0, isolated: bool = False) -> list[nn.Parameter]:
         """Add ``new_plays`` plays over M + ``new_primitives`` dimensions (continual play learning, sec 4.1).
 
         The old plays keep their parameter (the same ``nn.Parameter`` objects, values untouched) and get weight
@@ -193,10 +206,16 @@ class PlaySet(nn.Module):
         Fixed one-hot sets (ablation gamma) grow to the identity on M + ``new_primitives`` and need
         ``new_plays == new_primitives``.
 
+        ``isolated=True``: the new plays weigh the M earlier primitives exactly 0 too (the mirror of the old plays'
+        zero block), so their composites use the new primitives only; :meth:`nearest` measures an isolated play's
+        distance to w on those dimensions alone (w's others say nothing about its composite).
+
         Returns:
             the new parameters (empty for a fixed one-hot set).
         """
         N, M = self.num_plays, self.num_primitives
+        if isolated and not new_primitives:
+            raise ValueError("isolated plays need primitives of their own: new_primitives must be >= 1")
         if self.fixed_one_hot:
             if new_plays != new_primitives:
                 raise ValueError(f"fixed one-hot plays grow by as many plays as primitives, got {new_plays} != "
@@ -211,6 +230,11 @@ class PlaySet(nn.Module):
             new = [block]
         self.usage = torch.cat([self.usage * (N / (N + new_plays)),
                                 self.usage.new_full((new_plays,), 1.0 / (N + new_plays))])
+        rows = self.support.new_ones(new_plays, M + new_primitives)
+        if isolated:
+            rows[:, :M] = 0.0
+        self.support = torch.cat([F.pad(self.support, (0, new_primitives), value=1.0), rows])
+        self._isolated = None
         return new
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
@@ -220,6 +244,9 @@ class PlaySet(nn.Module):
         ``Playbook(PlaybookConfig(**cfg))`` builds from the updated config). Only when the totals agree; otherwise
         the usual size-mismatch error is left to report. Re-created blocks require grad.
         """
+        if prefix + "support" not in state_dict:  # a checkpoint from before isolated growth: no play isolated
+            state_dict[prefix + "support"] = torch.ones_like(self.support)
+        self._isolated = None
         if not self.fixed_one_hot and prefix + "free" in state_dict:
             saved = [state_dict[prefix + "free"].shape]
             while f"{prefix}extra.{len(saved) - 1}" in state_dict:

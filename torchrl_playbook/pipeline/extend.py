@@ -49,7 +49,7 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     path = run.dir / "checkpoints" / f"{name}.pt"
     stats = observation_moments([new, *kept]) if cfg.own_statistics else None
     params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune, obs_stats=stats,
-                             base_input_clip=cfg.base_input_clip)
+                             base_input_clip=cfg.base_input_clip, isolate=cfg.isolate)
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
     # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
