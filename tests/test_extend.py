@@ -170,6 +170,22 @@ def test_an_isolated_growth_starts_on_the_data():
     assert (gap < 1e-3).all()
 
 
+def test_isolated_plays_pass_no_gradient_outside_their_primitives():
+    pb = _trained()
+    extend(pb, 3, 2, isolate=True)
+    pb.train()
+    pb.plays.initialized.fill_(True)  # keep the plays where they are
+    w = torch.rand(21, 6)
+    w[:, 4:] = pb.plays.plays[6:9, 4:].detach().repeat(7, 1)  # on the isolated plays' own dimensions
+    w.requires_grad_(True)
+    q, index, play = pb.plays(w)
+    assert torch.equal(index, torch.arange(6, 9).repeat(7))
+    q.sum().backward()
+    assert torch.equal(w.grad[:, :4], torch.zeros(21, 4)) and torch.equal(w.grad[:, 4:], torch.ones(21, 2))
+    codebook, commitment = PlaybookLoss(pb, c3=0.0, c4=0.0).vq_losses(dict(w=w, play=play, index=index))
+    assert float(commitment) == 0.0 and float(codebook) == 0.0  # w's old dimensions are not pulled to 0
+
+
 def test_a_checkpoint_without_the_support_mask_loads_unisolated():
     pb = _trained()
     extend(pb, 3, 2)

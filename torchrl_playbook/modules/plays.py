@@ -134,6 +134,8 @@ class PlaySet(nn.Module):
         play = self.weights_from_index(index)
         if self.training:
             self._update_usage(index)
+        if self.isolated:  # no gradient to w where the chosen play's weights are a constant 0
+            return straight_through(w * self.support[index], play), index, play
         return straight_through(w, play), index, play
 
     @torch.no_grad()

@@ -134,8 +134,13 @@ class PlaybookLoss(LossModule):
         return -log_prob.mean(), td.get("scale", None)
 
     def vq_losses(self, enc: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        codebook = (enc["w"].detach() - enc["play"]).pow(2).sum(-1).mean()
-        commitment = (enc["w"] - enc["play"].detach()).pow(2).sum(-1).mean()
+        w, play = enc["w"], enc["play"]
+        plays = self.playbook.plays
+        if plays.isolated:  # an isolated play neither reads nor pulls w outside its own primitives
+            support = plays.support[enc["index"]]
+            w, play = w * support, play * support
+        codebook = (w.detach() - play).pow(2).sum(-1).mean()
+        commitment = (w - play.detach()).pow(2).sum(-1).mean()
         return codebook, commitment
 
     def ib_others(self, batch_size: int, device=None) -> torch.Tensor:
