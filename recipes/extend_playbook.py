@@ -16,6 +16,7 @@ conversion of each task's data, per step). Resumes every stage in the same ``--r
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -53,6 +54,9 @@ class ExtendConfig:
     extension: ExtensionConfig = field(default_factory=ExtensionConfig)
     play_bc: PlayBCTrainConfig = field(default_factory=PlayBCTrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    isolate_tasks: tuple[str, ...] = ()
+    """later tasks whose step grows isolated (--extension.isolate for those steps only): for a task whose states
+    the frozen networks never saw"""
     max_episodes_per_file: int | None = None
     """read at most this many episodes per task"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
@@ -66,6 +70,12 @@ class ExtendConfig:
     def check(self) -> None:
         if len(self.tasks) < 2 or len(set(self.tasks)) != len(self.tasks):
             raise FieldError(self, "tasks", f"must name two or more different tasks, got {self.tasks}")
+        unknown = [t for t in self.isolate_tasks if t not in self.tasks[1:]]
+        if unknown:
+            raise FieldError(self, "isolate_tasks", f"{unknown} are not among the tasks added after the first "
+                             f"({list(self.tasks[1:])})")
+        if self.isolate_tasks and not self.extension.new_primitives:
+            raise FieldError(self, "isolate_tasks", "isolated steps need extension.new_primitives >= 1")
 
 
 PRESETS = {
@@ -106,9 +116,12 @@ def main(cfg: ExtendConfig) -> dict:
             for f, d, t in zip(files[:step], demos[:step], cfg.tasks):
                 n = max(1, math.ceil(cfg.extension.keep_old * d.num_episodes))
                 kept.append(load_data(data(f, n), run, cfg.playbook.horizon, buffer=f"kept_{t}_step{step}"))
+            ext = cfg.extension
+            if task in cfg.isolate_tasks:
+                ext = dataclasses.replace(ext, isolate=True)
             with run.stage(f"extend_{step}"):
-                train_extension(cfg.extension, playbook, demos[step], kept, run, f"step{step}",
-                                cfg.playbook.loss, finetune=cfg.finetune)
+                train_extension(ext, playbook, demos[step], kept, run, f"step{step}", cfg.playbook.loss,
+                                finetune=cfg.finetune)
             if cfg.extension.distill_steps:
                 path = run.dir / "checkpoints" / f"step{step}_distilled.pt"
                 if path.exists():

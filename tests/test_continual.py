@@ -180,11 +180,14 @@ def test_distillation_folds_the_branches_into_one_projection(tmp_path, push_demo
 def test_extend_recipe_smoke_and_resume(tmp_path):
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "recipes" / "extend_playbook.py"), "--preset", "smoke", "--run-dir",
-           str(run_dir), "--no-progress", "--threads", "1", "--extension.distill-steps", "10"]
+           str(run_dir), "--no-progress", "--threads", "1", "--extension.distill-steps", "10",
+           "--isolate-tasks", "LiftPegUpright-v1"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "| step 1 (+LiftPegUpright-v1) |" in out.stdout and "| init | " in out.stdout
     usage = json.loads((run_dir / "continual_usage.json").read_text())
     assert usage["plays_per_step"] == [32, 34] and abs(sum(usage["usage"]["step1"]["PushCube-v1"]) - 1) < 1e-6
+    support = torch.load(run_dir / "checkpoints" / "step1.pt", weights_only=False)["module"]["plays.support"]
+    assert torch.equal(support[32:, :16], torch.zeros(2, 16)) and torch.equal(support[:32], torch.ones(32, 17))
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.splitlines()[-5:-1] == out.stdout.splitlines()[-5:-1]
