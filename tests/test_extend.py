@@ -186,6 +186,22 @@ def test_isolated_plays_pass_no_gradient_outside_their_primitives():
     assert float(commitment) == 0.0 and float(codebook) == 0.0  # w's old dimensions are not pulled to 0
 
 
+def test_isolated_plays_are_reseeded_on_their_own_dimensions():
+    pb = _trained()
+    extend(pb, 3, 2, isolate=True)
+    ps = pb.plays
+    ps.usage[:] = 1.0
+    ps.usage[8] = 0.0  # one dead isolated play
+    w = torch.rand(12, 6)
+    w[:, :4] = 5.0  # far from every old play on the old dimensions, which an isolated play does not weigh
+    w[:, 4:] = ps.plays[6:8, 4:].detach().repeat(6, 1)  # on the live isolated plays' own dimensions
+    before = ps.plays.detach().clone()
+    assert ps.reseed_dead(w) == 0 and torch.equal(ps.plays.detach(), before)  # every window is served
+    w[0, 4:] = torch.tensor([0.99, 0.01])
+    assert ps.reseed_dead(w) == 1
+    torch.testing.assert_close(ps.plays[8, 4:].detach(), w[0, 4:], atol=1e-4, rtol=0)
+
+
 def test_a_checkpoint_without_the_support_mask_loads_unisolated():
     pb = _trained()
     extend(pb, 3, 2)

@@ -15,7 +15,9 @@ Continual play learning (sec 4.1; :func:`~torchrl_playbook.modules.extend.extend
 as new parameter blocks next to the old ones instead of replacing the parameter, so the old plays stay the very
 tensor they were (frozen or still in an optimizer) and the new ones can be optimized alone. The plays matrix is
 block lower-triangular: a block added when there were M_k primitives has weight exactly 0 (a constant, not a
-parameter) on the primitives added after it.
+parameter) on the primitives added after it. An isolated block (``grow(isolated=True)``) is also 0 on the
+primitives before it (the 0/1 ``support`` buffer), and is measured, re-seeded and trained on its own
+primitives' dimensions only.
 """
 from __future__ import annotations
 
@@ -178,8 +180,13 @@ class PlaySet(nn.Module):
         w = w.reshape(-1, w.shape[-1])
         alive = torch.ones(self.num_plays, dtype=torch.bool, device=w.device)
         alive[dead] = False
-        plays = self.plays[alive] if alive.any() else self.plays
-        error = torch.cdist(w, plays).min(-1).values / self.num_primitives**0.5  # [B]
+        keep = alive if alive.any() else torch.ones_like(alive)
+        if self.isolated:  # each play's RMS error on the primitives it weighs, as nearest() measures it
+            support, plays = self.support[keep], self.plays[keep]
+            sq = (w.pow(2) @ support.T - 2 * w @ plays.T + plays.pow(2).sum(-1)).clamp_min(0)
+            error = (sq / support.sum(-1)).min(-1).values.sqrt()
+        else:
+            error = torch.cdist(w, self.plays[keep]).min(-1).values / self.num_primitives**0.5  # [B]
         order = torch.argsort(error, descending=True)
         order = order[error[order] > min_error][: len(dead)]
         if len(order) == 0:
