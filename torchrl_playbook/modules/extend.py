@@ -97,13 +97,13 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
     if new_plays < 1 or new_primitives < 0:
         raise ValueError(f"extend needs new_plays >= 1 and new_primitives >= 0, got {new_plays}, {new_primitives} "
                          "(new primitives are reachable only through new plays: old plays weigh them 0)")
+    if isolate and not new_primitives:  # before anything is changed
+        raise ValueError("isolate needs new_primitives >= 1: isolated plays compose only the new primitives")
     old = list(playbook.parameters())
     if base_input_clip is not None:  # every network that exists now, before the growth is added
         emb, prims = playbook.embedding, playbook.primitives
         for net in [emb, *emb.branches, prims, *prims.extra]:
             net.input_clip = float(base_input_clip)
-    if isolate and not new_primitives:
-        raise ValueError("isolate needs new_primitives >= 1: isolated plays compose only the new primitives")
     new = playbook.plays.grow(new_plays, new_primitives, isolated=isolate)
     if new_primitives:
         new += playbook.primitives.grow(new_primitives)

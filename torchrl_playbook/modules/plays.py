@@ -31,6 +31,12 @@ def _logit(x: torch.Tensor) -> torch.Tensor:
     return torch.log(x) - torch.log1p(-x)
 
 
+def _support_sq_distance(w: torch.Tensor, plays: torch.Tensor, support: torch.Tensor) -> torch.Tensor:
+    """[..., N] squared distance of w to each play over the primitives the play weighs (``support`` 1); the plays
+    are 0 elsewhere."""
+    return w.pow(2) @ support.T - 2 * w @ plays.T + plays.pow(2).sum(-1)
+
+
 def straight_through(x: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     """Value of ``q``, gradient of ``x``."""
     return x + (q - x).detach()
@@ -81,7 +87,8 @@ class PlaySet(nn.Module):
         if len(self.extra) == 0:
             return torch.sigmoid(self.free)
         M = self.extra[-1].shape[1]
-        return torch.cat([F.pad(torch.sigmoid(p), (0, M - p.shape[1])) for p in self._blocks()], 0) * self.support
+        plays = torch.cat([F.pad(torch.sigmoid(p), (0, M - p.shape[1])) for p in self._blocks()], 0)
+        return plays * self.support if self.isolated else plays
 
     @property
     def isolated(self) -> bool:
@@ -114,8 +121,8 @@ class PlaySet(nn.Module):
     def nearest(self, w: torch.Tensor) -> torch.Tensor:
         """Index of the nearest play, [...] long (eq. 1)."""
         plays = self.plays
-        if self.isolated:  # an isolated play is measured on the primitives it weighs only
-            d = w.pow(2) @ self.support.T - 2 * w @ plays.T + plays.pow(2).sum(-1)
+        if self.isolated:
+            d = _support_sq_distance(w, plays, self.support)
         else:
             d = w.pow(2).sum(-1, keepdim=True) - 2 * w @ plays.T + plays.pow(2).sum(-1)  # [..., N]
         return d.argmin(-1)
@@ -182,8 +189,8 @@ class PlaySet(nn.Module):
         alive[dead] = False
         keep = alive if alive.any() else torch.ones_like(alive)
         if self.isolated:  # each play's RMS error on the primitives it weighs, as nearest() measures it
-            support, plays = self.support[keep], self.plays[keep]
-            sq = (w.pow(2) @ support.T - 2 * w @ plays.T + plays.pow(2).sum(-1)).clamp_min(0)
+            support = self.support[keep]
+            sq = _support_sq_distance(w, self.plays[keep], support).clamp_min(0)
             error = (sq / support.sum(-1)).min(-1).values.sqrt()
         else:
             error = torch.cdist(w, self.plays[keep]).min(-1).values / self.num_primitives**0.5  # [B]
