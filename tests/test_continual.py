@@ -146,6 +146,11 @@ def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):
     assert batch.batch_size == (60,) and sampler.parts[1][1] == expected_small
     assert demos.num_episodes > small.num_episodes == 1  # two stores side by side, neither overwriting the other
     assert demos.storage[: demos.num_steps]["episode"].max() == demos.num_episodes - 1
+    # a kept set under one row per batch by its steps still gets one: it is sampled at every step
+    sampler = MixedSampler([demos, small], 4, 4)
+    assert int(4 * small.num_steps / (demos.num_steps + small.num_steps)) == 0
+    assert [c for _, c in sampler.parts] == [3, 1] and sampler.first_rows == 3
+    assert sampler.sample()[3:]["episode"].max() == 0  # the last row is the one-episode set's
 
 
 def test_an_old_selector_never_picks_a_new_play():
@@ -191,3 +196,45 @@ def test_extend_recipe_smoke_and_resume(tmp_path):
     assert torch.equal(support[32:, :16], torch.zeros(2, 16)) and torch.equal(support[:32], torch.ones(32, 17))
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.splitlines()[-5:-1] == out.stdout.splitlines()[-5:-1]
+
+
+def test_the_anchor_starts_at_a_quarter_per_new_primitive(tmp_path, push_demos):
+    """A step starts every window at w = 0.5 on its new primitives and unchanged on the old ones (the branch's old
+    rows start at 0, the frozen action encoder gives its mean): the anchor is 0.25 per new primitive, and its
+    gradient reaches the step's new parameters only."""
+    import copy
+
+    from torchrl_playbook.objectives import PlaybookLoss
+    from torchrl_playbook.objectives.playbook import total_loss
+    from torchrl_playbook.pipeline.extend import AnchoredLoss, frozen_modules_to_eval
+
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    before = copy.deepcopy(pb).eval()
+    new = pb.extend(2, 3)
+    pb.train()
+    frozen_modules_to_eval(pb)
+    sampler = MixedSampler([demos, demos], 4, 16)
+    loss = AnchoredLoss(PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0), before, sampler.first_rows, 2.0)
+    out = loss(sampler.sample())
+    assert sampler.first_rows == 8
+    assert out["loss_anchor"].item() == pytest.approx(2.0 * 0.25 * 3, rel=1e-5)
+    total_loss(out).backward()
+    trainable = {id(p) for p in new}
+    assert all(p.grad is None or not p.grad.any() for p in pb.parameters() if id(p) not in trainable)
+    assert not any(p.requires_grad for p in before.parameters())
+
+
+def test_the_anchor_keeps_old_windows_off_the_new_primitives(tmp_path, push_demos):
+    """Trained with ``anchor_old``, the kept old windows' w on the step's new primitives falls from 0.5 toward the
+    older plays' 0; without it, the same step drives it up (here, old and new data being one file, to 1)."""
+    result = {}
+    for anchor in (0.0, 1.0):
+        run, cfg, demos, pb = _setup(tmp_path / str(anchor), push_demos)
+        old = MixedSampler([demos], 4, 64).sample()
+        ext = ExtensionConfig(new_plays=2, new_primitives=2, steps=60, batch_size=16, lr=3e-3, anchor_old=anchor)
+        torch.manual_seed(1)
+        train_extension(ext, pb, demos, [demos], run, "step1", PlaybookLossConfig())
+        with torch.no_grad():
+            w, *_ = pb.embedding(pb.normalizer(old["observation"]), old["action"])
+        result[anchor] = w[:, 4:].mean().item()
+    assert result[1.0] < 0.4 and result[0.0] > 0.6, result

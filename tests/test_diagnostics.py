@@ -148,3 +148,22 @@ def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
     assert rows[0] == "| k = 3 | Playbook (Psi-greedy) | GC-CQL |"
     assert rows[-3] == "| average length | 0.750 ± 0.250 | 0.300 ± 0.100 |"
     assert (tmp_path / "table2.md").read_text().startswith(rows[0])
+
+
+def test_play_assignment_measures_each_play_on_the_primitives_it_could_weigh():
+    """``own_support``: base plays on the first M primitives, a later unisolated block on the primitives up to its
+    own, an isolated block on its own primitives only."""
+    import torch
+
+    import play_assignment
+    from torchrl_playbook.modules.plays import PlaySet
+
+    ps = PlaySet(3, 4)
+    ps.grow(2, 2)                 # plays 3-4 over 6 primitives
+    ps.grow(1, 3, isolated=True)  # play 5 over primitives 6-8 only
+    own = play_assignment.own_support(ps)
+    expected = torch.zeros(6, 9)
+    expected[:3, :4] = 1
+    expected[3:5, :6] = 1
+    expected[5, 6:] = 1
+    assert torch.equal(own, expected)

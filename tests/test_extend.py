@@ -202,6 +202,26 @@ def test_isolated_plays_are_reseeded_on_their_own_dimensions():
     torch.testing.assert_close(ps.plays[8, 4:].detach(), w[0, 4:], atol=1e-4, rtol=0)
 
 
+def test_mean_distance_compares_plays_per_primitive():
+    """An old play weighs 6 primitives (0 on the 2 new ones), an isolated play 2: summed, the isolated play's fewer
+    squares win a window that lies closer to the old play per primitive; ``mean_distance`` picks the old play."""
+    from torchrl_playbook.modules.plays import PlaySet
+
+    ps = PlaySet(2, 4)
+    with torch.no_grad():
+        ps.free.zero_()  # both old plays at 0.5
+        ps.grow(1, 2, isolated=True)
+        ps.extra[0].zero_()  # the isolated play at 0.5 on its own 2 primitives
+    w = torch.tensor([[0.6, 0.6, 0.6, 0.6, 0.3, 0.3]])  # old play: 0.22 summed, 0.037 per primitive; isolated: 0.08, 0.04
+    assert ps.nearest(w).item() == 2
+    ps.mean_distance.fill_(True)
+    assert ps.nearest(w).item() in (0, 1)
+    state = ps.state_dict()
+    del state["mean_distance"]  # a checkpoint from before the option loads with summed distances
+    ps.load_state_dict(state)
+    assert ps.nearest(w).item() == 2
+
+
 def test_a_checkpoint_without_the_support_mask_loads_unisolated():
     pb = _trained()
     extend(pb, 3, 2)

@@ -366,6 +366,13 @@ class ExtensionConfig:
     reseed_every: int = 0
     """steps between re-seeding the step's dead new plays onto its data, as the base playbook's training does
     (0: never; measured harmful here: each re-seeding moves windows onto untrained plays, results/README.md)"""
+    anchor_old: float = 0.0
+    """weight of a term keeping the kept old windows' raw play vector w where the playbook before the step put it
+    (and 0 on the step's new primitives, where every older play is 0), so old tasks' windows stay on their plays
+    (0: off)"""
+    mean_distance: bool = False
+    """once some plays are isolated, the nearest play by the squared distance per primitive it weighs rather than
+    its sum (a sum over an isolated play's few primitives makes it nearest to most windows of every task)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -375,6 +382,7 @@ class ExtensionConfig:
         check_range(self, "new_primitives", 0, integer=True)
         check_range(self, "distill_steps", 0, integer=True)
         check_range(self, "reseed_every", 0, integer=True)
+        check_range(self, "anchor_old", 0)
         if self.frozen_latent not in ("mean", "sample"):
             raise FieldError(self, "frozen_latent", f"must be 'mean' or 'sample', got {self.frozen_latent!r}")
         check_range(self, "lr", 0, lo_open=True)

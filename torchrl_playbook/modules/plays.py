@@ -68,6 +68,8 @@ class PlaySet(nn.Module):
         self.register_buffer("initialized", torch.tensor(fixed_one_hot))
         # 1 where a play may weigh a primitive; 0 for an isolated block's plays on the primitives before it
         self.register_buffer("support", torch.ones(num_plays, num_primitives))
+        # nearest() over isolated plays: the squared distance per weighed primitive instead of its sum
+        self.register_buffer("mean_distance", torch.tensor(False))
         self._isolated: bool | None = False  # cached: any zero in support (None: look again)
         self.extra = nn.ParameterList()  # play blocks added by grow(): [n_k, M_k] logits each
 
@@ -123,6 +125,8 @@ class PlaySet(nn.Module):
         plays = self.plays
         if self.isolated:
             d = _support_sq_distance(w, plays, self.support)
+            if bool(self.mean_distance):  # comparable between plays that weigh different numbers of primitives
+                d = d / self.support.sum(-1)
         else:
             d = w.pow(2).sum(-1, keepdim=True) - 2 * w @ plays.T + plays.pow(2).sum(-1)  # [..., N]
         return d.argmin(-1)
@@ -262,6 +266,8 @@ class PlaySet(nn.Module):
         """
         if prefix + "support" not in state_dict:  # a checkpoint from before isolated growth: no play isolated
             state_dict[prefix + "support"] = torch.ones_like(self.support)
+        if prefix + "mean_distance" not in state_dict:  # from before the option: summed distances
+            state_dict[prefix + "mean_distance"] = torch.tensor(False)
         self._isolated = None
         if not self.fixed_one_hot and prefix + "free" in state_dict:
             saved = [state_dict[prefix + "free"].shape]

@@ -29,13 +29,18 @@ from torchrl_playbook.training import OfflineTrainer
 
 class MixedSampler:
     """Batches of H-step windows from several demonstration sets, each set's share of a batch proportional to its
-    number of steps (the new task's data and the kept old shares, sampled as one dataset)."""
+    number of steps (the new task's data and the kept old shares, sampled as one dataset), and at least one row
+    for every set after the first (a kept share below one row per batch would otherwise never be sampled)."""
 
     def __init__(self, demos: list[Demonstrations], horizon: int, batch_size: int):
+        if batch_size < len(demos):
+            raise ValueError(f"batch_size {batch_size} cannot hold a row of each of the {len(demos)} sets")
         steps = torch.tensor([float(d.num_steps) for d in demos])
         counts = torch.floor(steps / steps.sum() * batch_size).long()
+        counts[1:] = counts[1:].clamp_min(1)
         counts[0] += batch_size - int(counts.sum())
         self.parts = [(d.window_buffer(horizon, int(c)), int(c)) for d, c in zip(demos, counts) if c > 0]
+        self.first_rows = int(counts[0])  # a batch's rows [:first_rows] come from demos[0]
 
     def sample(self):
         return torch.cat([rb.sample() for rb, _ in self.parts])
@@ -48,13 +53,18 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     statistics of that data). Resumes from ``checkpoints/{name}.pt``; returned in eval mode."""
     path = run.dir / "checkpoints" / f"{name}.pt"
     stats = observation_moments([new, *kept]) if cfg.own_statistics else None
+    before = copy.deepcopy(playbook).eval() if cfg.anchor_old and kept else None
     params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune, obs_stats=stats,
                              base_input_clip=cfg.base_input_clip, isolate=cfg.isolate)
+    if cfg.mean_distance:
+        playbook.plays.mean_distance.fill_(True)
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
     # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
     loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, **({} if finetune else dict(c3=0.0, c4=0.0)))
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
+    if before is not None and sampler.first_rows < cfg.batch_size:
+        loss = AnchoredLoss(loss, before, sampler.first_rows, cfg.anchor_old)
     playbook.train()  # a trained playbook comes in eval mode: plays would count no usage
     if not finetune:
         keep = playbook.embedding.action_encoder if cfg.frozen_latent == "sample" else None
@@ -65,6 +75,38 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
                              checkpoint_every=max(1, min(1000, cfg.steps // 10)))
     trainer.run()
     return playbook.eval()
+
+
+class AnchoredLoss(nn.Module):
+    """Loss (3) plus ``weight`` times the kept old windows' squared distance between the grown playbook's raw play
+    vector w and the one the playbook had before the step (zero-padded: every older play is exactly 0 on the
+    step's new primitives), averaged over those windows and summed over the primitives.
+
+    A step starts every window at w = 0.5 on its new primitives, a distance of 0.25 per new primitive from every
+    older play, and nothing in loss (3) brings an old window back once the VQ assignment has put it on a new play;
+    this term is what the kept old data is for in FOSTER-style boosting: the summed model reproduces the old one on
+    old data. Rows ``[old_from:]`` of a batch are the kept old windows (:class:`MixedSampler`)."""
+
+    def __init__(self, loss: nn.Module, before: Playbook, old_from: int, weight: float):
+        super().__init__()
+        self.loss, self.old_from, self.weight = loss, old_from, weight
+        self.before = [before.requires_grad_(False)]  # a list: not a submodule (no state, no parameters)
+        self.playbook = loss.playbook
+
+    def forward(self, tensordict):
+        out = self.loss(tensordict)
+        old, keys = tensordict[self.old_from:], self.loss.tensor_keys
+        obs, act = old.get(keys.observation), old.get(keys.action)
+        pb, before = self.playbook, self.before[0]
+        w, *_ = pb.embedding(pb.normalizer(obs), act)
+        with torch.no_grad():
+            w0, *_ = before.embedding(before.normalizer(obs), act)
+        target = nn.functional.pad(w0, (0, w.shape[-1] - w0.shape[-1]))
+        out["loss_anchor"] = self.weight * (w - target).pow(2).sum(-1).mean()
+        return out
+
+    def reseed_dead_plays(self, tensordict) -> int:
+        return self.loss.reseed_dead_plays(tensordict)
 
 
 def frozen_modules_to_eval(module: torch.nn.Module, keep_training: torch.nn.Module | None = None) -> list[str]:
