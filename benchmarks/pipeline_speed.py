@@ -7,7 +7,9 @@
   the windows a playbook update consumes per second (batch size / step time), both in this process.
 * ``acting``: per env step, the Playbook+BC policy's forward against ``PushCube-v1``'s CPU env step (a rollout
   of ``--acting-steps`` steps, each timed apart); then the same computation fused into one plain function, the
-  floor that removing module overhead could reach.
+  floor that removing module overhead could reach; then one forward acting for B envs at once (``--acting-batch``:
+  as for a TorchRL ``ParallelEnv`` of B ManiSkill envs, or B sub-scenes of ManiSkill's GPU simulation), its cost
+  per env step, forward / B, against the same single env step.
 * ``scaling``: a playbook update's time, the process's peak resident memory, and how far the updates (model,
   Adam state, activations) raise it above the loaded data, as N (plays) and M (primitives) double together,
   32/16 -> 256/128, each size in its own process.
@@ -53,6 +55,8 @@ class PipelineSpeedConfig:
     """timed updates / samples per measurement (after 3 untimed)"""
     acting_steps: int = 200
     """env steps of the acting rollout"""
+    acting_batch: tuple[int, ...] = (1, 4, 16, 64)
+    """envs acted for by one forward, B, in the acting part's batched measurement"""
     sizes: tuple[str, ...] = ("32x16", "64x32", "128x64", "256x128")
     """N x M of the scaling part"""
 
@@ -123,6 +127,30 @@ def _rollout(env, act, steps: int) -> tuple[float, float]:
     return policy_s, env_s
 
 
+def _batched_forward_s(env, policy, batch: int, steps: int) -> float:
+    """Seconds per forward of ``policy`` on ``batch`` copies of the env's tensordict, its play state carried from
+    call to call as a rollout carries it (a new play every H calls), one untimed env step between calls as in a
+    rollout (which also takes the policy's weights out of the caches); after 3 untimed calls."""
+    from torchrl.envs.utils import step_mdp
+
+    one = env.reset()
+    td = one.expand(batch).clone()
+    elapsed = 0.0
+    with torch.no_grad():
+        for t in range(steps + 3):
+            t0 = time.perf_counter()
+            out = policy(td)
+            if t >= 3:
+                elapsed += time.perf_counter() - t0
+            td = out.select("observation").clone()
+            for key in ("play_index", "play_steps_left"):
+                td.set(key, out.get(("next", key)))
+            one = step_mdp(env.step(one.set("action", out.get("action")[:1])))
+            if bool(one.get("done", torch.zeros(1, dtype=torch.bool)).any()):
+                one = env.reset()
+    return elapsed / steps
+
+
 def acting_part(cfg: PipelineSpeedConfig) -> None:
     from torchrl.envs import TransformedEnv
 
@@ -163,6 +191,12 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
     policy_s, env_s = _rollout(env, fused, n)
     print(f"acting, the same computation fused into one plain function: {policy_s / n * 1e3:.2f} ms per env step, "
           f"env step {env_s / n * 1e3:.2f} ms: {policy_s / env_s:.1%} of the env step")
+    env_ms = env_s / n * 1e3
+    print(f"acting for B envs per forward, against the env step of {env_ms:.2f} ms above:")
+    print("| B | forward (ms) | per env step (ms) | share of the env step |\n|---|---|---|---|")
+    for b in cfg.acting_batch:
+        ms = _batched_forward_s(env, policy, b, n) * 1e3
+        print(f"| {b} | {ms:.2f} | {ms / b:.3f} | {ms / b / env_ms:.1%} |")
     env.close()
 
 

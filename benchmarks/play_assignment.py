@@ -26,12 +26,11 @@ from pathlib import Path
 import torch
 
 from torchrl_playbook.checks import FieldError, run_checks
-from torchrl_playbook.config import PlaybookConfig, PlaybookTrainConfig, cli
+from torchrl_playbook.config import cli
 from torchrl_playbook.data import load_demonstrations
 from torchrl_playbook.data.trajectories import scan
-from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules.plays import _support_sq_distance
-from torchrl_playbook.pipeline.playbook_bc import build_playbook
+from torchrl_playbook.pipeline.extend import load_grown_playbook
 
 
 @dataclass
@@ -60,22 +59,6 @@ class AssignmentConfig:
             raise FieldError(self, "step", f"no checkpoints/step{self.step}.pt in {run}: the step has not run")
 
 
-def grown_playbook(run_dir: Path, step: int, demos: list) -> tuple:
-    """The run's playbook after ``step`` (0: the base playbook) in eval mode, and the play count after each step."""
-    cfg = json.loads((run_dir / "config.json").read_text())
-    pb = build_playbook(PlaybookTrainConfig(model=PlaybookConfig(**cfg["playbook"]["model"])), demos[0])
-    ext, sizes = cfg["extension"], [pb.plays.num_plays]
-    for k in range(1, step + 1):
-        isolate = ext["isolate"] or cfg["tasks"][k] in cfg.get("isolate_tasks", [])
-        # the statistics only give the buffers their shapes: the checkpoint holds the values
-        pb.extend(ext["new_plays"], ext["new_primitives"], obs_stats=observation_moments([demos[k]]),
-                  base_input_clip=ext["base_input_clip"], isolate=isolate)
-        sizes.append(pb.plays.num_plays)
-    name = f"step{step}.pt" if step else "playbook.pt"
-    pb.load_state_dict(torch.load(run_dir / "checkpoints" / name, weights_only=True)["module"])
-    return pb.eval(), sizes
-
-
 def own_support(plays) -> torch.Tensor:
     """[N, M] 1 on the primitives each play could weigh when it was made (and its isolated mask)."""
     own = plays.support.clone()
@@ -97,8 +80,8 @@ def main(cfg: AssignmentConfig) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         demos = [load_demonstrations([f], obs_pad_to=pad, action_dim=7, min_length=H, drop_short=True,
                                      scratch_dir=Path(tmp) / t) for f, t in zip(files, tasks)]
-        before, _ = grown_playbook(run, cfg.step - 1, demos)
-        pb, sizes = grown_playbook(run, cfg.step, demos)
+        before, _ = load_grown_playbook(run, cfg.step - 1, demos)
+        pb, sizes = load_grown_playbook(run, cfg.step, demos)
         plays, P, S = pb.plays, pb.plays.plays, pb.plays.support
         own = own_support(plays)
         edges = list(zip([0, *sizes[:-1]], sizes))

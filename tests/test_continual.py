@@ -182,7 +182,7 @@ def test_distillation_folds_the_branches_into_one_projection(tmp_path, push_demo
 
 
 @pytest.mark.slow
-def test_extend_recipe_smoke_and_resume(tmp_path):
+def test_extend_recipe_smoke_and_resume(tmp_path, capsys):
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "recipes" / "extend_playbook.py"), "--preset", "smoke", "--run-dir",
            str(run_dir), "--no-progress", "--threads", "1", "--extension.distill-steps", "10",
@@ -196,25 +196,34 @@ def test_extend_recipe_smoke_and_resume(tmp_path):
     assert torch.equal(support[32:, :16], torch.zeros(2, 16)) and torch.equal(support[:32], torch.ones(32, 17))
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.splitlines()[-5:-1] == out.stdout.splitlines()[-5:-1]
+    # the run's grown playbook rebuilt from its folder (benchmarks/play_assignment.py): every window on some play
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import play_assignment
+
+    play_assignment.main(play_assignment.AssignmentConfig(run_dir=str(run_dir), step=1, windows=40))
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| PushCube-v1 |")
+            or line.startswith("| LiftPegUpright-v1 |")]
+    assert len(rows) == 2
+    for row in rows:  # four distances, each splitting the windows between the base plays and step 1's
+        for cell in row[1:5]:
+            assert abs(sum(float(x) for x in cell.split(" / ")) - 1) < 0.01, row
 
 
 def test_the_anchor_starts_at_a_quarter_per_new_primitive(tmp_path, push_demos):
     """A step starts every window at w = 0.5 on its new primitives and unchanged on the old ones (the branch's old
     rows start at 0, the frozen action encoder gives its mean): the anchor is 0.25 per new primitive, and its
     gradient reaches the step's new parameters only."""
-    import copy
-
     from torchrl_playbook.objectives import PlaybookLoss
-    from torchrl_playbook.objectives.playbook import total_loss
-    from torchrl_playbook.pipeline.extend import AnchoredLoss, frozen_modules_to_eval
+    from torchrl_playbook.objectives.playbook import Anchor, total_loss
+    from torchrl_playbook.pipeline.extend import PlayVectorOf, frozen_modules_to_eval
 
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
-    before = copy.deepcopy(pb).eval()
+    before = PlayVectorOf(pb)
     new = pb.extend(2, 3)
     pb.train()
     frozen_modules_to_eval(pb)
     sampler = MixedSampler([demos, demos], 4, 16)
-    loss = AnchoredLoss(PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0), before, sampler.first_rows, 2.0)
+    loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0, anchor=Anchor(before, sampler.first_rows, 2.0))
     out = loss(sampler.sample())
     assert sampler.first_rows == 8
     assert out["loss_anchor"].item() == pytest.approx(2.0 * 0.25 * 3, rel=1e-5)
@@ -222,6 +231,7 @@ def test_the_anchor_starts_at_a_quarter_per_new_primitive(tmp_path, push_demos):
     trainable = {id(p) for p in new}
     assert all(p.grad is None or not p.grad.any() for p in pb.parameters() if id(p) not in trainable)
     assert not any(p.requires_grad for p in before.parameters())
+    assert not any(k.startswith("anchor") for k in loss.state_dict())  # the reference is no part of the loss's state
 
 
 def test_the_anchor_keeps_old_windows_off_the_new_primitives(tmp_path, push_demos):

@@ -9,6 +9,8 @@ Per window (s_t, a_{t:t+H}, s_{t+H}) with raw weights w, nearest play w_hat = B[
   with z^s = the state VAE's latent of s_{t+H} (detached: the VAE is trained only by its own loss) and the
   expectation over z^a' estimated with the other windows of the batch;
 * ``loss_vae``        c4 * (reconstruction + beta_vae * KL) of the state VAE on s_t and s_{t+H}.
+* ``loss_anchor``     (only with ``anchor``) weight * ||w - w_ref||^2 on the batch's rows from ``anchor.rows_from``
+  on, w_ref being a frozen reference's raw play vector zero-padded to w's width (:class:`Anchor`).
 
 Ablations (sec 6.5): ``alpha`` is ``ib_beta=0`` (no KL penalty), ``beta`` is ``c3=0`` (no IB), ``gamma`` and
 ``delta`` are switches of :class:`~torchrl_playbook.modules.PlaybookConfig`.
@@ -17,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -58,6 +60,18 @@ class PlaybookLossConfig:
         positive(self, "ib_negatives")
 
 
+@dataclass
+class Anchor:
+    """The anchor term of :class:`PlaybookLoss`: on the batch's rows ``[rows_from:]``, ``weight`` times the squared
+    distance between the raw play vector w and ``reference(observation, action)`` (the raw observations and
+    actions; its output zero-padded to w's width), averaged over those rows and summed over the primitives. The
+    reference runs without gradient."""
+
+    reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    rows_from: int
+    weight: float
+
+
 class PlaybookLoss(LossModule):
     """Loss of a :class:`~torchrl_playbook.modules.Playbook` on windows from ``Demonstrations.window_buffer``.
 
@@ -67,6 +81,8 @@ class PlaybookLoss(LossModule):
         compile: run the NLL term (primitives, MCP product, log-density: the largest) under ``torch.compile``,
             eagerly if compiling fails (:class:`~torchrl_playbook.compiled.CompiledOrEager`). Same loss within
             float tolerance; measured by ``benchmarks/loss_speed.py --compile``.
+        anchor: an :class:`Anchor` term added as ``loss_anchor`` (continual learning keeps the kept old windows' w
+            where the playbook before a step put it); none when None.
         **overrides: fields of the config to replace, e.g. ``PlaybookLoss(pb, c3=0.0)`` (ablation beta).
             ``ib_negatives`` set to the batch size gives the paper's estimate; fewer cost less (the pair term
             is O(B K)).
@@ -92,8 +108,9 @@ class PlaybookLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, playbook: Playbook, config: Optional[PlaybookLossConfig] = None, compile: bool = False,
-                 **overrides):
+                 anchor: Optional[Anchor] = None, **overrides):
         super().__init__()
+        self.anchor = anchor
         self.config = dataclasses.replace(config or PlaybookLossConfig(), **overrides)
         self.playbook = playbook
         self.actor = playbook.composite_actor()
@@ -187,6 +204,16 @@ class PlaybookLoss(LossModule):
         loss, recon, kl = pb.state_vae.loss(states, self.vae_beta)
         return loss, {"vae_recon": recon.detach(), "vae_kl": kl.detach()}
 
+    def anchor_loss(self, tensordict: TensorDictBase, enc: dict) -> torch.Tensor:
+        """The :class:`Anchor` term's distance (before its weight), on w as :meth:`encode` gave it."""
+        a, keys = self.anchor, self.tensor_keys
+        rows = slice(a.rows_from, None)
+        w = enc["w"][rows]
+        with torch.no_grad():
+            ref = a.reference(tensordict.get(keys.observation)[rows], tensordict.get(keys.action)[rows])
+        ref = torch.nn.functional.pad(ref, (0, w.shape[-1] - ref.shape[-1]))
+        return (w - ref).pow(2).sum(-1).mean()
+
     # -- the whole loss --------------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         enc = self.encode(tensordict)
@@ -205,6 +232,8 @@ class PlaybookLoss(LossModule):
             vae, vae_meta = self.vae_loss(tensordict)
             out["loss_vae"] = self.c4 * vae
             meta.update(vae_meta)
+        if self.anchor is not None:
+            out["loss_anchor"] = self.anchor.weight * self.anchor_loss(tensordict, enc)
         plays = self.playbook.plays
         meta["perplexity"] = plays.perplexity(enc["index"])
         meta["dead_plays"] = (plays.usage < 1.0 / (10 * plays.num_plays)).sum().float()

@@ -12,6 +12,10 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
+import json
+from pathlib import Path
+
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
@@ -22,6 +26,7 @@ from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
+from torchrl_playbook.objectives.playbook import Anchor
 from torchrl_playbook.pipeline.playbook_bc import reseed_hook
 from torchrl_playbook.pipeline.run import Run
 from torchrl_playbook.training import OfflineTrainer
@@ -46,6 +51,35 @@ class MixedSampler:
         return torch.cat([rb.sample() for rb, _ in self.parts])
 
 
+def step_extension(cfg: ExtensionConfig, task: str, isolate_tasks) -> ExtensionConfig:
+    """The extension settings of the step that adds ``task``: ``cfg``, isolated when ``task`` is one of
+    ``isolate_tasks`` (``recipes/extend_playbook.py --isolate-tasks``)."""
+    return dataclasses.replace(cfg, isolate=True) if task in isolate_tasks else cfg
+
+
+def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -> tuple[Playbook, list[int]]:
+    """The playbook of a ``recipes/extend_playbook.py`` run after ``step`` (0: the base playbook), rebuilt from the
+    run's ``config.json`` and ``checkpoints/step{step}.pt`` (the step as trained, before any distillation), in eval
+    mode, and the number of plays after each step. ``demos``: every task's demonstrations, in the run's order
+    (their statistics only give the buffers their shapes)."""
+    from torchrl_playbook.config import ExtensionConfig as Ext, PlaybookConfig, PlaybookTrainConfig
+    from torchrl_playbook.pipeline.playbook_bc import build_playbook
+
+    run_dir = Path(run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    pb = build_playbook(PlaybookTrainConfig(model=PlaybookConfig(**cfg["playbook"]["model"])), demos[0])
+    fields = {f.name for f in dataclasses.fields(Ext)}
+    ext, sizes = Ext(**{k: v for k, v in cfg["extension"].items() if k in fields}), [pb.plays.num_plays]
+    for k in range(1, step + 1):
+        e = step_extension(ext, cfg["tasks"][k], cfg.get("isolate_tasks", []))
+        pb.extend(e.new_plays, e.new_primitives, obs_stats=observation_moments([demos[k]]),
+                  base_input_clip=e.base_input_clip, isolate=e.isolate)
+        sizes.append(pb.plays.num_plays)
+    name = f"step{step}.pt" if step else "playbook.pt"
+    pb.load_state_dict(torch.load(run_dir / "checkpoints" / name, weights_only=True)["module"])
+    return pb.eval(), sizes
+
+
 def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstrations, kept: list[Demonstrations],
                     run: Run, name: str, loss_cfg, finetune: bool = False) -> Playbook:
     """Grow ``playbook`` (in place) by ``cfg.new_plays`` / ``cfg.new_primitives`` and train the growth on ``new``
@@ -53,18 +87,19 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     statistics of that data). Resumes from ``checkpoints/{name}.pt``; returned in eval mode."""
     path = run.dir / "checkpoints" / f"{name}.pt"
     stats = observation_moments([new, *kept]) if cfg.own_statistics else None
-    before = copy.deepcopy(playbook).eval() if cfg.anchor_old and kept else None
+    before = PlayVectorOf(playbook) if cfg.anchor_old and kept else None
     params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune, obs_stats=stats,
                              base_input_clip=cfg.base_input_clip, isolate=cfg.isolate)
     if cfg.mean_distance:
         playbook.plays.mean_distance.fill_(True)
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
-    # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
-    loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, **({} if finetune else dict(c3=0.0, c4=0.0)))
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
-    if before is not None and sampler.first_rows < cfg.batch_size:
-        loss = AnchoredLoss(loss, before, sampler.first_rows, cfg.anchor_old)
+    # rows [first_rows:] of a batch are the kept old windows
+    anchor = Anchor(before, sampler.first_rows, cfg.anchor_old) if before is not None else None
+    # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
+    loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, anchor=anchor,
+                        **({} if finetune else dict(c3=0.0, c4=0.0)))
     playbook.train()  # a trained playbook comes in eval mode: plays would count no usage
     if not finetune:
         keep = playbook.embedding.action_encoder if cfg.frozen_latent == "sample" else None
@@ -77,36 +112,24 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     return playbook.eval()
 
 
-class AnchoredLoss(nn.Module):
-    """Loss (3) plus ``weight`` times the kept old windows' squared distance between the grown playbook's raw play
-    vector w and the one the playbook had before the step (zero-padded: every older play is exactly 0 on the
-    step's new primitives), averaged over those windows and summed over the primitives.
+class PlayVectorOf(nn.Module):
+    """A frozen copy of a playbook's state normalizer and embedding: raw observations and action windows to the raw
+    play vector w it gives them (eval mode, no gradient), the reference of the anchor term (:class:`Anchor`).
 
-    A step starts every window at w = 0.5 on its new primitives, a distance of 0.25 per new primitive from every
-    older play, and nothing in loss (3) brings an old window back once the VQ assignment has put it on a new play;
-    this term is what the kept old data is for in FOSTER-style boosting: the summed model reproduces the old one on
-    old data. Rows ``[old_from:]`` of a batch are the kept old windows (:class:`MixedSampler`)."""
+    A step starts every window at w = 0.5 on its new primitives, 0.25 per new primitive from every older play, and
+    nothing in loss (3) brings an old window back once the VQ assignment has put it on a new play; anchoring the
+    kept old windows to the playbook before the step is what the kept old data is for in FOSTER-style boosting:
+    the summed model reproduces the old one on old data (and every older play is exactly 0 on the new primitives).
+    """
 
-    def __init__(self, loss: nn.Module, before: Playbook, old_from: int, weight: float):
+    def __init__(self, playbook: Playbook):
         super().__init__()
-        self.loss, self.old_from, self.weight = loss, old_from, weight
-        self.before = [before.requires_grad_(False)]  # a list: not a submodule (no state, no parameters)
-        self.playbook = loss.playbook
+        self.normalizer = copy.deepcopy(playbook.normalizer)
+        self.embedding = copy.deepcopy(playbook.embedding)
+        self.requires_grad_(False).eval()
 
-    def forward(self, tensordict):
-        out = self.loss(tensordict)
-        old, keys = tensordict[self.old_from:], self.loss.tensor_keys
-        obs, act = old.get(keys.observation), old.get(keys.action)
-        pb, before = self.playbook, self.before[0]
-        w, *_ = pb.embedding(pb.normalizer(obs), act)
-        with torch.no_grad():
-            w0, *_ = before.embedding(before.normalizer(obs), act)
-        target = nn.functional.pad(w0, (0, w.shape[-1] - w0.shape[-1]))
-        out["loss_anchor"] = self.weight * (w - target).pow(2).sum(-1).mean()
-        return out
-
-    def reseed_dead_plays(self, tensordict) -> int:
-        return self.loss.reseed_dead_plays(tensordict)
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.embedding(self.normalizer(observation), action)[0]
 
 
 def frozen_modules_to_eval(module: torch.nn.Module, keep_training: torch.nn.Module | None = None) -> list[str]:
