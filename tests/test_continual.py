@@ -214,7 +214,7 @@ def test_the_anchor_starts_at_a_quarter_per_new_primitive(tmp_path, push_demos):
     rows start at 0, the frozen action encoder gives its mean): the anchor is 0.25 per new primitive, and its
     gradient reaches the step's new parameters only."""
     from torchrl_playbook.objectives import PlaybookLoss
-    from torchrl_playbook.objectives.playbook import Anchor, total_loss
+    from torchrl_playbook.objectives.playbook import KeptRows, total_loss
     from torchrl_playbook.pipeline.extend import PlayVectorOf, frozen_modules_to_eval
 
     run, cfg, demos, pb = _setup(tmp_path, push_demos)
@@ -223,7 +223,7 @@ def test_the_anchor_starts_at_a_quarter_per_new_primitive(tmp_path, push_demos):
     pb.train()
     frozen_modules_to_eval(pb)
     sampler = MixedSampler([demos, demos], 4, 16)
-    loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0, anchor=Anchor(before, sampler.first_rows, 2.0))
+    loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0, kept=KeptRows(sampler.first_rows, before, 2.0))
     out = loss(sampler.sample())
     assert sampler.first_rows == 8
     assert out["loss_anchor"].item() == pytest.approx(2.0 * 0.25 * 3, rel=1e-5)
@@ -248,3 +248,30 @@ def test_the_anchor_keeps_old_windows_off_the_new_primitives(tmp_path, push_demo
             w, *_ = pb.embedding(pb.normalizer(old["observation"]), old["action"])
         result[anchor] = w[:, 4:].mean().item()
     assert result[1.0] < 0.4 and result[0.0] > 0.6, result
+
+
+
+def test_kept_windows_on_old_plays_give_the_new_plays_no_gradient(tmp_path, push_demos):
+    """``KeptRows.old_plays`` (``--extension.kept-on-old-plays``): kept rows are quantized among the plays before
+    the step, so a batch of kept rows alone sends the step's new plays no gradient; without it, the isolated new
+    plays (nearest to most windows at the start of a step) take them and are trained on them."""
+    from torchrl_playbook.objectives import PlaybookLoss
+    from torchrl_playbook.objectives.playbook import KeptRows, total_loss
+    from torchrl_playbook.pipeline.extend import frozen_modules_to_eval
+
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    n_old = pb.plays.num_plays
+    pb.extend(2, 2, isolate=True)
+    pb.train()
+    frozen_modules_to_eval(pb)
+    batch = demos.window_buffer(4, 64).sample()
+    grads, taken = {}, {}
+    for on in (False, True):
+        loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0,
+                            kept=KeptRows(0, old_plays=n_old if on else None))  # every row a kept one
+        pb.zero_grad()
+        taken[on] = int((loss.encode(batch)["index"] >= n_old).sum())
+        total_loss(loss(batch)).backward()
+        grads[on] = float(pb.plays.extra[-1].grad.abs().sum())
+    assert taken[True] == 0 and grads[True] == 0.0
+    assert taken[False] > 0 and grads[False] > 0.0

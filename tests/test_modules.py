@@ -125,6 +125,27 @@ def test_playset_grow_keeps_old_plays():
     assert new[0].grad.abs().sum() > 0 and plays.free.grad.abs().sum() > 0
 
 
+def test_limited_vectors_take_only_the_first_plays_and_place_none():
+    """``limit``: a vector's nearest among the first ``limit`` plays; at an isolated growth's first training batch
+    the new plays are placed on the unlimited vectors only."""
+    plays = PlaySet(3, 2)
+    plays.initialized.fill_(True)
+    plays.grow(2, 2, isolated=True)
+    plays.initialized.fill_(False)  # as extend(isolate=True) leaves it
+    w = torch.rand(40, 4)
+    limit = torch.full((40,), 5)
+    limit[20:] = 3
+    plays.train()
+    _, index, _ = plays(w, limit)
+    assert (index[20:] < 3).all()
+    new = plays.plays[3:, 2:].detach()
+    # each new play was placed on one of the unlimited vectors (their sigmoid round trip, within float error)
+    gap = (new.unsqueeze(1) - w[:20, 2:].unsqueeze(0)).abs().amax(-1).min(-1).values
+    assert (gap < 1e-4).all(), gap
+    free = plays.nearest(w)
+    assert torch.equal(plays.nearest(w, torch.full((40,), 5)), free) and (free[20:] >= 3).any()
+
+
 def test_fixed_one_hot_plays():
     plays = PlaySet(3, 3, fixed_one_hot=True)
     torch.testing.assert_close(plays.plays, torch.eye(3))

@@ -370,6 +370,9 @@ class ExtensionConfig:
     """weight of a term keeping the kept old windows' raw play vector w where the playbook before the step put it
     (and 0 on the step's new primitives, where every older play is 0), so old tasks' windows stay on their plays
     (0: off)"""
+    kept_on_old_plays: bool = False
+    """quantize the kept old windows among the plays that existed before the step only, so they neither choose nor
+    train (nor, at the start, place) the step's new plays"""
     mean_distance: bool = False
     """once some plays are isolated, the nearest play by the squared distance per primitive it weighs rather than
     its sum (a sum over an isolated play's few primitives makes it nearest to most windows of every task)"""

@@ -120,8 +120,9 @@ class PlaySet(nn.Module):
                 p[rows[mine] - start] = logits[mine, : p.shape[1]]
             start += len(p)
 
-    def nearest(self, w: torch.Tensor) -> torch.Tensor:
-        """Index of the nearest play, [...] long (eq. 1)."""
+    def nearest(self, w: torch.Tensor, limit: torch.Tensor | None = None) -> torch.Tensor:
+        """Index of the nearest play, [...] long (eq. 1); with ``limit`` ([...] long), each vector's nearest among
+        the first ``limit`` plays only."""
         plays = self.plays
         if self.isolated:
             d = _support_sq_distance(w, plays, self.support)
@@ -129,21 +130,26 @@ class PlaySet(nn.Module):
                 d = d / self.support.sum(-1)
         else:
             d = w.pow(2).sum(-1, keepdim=True) - 2 * w @ plays.T + plays.pow(2).sum(-1)  # [..., N]
+        if limit is not None:
+            d = d.masked_fill(torch.arange(self.num_plays, device=d.device) >= limit.unsqueeze(-1), torch.inf)
         return d.argmin(-1)
 
     def weights_from_index(self, index: torch.Tensor) -> torch.Tensor:
         """[..., M] play weights for play indices [...]."""
         return self.plays[index]
 
-    def forward(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Quantize raw weights w [..., M].
+    def forward(self, w: torch.Tensor, limit: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Quantize raw weights w [..., M]; ``limit`` as in :meth:`nearest` (a vector limited to fewer plays than
+        the set holds does not place the plays at their first initialization).
 
         Returns:
             (quantized w with straight-through gradient, play index, play vector with gradient to the plays).
         """
         if self.training and not bool(self.initialized):
-            self.init_from(w.detach())
-        index = self.nearest(w.detach())
+            free = w.detach() if limit is None else w.detach()[limit >= self.num_plays]
+            self.init_from(free if len(free) else w.detach())
+        index = self.nearest(w.detach(), limit)
         play = self.weights_from_index(index)
         if self.training:
             self._update_usage(index)

@@ -9,8 +9,8 @@ Per window (s_t, a_{t:t+H}, s_{t+H}) with raw weights w, nearest play w_hat = B[
   with z^s = the state VAE's latent of s_{t+H} (detached: the VAE is trained only by its own loss) and the
   expectation over z^a' estimated with the other windows of the batch;
 * ``loss_vae``        c4 * (reconstruction + beta_vae * KL) of the state VAE on s_t and s_{t+H}.
-* ``loss_anchor``     (only with ``anchor``) weight * ||w - w_ref||^2 on the batch's rows from ``anchor.rows_from``
-  on, w_ref being a frozen reference's raw play vector zero-padded to w's width (:class:`Anchor`).
+* ``loss_anchor``     (only with ``kept``) weight * ||w - w_ref||^2 on the batch's kept old rows, w_ref being a frozen
+  reference's raw play vector zero-padded to w's width (:class:`KeptRows`).
 
 Ablations (sec 6.5): ``alpha`` is ``ib_beta=0`` (no KL penalty), ``beta`` is ``c3=0`` (no IB), ``gamma`` and
 ``delta`` are switches of :class:`~torchrl_playbook.modules.PlaybookConfig`.
@@ -61,15 +61,21 @@ class PlaybookLossConfig:
 
 
 @dataclass
-class Anchor:
-    """The anchor term of :class:`PlaybookLoss`: on the batch's rows ``[rows_from:]``, ``weight`` times the squared
-    distance between the raw play vector w and ``reference(observation, action)`` (the raw observations and
-    actions; its output zero-padded to w's width), averaged over those rows and summed over the primitives. The
-    reference runs without gradient."""
+class KeptRows:
+    """How :class:`PlaybookLoss` treats the batch's rows ``[rows_from:]``, the kept old data of a continual-learning
+    step (:func:`~torchrl_playbook.pipeline.extend.train_extension`).
 
-    reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    With ``reference`` and ``weight`` > 0, the anchor term ``loss_anchor``: ``weight`` times the squared distance
+    between those rows' raw play vector w and ``reference(observation, action)`` (the raw observations and
+    actions, without gradient; zero-padded to w's width), averaged over the rows and summed over the primitives.
+    With ``old_plays``, those rows are quantized among the first ``old_plays`` plays only (the plays before the
+    step), so they neither choose nor train the step's new plays.
+    """
+
     rows_from: int
-    weight: float
+    reference: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None
+    weight: float = 0.0
+    old_plays: Optional[int] = None
 
 
 class PlaybookLoss(LossModule):
@@ -81,8 +87,8 @@ class PlaybookLoss(LossModule):
         compile: run the NLL term (primitives, MCP product, log-density: the largest) under ``torch.compile``,
             eagerly if compiling fails (:class:`~torchrl_playbook.compiled.CompiledOrEager`). Same loss within
             float tolerance; measured by ``benchmarks/loss_speed.py --compile``.
-        anchor: an :class:`Anchor` term added as ``loss_anchor`` (continual learning keeps the kept old windows' w
-            where the playbook before a step put it); none when None.
+        kept: the kept old rows of a continual-learning step and what is done with them (:class:`KeptRows`); every
+            row is treated alike when None.
         **overrides: fields of the config to replace, e.g. ``PlaybookLoss(pb, c3=0.0)`` (ablation beta).
             ``ib_negatives`` set to the batch size gives the paper's estimate; fewer cost less (the pair term
             is O(B K)).
@@ -108,9 +114,9 @@ class PlaybookLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, playbook: Playbook, config: Optional[PlaybookLossConfig] = None, compile: bool = False,
-                 anchor: Optional[Anchor] = None, **overrides):
+                 kept: Optional[KeptRows] = None, **overrides):
         super().__init__()
-        self.anchor = anchor
+        self.kept = kept
         self.config = dataclasses.replace(config or PlaybookLossConfig(), **overrides)
         self.playbook = playbook
         self.actor = playbook.composite_actor()
@@ -132,7 +138,11 @@ class PlaybookLoss(LossModule):
         pb = self.playbook
         obs = pb.normalizer(tensordict.get(self.tensor_keys.observation))
         w, z, z_loc, z_scale = pb.embedding(obs, tensordict.get(self.tensor_keys.action))
-        w_st, index, play = pb.plays(w)
+        limit = None
+        if self.kept is not None and self.kept.old_plays is not None:
+            limit = torch.full(w.shape[:-1], pb.plays.num_plays, dtype=torch.long, device=w.device)
+            limit[self.kept.rows_from:] = self.kept.old_plays
+        w_st, index, play = pb.plays(w, limit)
         return dict(obs=obs, w=w, w_st=w_st, index=index, play=play, z=z, z_loc=z_loc, z_scale=z_scale)
 
     def nll_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
@@ -205,8 +215,8 @@ class PlaybookLoss(LossModule):
         return loss, {"vae_recon": recon.detach(), "vae_kl": kl.detach()}
 
     def anchor_loss(self, tensordict: TensorDictBase, enc: dict) -> torch.Tensor:
-        """The :class:`Anchor` term's distance (before its weight), on w as :meth:`encode` gave it."""
-        a, keys = self.anchor, self.tensor_keys
+        """The anchor term's distance (before its weight, :class:`KeptRows`), on w as :meth:`encode` gave it."""
+        a, keys = self.kept, self.tensor_keys
         rows = slice(a.rows_from, None)
         w = enc["w"][rows]
         with torch.no_grad():
@@ -232,8 +242,8 @@ class PlaybookLoss(LossModule):
             vae, vae_meta = self.vae_loss(tensordict)
             out["loss_vae"] = self.c4 * vae
             meta.update(vae_meta)
-        if self.anchor is not None:
-            out["loss_anchor"] = self.anchor.weight * self.anchor_loss(tensordict, enc)
+        if self.kept is not None and self.kept.reference is not None and self.kept.weight > 0:
+            out["loss_anchor"] = self.kept.weight * self.anchor_loss(tensordict, enc)
         plays = self.playbook.plays
         meta["perplexity"] = plays.perplexity(enc["index"])
         meta["dead_plays"] = (plays.usage < 1.0 / (10 * plays.num_plays)).sum().float()

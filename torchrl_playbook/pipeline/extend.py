@@ -26,7 +26,7 @@ from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
-from torchrl_playbook.objectives.playbook import Anchor
+from torchrl_playbook.objectives.playbook import KeptRows
 from torchrl_playbook.pipeline.playbook_bc import reseed_hook
 from torchrl_playbook.pipeline.run import Run
 from torchrl_playbook.training import OfflineTrainer
@@ -88,6 +88,7 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     path = run.dir / "checkpoints" / f"{name}.pt"
     stats = observation_moments([new, *kept]) if cfg.own_statistics else None
     before = PlayVectorOf(playbook) if cfg.anchor_old and kept else None
+    old_plays = playbook.plays.num_plays
     params = playbook.extend(cfg.new_plays, cfg.new_primitives, freeze=not finetune, obs_stats=stats,
                              base_input_clip=cfg.base_input_clip, isolate=cfg.isolate)
     if cfg.mean_distance:
@@ -95,10 +96,12 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
-    # rows [first_rows:] of a batch are the kept old windows
-    anchor = Anchor(before, sampler.first_rows, cfg.anchor_old) if before is not None else None
+    rows = None  # rows [first_rows:] of a batch are the kept old windows
+    if kept and (before is not None or cfg.kept_on_old_plays):
+        rows = KeptRows(sampler.first_rows, before, cfg.anchor_old,
+                        old_plays if cfg.kept_on_old_plays else None)
     # the frozen IB model and state VAE carry no gradient: their terms are left out (c3 = c4 = 0)
-    loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, anchor=anchor,
+    loss = PlaybookLoss(playbook, loss_cfg, compile=run.compile, kept=rows,
                         **({} if finetune else dict(c3=0.0, c4=0.0)))
     playbook.train()  # a trained playbook comes in eval mode: plays would count no usage
     if not finetune:
@@ -114,7 +117,7 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
 
 class PlayVectorOf(nn.Module):
     """A frozen copy of a playbook's state normalizer and embedding: raw observations and action windows to the raw
-    play vector w it gives them (eval mode, no gradient), the reference of the anchor term (:class:`Anchor`).
+    play vector w it gives them (eval mode, no gradient), the reference of the anchor term (:class:`KeptRows`).
 
     A step starts every window at w = 0.5 on its new primitives, 0.25 per new primitive from every older play, and
     nothing in loss (3) brings an old window back once the VQ assignment has put it on a new play; anchoring the
