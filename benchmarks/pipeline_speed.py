@@ -142,12 +142,12 @@ def _batched_forward_s(env, policy, batch: int, steps: int) -> float:
             out = policy(td)
             if t >= 3:
                 elapsed += time.perf_counter() - t0
-            td = out.select("observation").clone()
-            for key in ("play_index", "play_steps_left"):
-                td.set(key, out.get(("next", key)))
             one = step_mdp(env.step(one.set("action", out.get("action")[:1])))
             if bool(one.get("done", torch.zeros(1, dtype=torch.bool)).any()):
                 one = env.reset()
+            td = one.select("observation").expand(batch).clone()  # every copy sees the env's new state
+            for key in ("play_index", "play_steps_left"):
+                td.set(key, out.get(("next", key)))
     return elapsed / steps
 
 

@@ -275,3 +275,13 @@ def test_kept_windows_on_old_plays_give_the_new_plays_no_gradient(tmp_path, push
         grads[on] = float(pb.plays.extra[-1].grad.abs().sum())
     assert taken[True] == 0 and grads[True] == 0.0
     assert taken[False] > 0 and grads[False] > 0.0
+
+    # re-seeding a dead new play draws from the new rows only (here the batch's first 8)
+    loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0, kept=KeptRows(8, old_plays=n_old))
+    pb.plays.usage.zero_()
+    assert loss.reseed_dead_plays(batch) == 2
+    with torch.no_grad():
+        w = loss.encode(batch)["w"]
+    new = pb.plays.plays[n_old:, -2:]
+    gap = (new.unsqueeze(1) - w[:, -2:].unsqueeze(0)).abs().amax(-1)  # [2 plays, 64 rows]
+    assert (gap[:, :8].min(-1).values < 1e-4).all()

@@ -144,6 +144,9 @@ def test_limited_vectors_take_only_the_first_plays_and_place_none():
     assert (gap < 1e-4).all(), gap
     free = plays.nearest(w)
     assert torch.equal(plays.nearest(w, torch.full((40,), 5)), free) and (free[20:] >= 3).any()
+    plays.initialized.fill_(False)
+    plays(w[20:], limit[20:])  # only limited vectors: the plays wait for a batch with a free one
+    assert not bool(plays.initialized) and torch.equal(plays.plays[3:, 2:].detach(), new)
 
 
 def test_fixed_one_hot_plays():

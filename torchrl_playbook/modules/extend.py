@@ -81,9 +81,8 @@ def extend(playbook: "Playbook", new_plays: int, new_primitives: int = 0, *, fre
             The old networks keep the playbook's normalizer, so their outputs are unchanged.
         base_input_clip: bound the standardized inputs of every network that exists before this growth (the
             original embedding and primitives and every earlier growth's) to +-this, each in its own statistics,
-            so a new task's states far outside the statistics they were trained under reach them bounded. Not
-            saved in checkpoints (set it again after loading); old tasks' outputs change only on states beyond
-            the bound.
+            so a new task's states far outside the statistics they were trained under reach them bounded (a buffer:
+            checkpoints carry it); old tasks' outputs change only on states beyond the bound.
         isolate: the new plays weigh every earlier primitive exactly 0 (a constant block, as the old plays weigh
             the new primitives), so their composites are products of the new primitives alone and frozen heads
             fed states unlike their training data cannot dominate them; needs ``new_primitives >= 1``. The

@@ -148,7 +148,8 @@ class PlaySet(nn.Module):
         """
         if self.training and not bool(self.initialized):
             free = w.detach() if limit is None else w.detach()[limit >= self.num_plays]
-            self.init_from(free if len(free) else w.detach())
+            if len(free):  # else at the next batch that has an unlimited vector
+                self.init_from(free)
         index = self.nearest(w.detach(), limit)
         play = self.weights_from_index(index)
         if self.training:

@@ -252,8 +252,11 @@ class PlaybookLoss(LossModule):
 
     @torch.no_grad()
     def reseed_dead_plays(self, tensordict: TensorDictBase) -> int:
-        """Re-seed plays the batch statistics call dead onto raw vectors w of this batch; returns how many."""
+        """Re-seed plays the batch statistics call dead onto raw vectors w of this batch (with ``kept.old_plays``,
+        of its new rows only: kept rows cannot choose a new play); returns how many."""
         pb = self.playbook
+        if self.kept is not None and self.kept.old_plays is not None:
+            tensordict = tensordict[: self.kept.rows_from]
         w, *_ = pb.embedding(pb.normalizer(tensordict.get(self.tensor_keys.observation)),
                              tensordict.get(self.tensor_keys.action))
         return pb.plays.reseed_dead(w)

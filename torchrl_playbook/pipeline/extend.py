@@ -59,9 +59,9 @@ def step_extension(cfg: ExtensionConfig, task: str, isolate_tasks) -> ExtensionC
 
 def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -> tuple[Playbook, list[int]]:
     """The playbook of a ``recipes/extend_playbook.py`` run after ``step`` (0: the base playbook), rebuilt from the
-    run's ``config.json`` and ``checkpoints/step{step}.pt`` (the step as trained, before any distillation), in eval
-    mode, and the number of plays after each step. ``demos``: every task's demonstrations, in the run's order
-    (their statistics only give the buffers their shapes)."""
+    run's ``config.json`` and checkpoint (``checkpoints/step{step}_distilled.pt`` where the run distilled, the
+    playbook it went on with; else ``step{step}.pt``), in eval mode, and the number of plays after each step.
+    ``demos``: every task's demonstrations, in the run's order."""
     from torchrl_playbook.config import ExtensionConfig as Ext, PlaybookConfig, PlaybookTrainConfig
     from torchrl_playbook.pipeline.playbook_bc import build_playbook
 
@@ -72,11 +72,15 @@ def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -
     ext, sizes = Ext(**{k: v for k, v in cfg["extension"].items() if k in fields}), [pb.plays.num_plays]
     for k in range(1, step + 1):
         e = step_extension(ext, cfg["tasks"][k], cfg.get("isolate_tasks", []))
-        pb.extend(e.new_plays, e.new_primitives, obs_stats=observation_moments([demos[k]]),
-                  base_input_clip=e.base_input_clip, isolate=e.isolate)
+        # the checkpoint holds every buffer's values (the restandardization's included)
+        pb.extend(e.new_plays, e.new_primitives, base_input_clip=e.base_input_clip, isolate=e.isolate)
         sizes.append(pb.plays.num_plays)
-    name = f"step{step}.pt" if step else "playbook.pt"
-    pb.load_state_dict(torch.load(run_dir / "checkpoints" / name, weights_only=True)["module"])
+    ckpt = run_dir / "checkpoints"
+    if step and (ckpt / f"step{step}_distilled.pt").exists():
+        state = torch.load(ckpt / f"step{step}_distilled.pt", weights_only=True)["model"]
+    else:
+        state = torch.load(ckpt / (f"step{step}.pt" if step else "playbook.pt"), weights_only=True)["module"]
+    pb.load_state_dict(state)
     return pb.eval(), sizes
 
 
