@@ -20,14 +20,14 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_playbook.config import ExtensionConfig
+from torchrl_playbook.config import ExtensionConfig, PlaybookConfig, PlaybookTrainConfig
 from torchrl_playbook.data import Demonstrations
 from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
 from torchrl_playbook.objectives.playbook import KeptRows
-from torchrl_playbook.pipeline.playbook_bc import reseed_hook
+from torchrl_playbook.pipeline.playbook_bc import build_playbook, reseed_hook
 from torchrl_playbook.pipeline.run import Run
 from torchrl_playbook.training import OfflineTrainer
 
@@ -62,14 +62,11 @@ def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -
     run's ``config.json`` and checkpoint (``checkpoints/step{step}_distilled.pt`` where the run distilled, the
     playbook it went on with; else ``step{step}.pt``), in eval mode, and the number of plays after each step.
     ``demos``: every task's demonstrations, in the run's order."""
-    from torchrl_playbook.config import ExtensionConfig as Ext, PlaybookConfig, PlaybookTrainConfig
-    from torchrl_playbook.pipeline.playbook_bc import build_playbook
-
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "config.json").read_text())
     pb = build_playbook(PlaybookTrainConfig(model=PlaybookConfig(**cfg["playbook"]["model"])), demos[0])
-    fields = {f.name for f in dataclasses.fields(Ext)}
-    ext, sizes = Ext(**{k: v for k, v in cfg["extension"].items() if k in fields}), [pb.plays.num_plays]
+    fields = {f.name for f in dataclasses.fields(ExtensionConfig)}
+    ext, sizes = ExtensionConfig(**{k: v for k, v in cfg["extension"].items() if k in fields}), [pb.plays.num_plays]
     for k in range(1, step + 1):
         e = step_extension(ext, cfg["tasks"][k], cfg.get("isolate_tasks", []))
         # the checkpoint holds every buffer's values (the restandardization's included)
