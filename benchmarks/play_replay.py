@@ -4,6 +4,7 @@ playbook then acts in ManiSkill from the episode's own initial state with exactl
 selector taken out of the question.
 
     python benchmarks/play_replay.py --run-dir results/play_table/runs/seed0 --episodes 40
+    python benchmarks/play_replay.py --run-dir RUN --file 1   # episodes of the run's second data file
 
 Prints, per sub-task, how many of the episodes that did it in the data also have it done after the replay (held
 at some step, as the data's flags count it). The shipped file is recorded with ``--exact``, so each episode's
@@ -36,6 +37,8 @@ class ReplayConfig:
     """a maniskill_plan run folder (its checkpoints/playbook.pt and config.json)"""
     episodes: int = 40
     """the first this many episodes of the file"""
+    file: int = 0
+    """which of the run's data files (its position in the run's --data.files) the episodes come from"""
 
 
 class _Sequence(TensorDictModuleBase):
@@ -56,16 +59,19 @@ def main(argv=None) -> None:
     run_dir = Path(cfg.run_dir)
     config = read_json(run_dir / "config.json")
     data = DataConfig.from_dict(config["data"])
+    if not 0 <= cfg.file < len(data.files):
+        raise SystemExit(f"--file {cfg.file}: {run_dir / 'config.json'} names {len(data.files)} data file(s)")
+    source = Path(data.files[cfg.file])
     pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])  # the model the run recorded
     demos = load_data(data, Run(dir=Path("/tmp/play_replay")), pb_cfg.horizon)
     playbook = build_playbook(pb_cfg, demos)
     playbook.load_state_dict(torch.load(run_dir / "checkpoints" / "playbook.pt", weights_only=True)["module"])
     playbook.eval()
     H = playbook.horizon
-    meta = read_json(Path(data.files[0]).with_suffix(".json"))["episodes"]
+    meta = read_json(source.with_suffix(".json"))["episodes"]
     env = ManiSkillEnv("PlayTable-v1", max_episode_steps=10**6, reconfiguration_freq=1)
     in_data, replayed = np.zeros(len(SUBTASKS)), np.zeros(len(SUBTASKS))
-    with h5py.File(data.files[0]) as f:
+    with h5py.File(source) as f:
         for e in range(cfg.episodes):
             g = f[f"traj_{meta[e]['episode_id']}"]
             obs, act, flags = (torch.from_numpy(g[k][()]) for k in ("obs", "actions", "subtasks"))

@@ -276,6 +276,13 @@ def test_kept_windows_on_old_plays_give_the_new_plays_no_gradient(tmp_path, push
     assert taken[True] == 0 and grads[True] == 0.0
     assert taken[False] > 0 and grads[False] > 0.0
 
+    # a kept row acts with a frozen old play, so its NLL sends its w no (straight-through) gradient; new rows do
+    loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0, kept=KeptRows(8, old_plays=n_old))
+    enc = loss.encode(batch)
+    enc["w"].retain_grad()
+    loss.nll_loss(batch, enc)[0].backward()
+    assert not enc["w"].grad[8:].any() and enc["w"].grad[:8].abs().sum(-1).gt(0).all()
+
     # re-seeding a dead new play draws from the new rows only (here the batch's first 8)
     loss = PlaybookLoss(pb, PlaybookLossConfig(), c3=0.0, c4=0.0, kept=KeptRows(8, old_plays=n_old))
     pb.plays.usage.zero_()

@@ -69,7 +69,8 @@ class KeptRows:
     between those rows' raw play vector w and ``reference(observation, action)`` (the raw observations and
     actions, without gradient; zero-padded to w's width), averaged over the rows and summed over the primitives.
     With ``old_plays``, those rows are quantized among the first ``old_plays`` plays only (the plays before the
-    step), so they neither choose nor train the step's new plays.
+    step), so they neither choose nor train the step's new plays; they act with a frozen play, so their NLL sends
+    no straight-through gradient into w either (only the commitment and the anchor move their w).
     """
 
     rows_from: int
@@ -143,6 +144,11 @@ class PlaybookLoss(LossModule):
             limit = torch.full(w.shape[:-1], pb.plays.num_plays, dtype=torch.long, device=w.device)
             limit[self.kept.rows_from:] = self.kept.old_plays
         w_st, index, play = pb.plays(w, limit)
+        if limit is not None:
+            # a kept row acts with a frozen old play, so its NLL is constant: the straight-through gradient it
+            # would send into w (large on the new primitives, whose precision is high) only moves old windows
+            r = self.kept.rows_from
+            w_st = torch.cat([w_st[:r], play[r:].detach()])
         return dict(obs=obs, w=w, w_st=w_st, index=index, play=play, z=z, z_loc=z_loc, z_scale=z_scale)
 
     def nll_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
