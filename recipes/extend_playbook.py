@@ -5,6 +5,7 @@ Playbook+BC evaluated on every task learned so far after every step (Table 3's l
     python recipes/extend_playbook.py --tasks PushCube-v1 PullCube-v1 LiftPegUpright-v1 PokeCube-v1
     python recipes/extend_playbook.py --finetune          # reference: the same growth, every parameter trained
     python recipes/extend_playbook.py --extension.distill-steps 2000    # compress the embedding after each step
+    python recipes/extend_playbook.py --preset anchored   # keep old tasks' windows on their plays (docs/continual.md)
     python recipes/extend_playbook.py --preset smoke
 
 Data: ``{data_dir}/{task}.h5`` per task (``python -m torchrl_playbook.data.collect --task T --out ...``); every
@@ -79,8 +80,13 @@ class ExtendConfig:
             raise FieldError(self, "isolate_tasks", "isolated steps need extension.new_primitives >= 1")
 
 
+# The three options that keep old tasks' windows on their own plays through every step (docs/continual.md). The
+# default stays the paper's extension, which every measured table ran; this is the measured improvement, one flag.
+ANCHORED = dict(anchor_old=1.0, mean_distance=True, kept_on_old_plays=True)
+
 PRESETS = {
     "default": dict(),
+    "anchored": dict(extension=ANCHORED),
     "smoke": dict(playbook=dict(steps=40, batch_size=32, reseed_every=20),
                   extension=dict(steps=30, batch_size=32, new_plays=2, new_primitives=1, keep_old=0.2),
                   play_bc=dict(steps=30, batch_size=64), eval=dict(episodes=2, max_episode_steps=8, video=False),
