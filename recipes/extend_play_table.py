@@ -35,7 +35,7 @@ from torchrl_playbook.config import (
     ScenarioConfig, _Flat,
 )
 from torchrl_playbook.data import TrajectoryFileError, read_metadata
-from torchrl_playbook.envs.play_table import SUBTASKS
+from torchrl_playbook.envs.play_table import SUBTASKS, step_file, step_subtasks
 from torchrl_playbook.io import write_json
 from torchrl_playbook.pipeline import convert, load_data, open_run, selector_policy, train_playbook, train_psi
 from torchrl_playbook.pipeline.extend import train_extension
@@ -104,14 +104,6 @@ PRESETS = {
                   psi=dict(steps=30, batch_size=32), delta=dict(steps=10, batch_size=4, model=dict(transitions=2)),
                   mcts=dict(iterations=3, depth=2), scenarios=dict(chains=(1,), scenarios=2, budget_per_subtask=10)),
 }
-
-
-def step_subtasks(step: str) -> list[str]:
-    return [s.strip() for s in step.split(",") if s.strip()]
-
-
-def step_file(data_dir: str | Path, step: str) -> Path:
-    return Path(data_dir) / f"{TASK}_{'+'.join(step_subtasks(step))}.h5"
 
 
 def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:

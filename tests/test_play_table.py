@@ -239,6 +239,21 @@ def test_plan_recipe_smoke_and_resume(tmp_path):
     assert again.returncode == 0 and "resumed" in again.stderr
     table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
     assert table(again.stdout) == table(out.stdout)
+    sys.path.insert(0, str(root / "benchmarks"))
+    import play_replay
+
+    from torchrl_playbook.envs.play_table import SUBTASKS
+
+    play_replay.main(["--run-dir", str(run_dir), "--step", "1", "--file", "1", "--episodes", "3"])
+    rows = {r[0]: (int(r[1]), int(r[2])) for r in (line.strip("| ").split(" | ") for line in
+                                                   capsys.readouterr().out.splitlines()) if r[0] in SUBTASKS}
+    step1 = tmp_path / "data" / "PlayTable-v1_push_a+press_button.h5"
+    with h5py.File(step1) as f:  # the counts are of step 1's file, the one asked for
+        did = sum(f[f"traj_{e['episode_id']}/subtasks"][()].any(0) for e in read_metadata(step1)["episodes"][:3])
+    assert [rows[s][0] for s in SUBTASKS] == np.asarray(did, int).tolist()
+    assert all(done <= n for n, done in rows.values())
+    with pytest.raises(SystemExit, match="extension run"):  # which playbook acts must be said
+        play_replay.main(["--run-dir", str(run_dir), "--file", "1"])
 
 
 @pytest.mark.slow
@@ -268,9 +283,10 @@ def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
 
 
 @pytest.mark.slow
-def test_extend_play_table_recipe_smoke_and_resume(tmp_path):
+def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
     """recipes/extend_play_table.py end to end (smoke sizes): the steps' play data collected, a base playbook, one
-    extension, a planning set per step, MCTS over both and over the newest alone; resumed unchanged."""
+    extension, a planning set per step, MCTS over both and over the newest alone; resumed unchanged; its grown
+    playbook replaying step 1's episodes (benchmarks/play_replay.py --step)."""
     import json
     import subprocess
     import sys
@@ -306,6 +322,21 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path):
     assert again.returncode == 0 and "resumed" in again.stderr
     table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
     assert table(again.stdout) == table(out.stdout)
+    sys.path.insert(0, str(root / "benchmarks"))
+    import play_replay
+
+    from torchrl_playbook.envs.play_table import SUBTASKS
+
+    play_replay.main(["--run-dir", str(run_dir), "--step", "1", "--file", "1", "--episodes", "3"])
+    rows = {r[0]: (int(r[1]), int(r[2])) for r in (line.strip("| ").split(" | ") for line in
+                                                   capsys.readouterr().out.splitlines()) if r[0] in SUBTASKS}
+    step1 = tmp_path / "data" / "PlayTable-v1_push_a+press_button.h5"
+    with h5py.File(step1) as f:  # the counts are of step 1's file, the one asked for
+        did = sum(f[f"traj_{e['episode_id']}/subtasks"][()].any(0) for e in read_metadata(step1)["episodes"][:3])
+    assert [rows[s][0] for s in SUBTASKS] == np.asarray(did, int).tolist()
+    assert all(done <= n for n, done in rows.values())
+    with pytest.raises(SystemExit, match="extension run"):  # which playbook acts must be said
+        play_replay.main(["--run-dir", str(run_dir), "--file", "1"])
 
 
 def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):

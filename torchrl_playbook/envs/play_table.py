@@ -20,6 +20,7 @@ from disjoint boxes, so objects never overlap. Runs on ``physx_cpu`` and on the 
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -185,3 +186,13 @@ def goal_mask(goal) -> torch.Tensor:
     if unknown:
         raise ValueError(f"unknown PlayTable-v1 sub-tasks {unknown}; known: {', '.join(SUBTASKS)}")
     return torch.tensor([name in goal for name in SUBTASKS])
+
+
+def step_subtasks(step: str) -> list[str]:
+    """The sub-tasks a continual step's play covers, from its comma-separated form (``"push_a,pull_b"``)."""
+    return [s.strip() for s in step.split(",") if s.strip()]
+
+
+def step_file(data_dir: str | Path, step: str) -> Path:
+    """Where a continual step's play data lives: ``{data_dir}/PlayTable-v1_{sub-tasks joined by +}.h5``."""
+    return Path(data_dir) / f"PlayTable-v1_{'+'.join(step_subtasks(step))}.h5"

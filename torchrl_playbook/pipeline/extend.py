@@ -58,17 +58,17 @@ def step_extension(cfg: ExtensionConfig, task: str, isolate_tasks) -> ExtensionC
 
 
 def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -> tuple[Playbook, list[int]]:
-    """The playbook of a ``recipes/extend_playbook.py`` run after ``step`` (0: the base playbook), rebuilt from the
-    run's ``config.json`` and checkpoint (``checkpoints/step{step}_distilled.pt`` where the run distilled, the
-    playbook it went on with; else ``step{step}.pt``), in eval mode, and the number of plays after each step.
-    ``demos``: every task's demonstrations, in the run's order."""
+    """The playbook of a ``recipes/extend_playbook.py`` or ``recipes/extend_play_table.py`` run after ``step`` (0:
+    the base playbook), rebuilt from the run's ``config.json`` and checkpoint (``checkpoints/step{step}_distilled.pt``
+    where the run distilled, the playbook it went on with; else ``step{step}.pt``), in eval mode, and the number of
+    plays after each step. ``demos``: every step's demonstrations, in the run's order."""
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "config.json").read_text())
     pb = build_playbook(PlaybookTrainConfig(model=PlaybookConfig(**cfg["playbook"]["model"])), demos[0])
     fields = {f.name for f in dataclasses.fields(ExtensionConfig)}
     ext, sizes = ExtensionConfig(**{k: v for k, v in cfg["extension"].items() if k in fields}), [pb.plays.num_plays]
     for k in range(1, step + 1):
-        e = step_extension(ext, cfg["tasks"][k], cfg.get("isolate_tasks", []))
+        e = step_extension(ext, (cfg.get("tasks") or cfg["steps"])[k], cfg.get("isolate_tasks", []))
         # the checkpoint holds every buffer's values (the restandardization's included)
         pb.extend(e.new_plays, e.new_primitives, base_input_clip=e.base_input_clip, isolate=e.isolate)
         sizes.append(pb.plays.num_plays)
