@@ -62,7 +62,9 @@ class ExtendPlanConfig:
     data_dir: str = "demos/play_table_continual"
     """folder of the steps' play data"""
     playbook: PlaybookTrainConfig = field(default_factory=PlaybookTrainConfig)
-    extension: ExtensionConfig = field(default_factory=ExtensionConfig)
+    extension: ExtensionConfig = field(default_factory=lambda: ExtensionConfig(steps=15000))
+    """a step's training; 15,000 steps, not the ManiSkill tasks' 5,000: at 5,000 a step's plays did not redo its
+    new sub-task even given the recorded plays (press_button 2 of 29 episodes, 13 of 29 at 15,000; results/README.md)"""
     psi: PsiTrainConfig = field(default_factory=PsiTrainConfig)
     delta: DeltaTrainConfig = field(default_factory=DeltaTrainConfig)
     mcts: MCTSConfig = field(default_factory=MCTSConfig)
