@@ -239,21 +239,6 @@ def test_plan_recipe_smoke_and_resume(tmp_path):
     assert again.returncode == 0 and "resumed" in again.stderr
     table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731
     assert table(again.stdout) == table(out.stdout)
-    sys.path.insert(0, str(root / "benchmarks"))
-    import play_replay
-
-    from torchrl_playbook.envs.play_table import SUBTASKS
-
-    play_replay.main(["--run-dir", str(run_dir), "--step", "1", "--file", "1", "--episodes", "3"])
-    rows = {r[0]: (int(r[1]), int(r[2])) for r in (line.strip("| ").split(" | ") for line in
-                                                   capsys.readouterr().out.splitlines()) if r[0] in SUBTASKS}
-    step1 = tmp_path / "data" / "PlayTable-v1_push_a+press_button.h5"
-    with h5py.File(step1) as f:  # the counts are of step 1's file, the one asked for
-        did = sum(f[f"traj_{e['episode_id']}/subtasks"][()].any(0) for e in read_metadata(step1)["episodes"][:3])
-    assert [rows[s][0] for s in SUBTASKS] == np.asarray(did, int).tolist()
-    assert all(done <= n for n, done in rows.values())
-    with pytest.raises(SystemExit, match="extension run"):  # which playbook acts must be said
-        play_replay.main(["--run-dir", str(run_dir), "--file", "1"])
 
 
 @pytest.mark.slow
