@@ -322,6 +322,15 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
     assert all(done <= n for n, done in rows.values())
     with pytest.raises(SystemExit, match="extension run"):  # which playbook acts must be said
         play_replay.main(["--run-dir", str(run_dir), "--file", "1"])
+    # each planning set's Psi rating every goal sub-task of the run's scenarios (benchmarks/set_values.py)
+    import set_values
+
+    set_values.main(["--run-dir", str(run_dir), "--episodes", "2"])
+    goals = {sc["subtasks"][0] for sc in torch.load(run_dir / "scenarios" / "k1_n2.pt", weights_only=True)["scenarios"]}
+    rows = [line.strip("| ").split(" | ") for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and line.split(" | ")[0][2:] in SUBTASKS]
+    assert {r[0] for r in rows} == goals and all(len(r) == 3 for r in rows)  # one column per step's Psi
+    assert all(np.isfinite(float(x)) for r in rows for x in r[1:])
 
 
 def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):
