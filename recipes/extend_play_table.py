@@ -14,7 +14,8 @@ every step trains on its own data plus the first ``keep_old`` share of each earl
 Planning set i is Psi and Delta trained on step i's data converted by the playbook of step i (over every play that
 exists then; the plays of earlier steps are frozen, so the earlier sets stay valid). After every step the
 sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
-newest set alone (``mcts_newest``: what mixing the sets adds). ``results.md``: Table 3's layout (rows: init, step
+newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic last`` values every leaf by the
+newest set's Psi (its evaluation files end in ``_lastpsi``, so both critics' stay in one folder). ``results.md``: Table 3's layout (rows: init, step
 1..; columns: the sub-tasks, success on the 1-chains; a sub-task in no data learned so far is marked) and the
 average length of every chain length, then Figure 6's question (the share of old and new plays MCTS acts with, per
 goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--run-dir``.
@@ -129,7 +130,8 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
     settings, and the evaluations always, unless only the chain lengths or the scenarios' folder changed (an
     evaluation is kept per chain length)."""
-    changed = [f for f in changed if f not in KEEPS_EVALUATIONS]
+    # an evaluation over several sets is named by its critic; over one set the critics are the same
+    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic")]
     if not changed:
         return []
     heads = {f.split(".")[0] for f in changed}
@@ -178,7 +180,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
         with run.stage(f"eval_{i}"):
             for name, planner in planners.items():
                 for k, scenarios in chains.items():
-                    out = run.dir / "eval" / f"step{i}_{name}_k{k}.json"
+                    judged = "_lastpsi" if cfg.mcts.critic == "last" and len(planner.sets) > 1 else ""
+                    out = run.dir / "eval" / f"step{i}_{name}{judged}_k{k}.json"
                     cached = out.exists()
                     row[name, k] = evaluate_scenarios(
                         lambda env, p=planner: selector_policy(playbook, p, env.action_spec, cfg.replan_every),
@@ -189,6 +192,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
         rows.append(row)
     table = continual_chain_table(cfg.steps, [{(j, n, k): s for j, row in enumerate(rows)
                                                   for (n, k), s in row.items()}])
+    if cfg.mcts.critic == "last":
+        table += "\n\nMCTS over several sets values every leaf by the last set's Psi (`--mcts.critic last`)."
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))

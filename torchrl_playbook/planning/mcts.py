@@ -7,7 +7,9 @@ state as the prior (or, with ``prior="policy"``, a goal-conditioned play policy'
 network); an unexpanded (set, play) is expanded by sampling the next state from Delta_i, and the
 walk stops there or at ``depth``. The leaf's value is Psi_i's distance to the goal, max over plays of
 Q_i(s_leaf, g, .) (or, with ``value="v"``, IQL's V_i(s_leaf, g), which no play the data never took enters),
-backed up along the path. After ``iterations`` searches the plan follows, from the root, the
+backed up along the path. With ``critic="last"`` every leaf is valued by the last set's Psi instead, whichever set
+imagined it: each Psi_i is trained on its own data only, so a set whose Psi rates a goal it never saw as high as
+the set that learned it wins the search on equal terms; one judge puts every set on one scale. After ``iterations`` searches the plan follows, from the root, the
 child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
 from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
@@ -39,6 +41,10 @@ class MCTSConfig:
     value: Literal["max_q", "v"] = "max_q"
     """a leaf's value toward the goal: max over plays of Psi_i's Q, or IQL's V_i (a planning set's
     ``state_value``)"""
+    critic: Literal["own", "last"] = "own"
+    """whose Psi values a leaf: the set whose Delta imagined it (App. E), or the last set's for every leaf. "last"
+    needs the last set's Psi over every set's plays, numbered from 0, as the newest set of an extended playbook is
+    (its plays include every earlier step's)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -49,6 +55,8 @@ class MCTSConfig:
             raise FieldError(self, "prior", f"must be 'delta' or 'policy', got {self.prior!r}")
         if self.value not in ("max_q", "v"):
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
+        if self.critic not in ("own", "last"):
+            raise FieldError(self, "critic", f"must be 'own' or 'last', got {self.critic!r}")
 
 
 @dataclass
@@ -91,6 +99,9 @@ class MCTSPlanner(nn.Module):
             raise ValueError("mcts.prior = 'policy' needs every planning set's goal-conditioned play policy")
         if self.cfg.value == "v" and any(s.state_value is None for s in self.sets):
             raise ValueError("mcts.value = 'v' needs every planning set's state value V(s, g) (state_value=)")
+        if self.cfg.critic == "last" and self.sets[-1].offset != 0:
+            raise ValueError("mcts.critic = 'last' needs the last planning set over every play, numbered from 0 "
+                             f"(its offset is {self.sets[-1].offset})")
 
     def _prior(self, node: _Node, i: int, goal: torch.Tensor) -> torch.Tensor:
         if i not in node.priors:
@@ -147,7 +158,7 @@ class MCTSPlanner(nn.Module):
                 node = child
                 if new:
                     break
-            leaf_set = self.sets[sets[-1]]
+            leaf_set = self.sets[-1 if self.cfg.critic == "last" else sets[-1]]
             if self.cfg.value == "v":
                 value = float(leaf_set.state_value(node.state[None], goal[None])[0])
             else:
