@@ -14,11 +14,11 @@ every step trains on its own data plus the first ``keep_old`` share of each earl
 Planning set i is Psi and Delta trained on step i's data converted by the playbook of step i (over every play that
 exists then; the plays of earlier steps are frozen, so the earlier sets stay valid). After every step the
 sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
-newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic last`` values every leaf by the
-newest set's Psi (its evaluation files end in ``_lastpsi``, so both critics' stay in one folder). ``results.md``: Table 3's layout (rows: init, step
-1..; columns: the sub-tasks, success on the 1-chains; a sub-task in no data learned so far is marked) and the
-average length of every chain length, then Figure 6's question (the share of old and new plays MCTS acts with, per
-goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--run-dir``.
+newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic last`` or ``gain`` values the
+leaves otherwise (evaluations over several sets are named by the critic, so every critic's stay in one folder).
+``results.md``: Table 3's layout (rows: init, step 1..; columns: the sub-tasks, success on the 1-chains; a
+sub-task in no data learned so far is marked) and the average length of every chain length, then Figure 6's
+question (the share of old and new plays MCTS acts with, per goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--run-dir``.
 """
 from __future__ import annotations
 
@@ -47,6 +47,8 @@ from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 from torchrl_playbook.planning.scenarios import subtask_success
 
 TASK = "PlayTable-v1"
+CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
+"""an evaluation file's suffix per ``--mcts.critic`` (over one set the critics search alike)"""
 STEP_SEED = 10**6
 """step i's play data starts at ManiSkill seed i * STEP_SEED"""
 
@@ -180,7 +182,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
         with run.stage(f"eval_{i}"):
             for name, planner in planners.items():
                 for k, scenarios in chains.items():
-                    judged = "_lastpsi" if cfg.mcts.critic == "last" and len(planner.sets) > 1 else ""
+                    judged = CRITIC_SUFFIX[cfg.mcts.critic] if len(planner.sets) > 1 else ""
                     out = run.dir / "eval" / f"step{i}_{name}{judged}_k{k}.json"
                     cached = out.exists()
                     row[name, k] = evaluate_scenarios(
@@ -192,8 +194,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
         rows.append(row)
     table = continual_chain_table(cfg.steps, [{(j, n, k): s for j, row in enumerate(rows)
                                                   for (n, k), s in row.items()}])
-    if cfg.mcts.critic == "last":
-        table += "\n\nMCTS over several sets values every leaf by the last set's Psi (`--mcts.critic last`)."
+    if cfg.mcts.critic != "own":
+        table += f"\n\nMCTS over several sets values its leaves by `--mcts.critic {cfg.mcts.critic}`."
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))

@@ -233,29 +233,32 @@ def test_mcts_mixes_two_planning_sets_when_only_the_mix_reaches_the_goal():
     assert not any(bool((s == goal).all()) for s in states)  # one set alone cannot reach it
 
 
-def test_mcts_last_critic_stops_an_overrating_set_from_winning_the_search():
-    """Set 0's Psi rates every state above any real value (as a Psi that never saw the goal may); its plays cannot
-    reach the goal. Valued by their own Psi, set 0's leaves win and the plan never gets there; valued by the last
-    set's Psi (over every play, as an extended playbook's newest set is), the plan heads for the goal."""
+def test_mcts_last_and_gain_critics_stop_an_overrating_set_from_winning_the_search():
+    """Set 0's Psi rates every state alike and above any real value (as a Psi that never saw the goal may); its
+    plays cannot reach the goal. Valued by their own Psi, set 0's leaves win and the plan never leaves set 0;
+    valued by the last set's Psi (over every play, as an extended playbook's newest set is), or by each set's gain
+    over its value at the root, the plan heads for the goal with set 1's plays."""
     from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 
-    goal = torch.tensor([0.0, 2.0])
+    goal, start = torch.tensor([0.0, 4.0]), torch.tensor([0.0, 0.0])
     dist = lambda s, g: -(s - g).abs().sum(-1, keepdim=True)  # noqa: E731
     along_x = _GridDelta([[1, 0], [2, 0]])  # set 0: plays 0, 1
     every = _GridDelta([[1, 0], [2, 0], [0, 1], [0, 2]])  # set 1: plays 0-3, the same 0, 1 and two along y
     q_flat = lambda s, g: torch.ones(len(s), 2)  # noqa: E731  above every real value (<= 0)
     q_every = lambda s, g: torch.cat([dist(s + m.float(), g) for m in every.moves], -1)  # noqa: E731
-    start = torch.tensor([0.0, 0.0])
     sets = [PlanningSet(along_x, q_flat, 0), PlanningSet(every, q_every, 0)]
-    for critic, first_plays in (("own", (0, 1)), ("last", (2, 3))):
+    for critic in ("own", "last", "gain"):
         planner = MCTSPlanner(sets, MCTSConfig(iterations=40, depth=3, critic=critic))
         steps, states = planner.plan(start, goal)
         closest = min(float((s - goal).abs().sum()) for s in states)
-        if critic == "own":  # the over-rating set took the whole plan, which moves away from the goal
-            assert all(i == 0 for i, _ in steps) and closest == 2, (steps, states)
-        else:  # Q values the state after one more play, so a plan may stop one play short of the goal
-            assert closest <= 1, (steps, states)
-        assert int(planner(start[None], goal[None])) in first_plays
+        if critic == "own":  # the over-rating set took the whole plan, which never nears the goal
+            assert all(i == 0 for i, _ in steps) and closest == 4, (steps, states)
+            assert int(planner(start[None], goal[None])) in (0, 1)
+        else:
+            assert closest <= 1 and int(planner(start[None], goal[None])) in (2, 3), (critic, steps, states)
+    one = [MCTSPlanner([sets[1]], MCTSConfig(iterations=40, depth=3, critic=c)).plan(start, goal)[0]
+           for c in ("own", "gain")]
+    assert one[0] == one[1]  # over one set the gain is the own value less a constant: the same search
     with pytest.raises(ValueError, match="critic"):
         MCTSPlanner([PlanningSet(every, q_every, 0), PlanningSet(along_x, q_flat, 2)], MCTSConfig(critic="last"))
     with pytest.raises(ValueError, match="critic"):

@@ -9,7 +9,9 @@ walk stops there or at ``depth``. The leaf's value is Psi_i's distance to the go
 Q_i(s_leaf, g, .) (or, with ``value="v"``, IQL's V_i(s_leaf, g), which no play the data never took enters),
 backed up along the path. With ``critic="last"`` every leaf is valued by the last set's Psi instead, whichever set
 imagined it: each Psi_i is trained on its own data only, so a set whose Psi rates a goal it never saw as high as
-the set that learned it wins the search on equal terms; one judge puts every set on one scale. After ``iterations`` searches the plan follows, from the root, the
+the set that learned it wins the search on equal terms; one judge puts every set on one scale. With
+``critic="gain"`` a leaf is valued by its own set's Psi less that Psi's value at the root: the progress each set's
+Psi sees, which a Psi rating every state alike (as one may rate a goal it never saw) puts near zero. After ``iterations`` searches the plan follows, from the root, the
 child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
 from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
@@ -41,10 +43,10 @@ class MCTSConfig:
     value: Literal["max_q", "v"] = "max_q"
     """a leaf's value toward the goal: max over plays of Psi_i's Q, or IQL's V_i (a planning set's
     ``state_value``)"""
-    critic: Literal["own", "last"] = "own"
-    """whose Psi values a leaf: the set whose Delta imagined it (App. E), or the last set's for every leaf. "last"
-    needs the last set's Psi over every set's plays, numbered from 0, as the newest set of an extended playbook is
-    (its plays include every earlier step's)"""
+    critic: Literal["own", "last", "gain"] = "own"
+    """whose Psi values a leaf: the set whose Delta imagined it (App. E); the last set's for every leaf ("last":
+    needs the last set's Psi over every set's plays, numbered from 0, as the newest set of an extended playbook is,
+    its plays including every earlier step's); or the own set's less its value at the root ("gain")"""
 
     def __post_init__(self):
         run_checks(self)
@@ -55,8 +57,8 @@ class MCTSConfig:
             raise FieldError(self, "prior", f"must be 'delta' or 'policy', got {self.prior!r}")
         if self.value not in ("max_q", "v"):
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
-        if self.critic not in ("own", "last"):
-            raise FieldError(self, "critic", f"must be 'own' or 'last', got {self.critic!r}")
+        if self.critic not in ("own", "last", "gain"):
+            raise FieldError(self, "critic", f"must be 'own', 'last' or 'gain', got {self.critic!r}")
 
 
 @dataclass
@@ -141,9 +143,15 @@ class MCTSPlanner(nn.Module):
         score = q + self.cfg.c_puct * prior * math.sqrt(max(1, node.visits)) / (1 + n)
         return int(score.argmax())
 
+    def _value(self, i: int, state: torch.Tensor, goal: torch.Tensor) -> float:
+        s = self.sets[i]
+        if self.cfg.value == "v":
+            return float(s.state_value(state[None], goal[None])[0])
+        return float(s.q_values(state[None], goal[None]).max())
+
     @torch.no_grad()
     def search(self, state: torch.Tensor, goal: torch.Tensor) -> _Node:
-        root = _Node(state)
+        root, root_values = _Node(state), {}
         for _ in range(self.cfg.iterations):
             node, path, sets = root, [root], []
             for _ in range(self.cfg.depth):
@@ -158,11 +166,12 @@ class MCTSPlanner(nn.Module):
                 node = child
                 if new:
                     break
-            leaf_set = self.sets[-1 if self.cfg.critic == "last" else sets[-1]]
-            if self.cfg.value == "v":
-                value = float(leaf_set.state_value(node.state[None], goal[None])[0])
-            else:
-                value = float(leaf_set.q_values(node.state[None], goal[None]).max())
+            judge = len(self.sets) - 1 if self.cfg.critic == "last" else sets[-1]
+            value = self._value(judge, node.state, goal)
+            if self.cfg.critic == "gain":
+                if judge not in root_values:
+                    root_values[judge] = self._value(judge, state, goal)
+                value -= root_values[judge]
             for depth, n in enumerate(path):
                 n.visits += 1
                 n.value_sum += value
