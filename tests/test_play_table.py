@@ -331,6 +331,24 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
             if line.startswith("| ") and line.split(" | ")[0][2:] in SUBTASKS]
     assert {r[0] for r in rows} == goals and all(len(r) == 3 for r in rows)  # one column per step's Psi
     assert all(np.isfinite(float(x)) for r in rows for x in r[1:])
+    # where MCTS's first play comes from, per critic (benchmarks/set_choice.py)
+    import set_choice
+
+    set_choice.main(["--run-dir", str(run_dir), "--starts", "1", "--goals", "1"])
+    rows = [line.strip("| ").split(" | ") for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and line.split(" | ")[0][2:] in SUBTASKS]
+    assert sorted((r[0], r[1]) for r in rows) == sorted((t, c) for t in goals for c in set_choice.CRITICS)
+    assert all(0 <= float(r[3]) <= float(r[2]) <= 1 and 0 <= float(r[4]) <= 1 for r in rows)
+    # another critic: only the evaluation over both sets is added, under its own name; the others are kept
+    kept = {p.name: p.stat().st_mtime_ns for p in (run_dir / "eval").glob("*.json")}
+    last = subprocess.run(cmd + ["--mcts.critic", "last", "--force"], capture_output=True, text=True, timeout=900)
+    assert last.returncode == 0, last.stderr[-3000:]
+    assert {p.name: p.stat().st_mtime_ns for p in (run_dir / "eval").glob("*.json")} == {
+        **kept, "step1_mcts_lastpsi_k1.json": (run_dir / "eval" / "step1_mcts_lastpsi_k1.json").stat().st_mtime_ns}
+    assert "--mcts.critic last" in (run_dir / "results.md").read_text()
+    (run_dir / "checkpoints" / "delta_step1.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="delta_step1.pt"):
+        set_choice.main(["--run-dir", str(run_dir)])
 
 
 def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):

@@ -81,6 +81,29 @@ def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -
     return pb.eval(), sizes
 
 
+def load_planning_set(run_dir: Path, step: int, demos: list[Demonstrations]):
+    """Step ``step``'s planning set of a ``recipes/extend_play_table.py`` run, read from its checkpoints
+    (``psi_step{step}.pt``, ``delta_step{step}.pt``) and built on that step's grown playbook (:func:`load_grown_playbook`);
+    nothing is trained. Returns ``(playbook, psi, delta)``, in eval mode."""
+    from torchrl_playbook.config import DeltaConfig
+    from torchrl_playbook.objectives.psi import PsiConfig
+    from torchrl_playbook.pipeline.plan import build_delta, build_psi
+    from torchrl_playbook.training.trainer import load_checkpoint
+
+    cfg = json.loads((Path(run_dir) / "config.json").read_text())
+    playbook, sizes = load_grown_playbook(run_dir, step, demos)
+    psi = build_psi(PsiConfig(**cfg["psi"]["model"]), sizes[-1], playbook)
+    delta = build_delta(DeltaConfig(**cfg["delta"]["model"]), sizes[-1], playbook)
+    for name, module in (("psi", psi), ("delta", delta)):
+        path = Path(run_dir) / "checkpoints" / f"{name}_step{step}.pt"
+        state = load_checkpoint(path) if path.exists() else {}
+        if state.get("step", 0) < cfg[name]["steps"]:
+            raise FileNotFoundError(f"{path}: step {step}'s {name} is not trained to its {cfg[name]['steps']} steps; "
+                                    f"run the recipe on {run_dir} first")
+        module.load_state_dict(state["module"])
+    return playbook, psi.eval(), delta.eval()
+
+
 def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstrations, kept: list[Demonstrations],
                     run: Run, name: str, loss_cfg, finetune: bool = False) -> Playbook:
     """Grow ``playbook`` (in place) by ``cfg.new_plays`` / ``cfg.new_primitives`` and train the growth on ``new``

@@ -42,6 +42,15 @@ def build_psi(model_cfg, num_plays: int, playbook: Playbook) -> Psi:
     return Psi(playbook.config.obs_dim, num_plays, model_cfg, normalizer=playbook.normalizer, play_weights=weights)
 
 
+def build_delta(model_cfg, num_plays: int, playbook: Playbook):
+    """An untrained Delta of the shapes :func:`train_delta` gives (its discretizer a placeholder), to load a
+    checkpoint into."""
+    from torchrl_playbook.planning.delta import Delta, LatentCodec
+
+    codec = LatentCodec(playbook.normalizer, playbook.state_vae) if model_cfg.tokens == "latent" else None
+    return Delta.fit(torch.zeros(2, playbook.config.obs_dim), num_plays, model_cfg, codec=codec)
+
+
 def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run, name: str = "psi") -> Psi:
     """Stage 1: Psi on ``state_play`` with relabelled goals (``checkpoints/{name}.pt``); returned in eval mode."""
     psi = build_psi(cfg.model, state_play.num_plays, playbook)
