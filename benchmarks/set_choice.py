@@ -5,7 +5,7 @@ alone. Per goal sub-task and critic: the share of first plays from each set, the
 got, and the gap between the sets' mean values at the root, beside the spread of the values there (the UCB term
 that chooses a set is about 1 after 16 searches).
 
-    python benchmarks/set_choice.py --run-dir results/play_table/runs/extend300_seed0_ext15k
+    python benchmarks/set_choice.py --run-dir results/play_table/runs/extend300_seed0_ext15k [--normalize]
 
 Every set is read from the run's checkpoints (``load_planning_set``); nothing is trained or written.
 """
@@ -40,6 +40,8 @@ class SetChoiceConfig:
     """start states: the first state of each of the last step's first this many episodes"""
     goals: int = 10
     """goals per sub-task: its first this many cached 1-chain scenarios"""
+    normalize: bool = False
+    """min-max normalize the values inside every search (``--mcts.normalize``)"""
     seed: int = 0
 
 
@@ -66,7 +68,9 @@ def main(argv=None) -> None:
     with h5py.File(files[-1]) as f:
         starts = torch.stack([torch.from_numpy(f[f"traj_{e['episode_id']}/obs"][0]) for e in meta[:cfg.starts]]).float()
     starts = F.pad(starts, (0, D - starts.shape[-1]))
-    mcts = {k: v for k, v in config["mcts"].items() if k in MCTSConfig.__dataclass_fields__ and k != "critic"}
+    mcts = {k: v for k, v in config["mcts"].items() if k in MCTSConfig.__dataclass_fields__}
+    mcts.update(normalize=cfg.normalize)
+    mcts.pop("critic", None)
     g = torch.Generator().manual_seed(cfg.seed)
     by_task = defaultdict(list)
     for s in scenarios:

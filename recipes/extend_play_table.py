@@ -48,9 +48,12 @@ from torchrl_playbook.planning.scenarios import subtask_success
 
 TASK = "PlayTable-v1"
 CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
-"""an evaluation file's suffix per ``--mcts.critic`` (over one set the critics search alike)"""
-STEP_SEED = 10**6
-"""step i's play data starts at ManiSkill seed i * STEP_SEED"""
+
+
+def search_suffix(mcts: MCTSConfig, sets: int) -> str:
+    """An evaluation file's suffix for ``--mcts.critic`` (over several sets; over one the critics search alike) and
+    ``--mcts.normalize`` (which weighs a single set's values against PUCT's prior too)."""
+    return (CRITIC_SUFFIX[mcts.critic] if sets > 1 else "") + ("_norm" if mcts.normalize else "")
 
 
 @dataclass
@@ -133,7 +136,7 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     settings, and the evaluations always, unless only the chain lengths or the scenarios' folder changed (an
     evaluation is kept per chain length)."""
     # an evaluation over several sets is named by its critic; over one set the critics are the same
-    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic")]
+    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize")]
     if not changed:
         return []
     heads = {f.split(".")[0] for f in changed}
@@ -182,7 +185,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
         with run.stage(f"eval_{i}"):
             for name, planner in planners.items():
                 for k, scenarios in chains.items():
-                    judged = CRITIC_SUFFIX[cfg.mcts.critic] if len(planner.sets) > 1 else ""
+                    judged = search_suffix(cfg.mcts, len(planner.sets))
                     out = run.dir / "eval" / f"step{i}_{name}{judged}_k{k}.json"
                     cached = out.exists()
                     row[name, k] = evaluate_scenarios(
@@ -194,8 +197,9 @@ def main(cfg: ExtendPlanConfig) -> dict:
         rows.append(row)
     table = continual_chain_table(cfg.steps, [{(j, n, k): s for j, row in enumerate(rows)
                                                   for (n, k), s in row.items()}])
-    if cfg.mcts.critic != "own":
-        table += f"\n\nMCTS over several sets values its leaves by `--mcts.critic {cfg.mcts.critic}`."
+    if cfg.mcts.critic != "own" or cfg.mcts.normalize:
+        table += (f"\n\nMCTS over several sets: `--mcts.critic {cfg.mcts.critic}`"
+                  + (", values min-max normalized in the search (`--mcts.normalize`)." if cfg.mcts.normalize else "."))
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))

@@ -265,6 +265,23 @@ def test_mcts_last_and_gain_critics_stop_an_overrating_set_from_winning_the_sear
         MCTSConfig(critic="newest")
 
 
+def test_mcts_normalized_values_choose_the_set_that_nears_the_goal():
+    """Both Psis honest but their values packed into 0.96 +- 0.008 (as Psi's max Q on the play table): UCB's
+    exploration term dwarfs them and the root splits its visits evenly between a set that can reach the goal and
+    one that cannot; min-max normalized (MuZero's), the values steer the visits to the set that nears the goal."""
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+    goal, start = torch.tensor([0.0, 4.0]), torch.tensor([0.0, 0.0])
+    dist = lambda s, g: -(s - g).abs().sum(-1, keepdim=True)  # noqa: E731
+    narrow = lambda d: lambda s, g: 0.96 + 0.001 * torch.cat([dist(s + m.float(), g) for m in d.moves], -1)  # noqa: E731
+    along_x, along_y = _GridDelta([[1, 0], [2, 0]]), _GridDelta([[0, 1], [0, 2]])
+    sets = [PlanningSet(along_x, narrow(along_x), 0), PlanningSet(along_y, narrow(along_y), 2)]
+    visits = {norm: MCTSPlanner(sets, MCTSConfig(iterations=16, depth=3, normalize=norm)).search(start, goal).set_visits
+              for norm in (False, True)}
+    assert visits[False] == {0: 8, 1: 8}
+    assert visits[True][1] >= 3 * visits[True][0], visits
+
+
 def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     """Psi-greedy, Psi's policy, Playbook+GCBC, beam search and MCTS (small untrained models) act in PlayTable-v1 through a
     SyncDataCollector, the goal supplied by SetGoal; each holds its play for H steps."""

@@ -11,7 +11,10 @@ backed up along the path. With ``critic="last"`` every leaf is valued by the las
 imagined it: each Psi_i is trained on its own data only, so a set whose Psi rates a goal it never saw as high as
 the set that learned it wins the search on equal terms; one judge puts every set on one scale. With
 ``critic="gain"`` a leaf is valued by its own set's Psi less that Psi's value at the root: the progress each set's
-Psi sees, which a Psi rating every state alike (as one may rate a goal it never saw) puts near zero. After ``iterations`` searches the plan follows, from the root, the
+Psi sees, which a Psi rating every state alike (as one may rate a goal it never saw) puts near zero. With ``normalize=True`` the
+values enter UCB and PUCT min-max normalized over the values seen in the search so far (MuZero's), so that values
+spanning a narrow range (Psi's max Q lies in 0.95-0.98 on the play table) are not drowned by the exploration
+terms. After ``iterations`` searches the plan follows, from the root, the
 child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
 from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
@@ -47,6 +50,8 @@ class MCTSConfig:
     """whose Psi values a leaf: the set whose Delta imagined it (App. E); the last set's for every leaf ("last":
     needs the last set's Psi over every set's plays, numbered from 0, as the newest set of an extended playbook is,
     its plays including every earlier step's); or the own set's less its value at the root ("gain")"""
+    normalize: bool = False
+    """min-max normalize the values inside the search (UCB over sets, PUCT over plays), as MuZero does"""
 
     def __post_init__(self):
         run_checks(self)
@@ -128,8 +133,12 @@ class MCTSPlanner(nn.Module):
         if untried:
             return untried[0]
         total = sum(node.set_visits.values())
-        return max(range(len(self.sets)), key=lambda i: node.set_values[i] / node.set_visits[i]
+        return max(range(len(self.sets)), key=lambda i: self._scaled(node.set_values[i] / node.set_visits[i])
                    + math.sqrt(2 * math.log(total) / node.set_visits[i]))
+
+    def _scaled(self, value: float) -> float:
+        lo, hi = self._bounds
+        return (value - lo) / (hi - lo) if self.cfg.normalize and hi > lo else value
 
     def _choose_play(self, node: _Node, i: int, goal: torch.Tensor) -> int:
         prior = self._prior(node, i, goal)
@@ -140,6 +149,9 @@ class MCTSPlanner(nn.Module):
                 q[a], n[a] = child.value, child.visits
         # PUCT; an unvisited play's value is the parent's (first-play urgency)
         q = torch.where(n > 0, q, torch.full_like(q, node.value if node.visits else 0.0))
+        lo, hi = self._bounds
+        if self.cfg.normalize and hi > lo:
+            q = (q - lo) / (hi - lo)
         score = q + self.cfg.c_puct * prior * math.sqrt(max(1, node.visits)) / (1 + n)
         return int(score.argmax())
 
@@ -152,6 +164,7 @@ class MCTSPlanner(nn.Module):
     @torch.no_grad()
     def search(self, state: torch.Tensor, goal: torch.Tensor) -> _Node:
         root, root_values = _Node(state), {}
+        self._bounds = [math.inf, -math.inf]  # of the values backed up in this search
         for _ in range(self.cfg.iterations):
             node, path, sets = root, [root], []
             for _ in range(self.cfg.depth):
@@ -172,6 +185,7 @@ class MCTSPlanner(nn.Module):
                 if judge not in root_values:
                     root_values[judge] = self._value(judge, state, goal)
                 value -= root_values[judge]
+            self._bounds = [min(self._bounds[0], value), max(self._bounds[1], value)]
             for depth, n in enumerate(path):
                 n.visits += 1
                 n.value_sum += value
