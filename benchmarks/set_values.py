@@ -5,7 +5,8 @@ whose Psi never saw a sub-task yet rates it as high as the set that learned it c
 
     python benchmarks/set_values.py --run-dir results/play_table/runs/extend300_seed0_ext15k
 
-Every Psi_i is read from the run's checkpoint (``checkpoints/psi_step{i}.pt``); nothing is trained or written.
+Every Psi_i is read from the run's checkpoint (``checkpoints/psi_step{i}.pt``, by ``load_planning_set``); nothing is
+trained or written.
 """
 from __future__ import annotations
 
@@ -20,11 +21,8 @@ import torch.nn.functional as F
 from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
 from torchrl_playbook.envs.play_table import step_file
 from torchrl_playbook.io import read_json
-from torchrl_playbook.objectives.psi import PsiConfig
 from torchrl_playbook.pipeline import Run, load_data
-from torchrl_playbook.pipeline.extend import load_grown_playbook
-from torchrl_playbook.pipeline.plan import build_psi
-from torchrl_playbook.training.trainer import load_checkpoint
+from torchrl_playbook.pipeline.extend import load_planning_set
 
 
 @dataclass
@@ -59,10 +57,7 @@ def main(argv=None) -> None:
     obs = F.pad(obs, (0, D - obs.shape[-1]))
     out = {}
     for k in range(len(files)):
-        playbook, sizes = load_grown_playbook(run_dir, k, demos)
-        psi = build_psi(PsiConfig(**config["psi"]["model"]), sizes[-1], playbook)
-        psi.load_state_dict(load_checkpoint(run_dir / "checkpoints" / f"psi_step{k}.pt")["module"])
-        psi.eval()
+        _, psi, _ = load_planning_set(run_dir, k, demos)
         by = defaultdict(list)
         with torch.no_grad():
             for s in scenarios:

@@ -18,7 +18,8 @@ newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic l
 leaves otherwise (evaluations over several sets are named by the critic, so every critic's stay in one folder).
 ``results.md``: Table 3's layout (rows: init, step 1..; columns: the sub-tasks, success on the 1-chains; a
 sub-task in no data learned so far is marked) and the average length of every chain length, then Figure 6's
-question (the share of old and new plays MCTS acts with, per goal sub-task); ``results.png`` draws both. Resumes every stage in the same ``--run-dir``.
+question (the share of old and new plays MCTS acts with, per goal sub-task); ``results.png`` draws both.
+Resumes every stage in the same ``--run-dir``.
 """
 from __future__ import annotations
 

@@ -273,7 +273,8 @@ def test_mcts_normalized_values_choose_the_set_that_nears_the_goal():
 
     goal, start = torch.tensor([0.0, 4.0]), torch.tensor([0.0, 0.0])
     dist = lambda s, g: -(s - g).abs().sum(-1, keepdim=True)  # noqa: E731
-    narrow = lambda d: lambda s, g: 0.96 + 0.001 * torch.cat([dist(s + m.float(), g) for m in d.moves], -1)  # noqa: E731
+    narrow = lambda d: lambda s, g: (  # noqa: E731
+        0.96 + 0.001 * torch.cat([dist(s + m.float(), g) for m in d.moves], -1))
     along_x, along_y = _GridDelta([[1, 0], [2, 0]]), _GridDelta([[0, 1], [0, 2]])
     sets = [PlanningSet(along_x, narrow(along_x), 0), PlanningSet(along_y, narrow(along_y), 2)]
     visits = {norm: MCTSPlanner(sets, MCTSConfig(iterations=16, depth=3, normalize=norm)).search(start, goal).set_visits

@@ -83,8 +83,8 @@ def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -
 
 def load_planning_set(run_dir: Path, step: int, demos: list[Demonstrations]):
     """Step ``step``'s planning set of a ``recipes/extend_play_table.py`` run, read from its checkpoints
-    (``psi_step{step}.pt``, ``delta_step{step}.pt``) and built on that step's grown playbook (:func:`load_grown_playbook`);
-    nothing is trained. Returns ``(playbook, psi, delta)``, in eval mode."""
+    (``psi_step{step}.pt``, ``delta_step{step}.pt``) and built on that step's grown playbook
+    (:func:`load_grown_playbook`); nothing is trained. Returns ``(playbook, psi, delta)``, in eval mode."""
     from torchrl_playbook.config import DeltaConfig
     from torchrl_playbook.objectives.psi import PsiConfig
     from torchrl_playbook.pipeline.plan import build_delta, build_psi

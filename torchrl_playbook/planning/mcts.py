@@ -11,12 +11,12 @@ backed up along the path. With ``critic="last"`` every leaf is valued by the las
 imagined it: each Psi_i is trained on its own data only, so a set whose Psi rates a goal it never saw as high as
 the set that learned it wins the search on equal terms; one judge puts every set on one scale. With
 ``critic="gain"`` a leaf is valued by its own set's Psi less that Psi's value at the root: the progress each set's
-Psi sees, which a Psi rating every state alike (as one may rate a goal it never saw) puts near zero. With ``normalize=True`` the
-values enter UCB and PUCT min-max normalized over the values seen in the search so far (MuZero's), so that values
-spanning a narrow range (Psi's max Q lies in 0.95-0.98 on the play table) are not drowned by the exploration
-terms. After ``iterations`` searches the plan follows, from the root, the
-child of highest mean value; its first play is executed (as a global play index: set i's plays are numbered
-from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
+Psi sees, which a Psi rating every state alike (as one may rate a goal it never saw) puts near zero. With
+``normalize=True`` the values enter UCB and PUCT min-max normalized over those seen in the search so far
+(MuZero's), so that values packed into a narrow range (Psi's max Q lies in 0.95-0.98 on the play table) weigh
+against the exploration terms by their spread, not their scale. After ``iterations`` searches the plan follows,
+from the root, the child of highest mean value; its first play is executed (as a global play index: set i's
+plays are numbered from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
 from __future__ import annotations
 
