@@ -15,7 +15,8 @@ Planning set i is Psi and Delta trained on step i's data converted by the playbo
 exists then; the plays of earlier steps are frozen, so the earlier sets stay valid). After every step the
 sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
 newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic last`` or ``gain`` values the
-leaves otherwise (evaluations over several sets are named by the critic, so every critic's stay in one folder).
+leaves otherwise and ``--mcts.normalize`` normalizes the values in the search (the evaluations are named by both,
+so every variant's stay in one folder).
 ``results.md``: Table 3's layout (rows: init, step 1..; columns: the sub-tasks, success on the 1-chains; a
 sub-task in no data learned so far is marked) and the average length of every chain length, then Figure 6's
 question (the share of old and new plays MCTS acts with, per goal sub-task); ``results.png`` draws both.
@@ -48,6 +49,8 @@ from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 from torchrl_playbook.planning.scenarios import subtask_success
 
 TASK = "PlayTable-v1"
+STEP_SEED = 10**6
+"""step i's play data starts at ManiSkill seed i * STEP_SEED"""
 CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
 
 
@@ -136,7 +139,7 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
     settings, and the evaluations always, unless only the chain lengths or the scenarios' folder changed (an
     evaluation is kept per chain length)."""
-    # an evaluation over several sets is named by its critic; over one set the critics are the same
+    # evaluations are named by these two (search_suffix), so a change adds files and stales none
     changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize")]
     if not changed:
         return []
@@ -198,9 +201,11 @@ def main(cfg: ExtendPlanConfig) -> dict:
         rows.append(row)
     table = continual_chain_table(cfg.steps, [{(j, n, k): s for j, row in enumerate(rows)
                                                   for (n, k), s in row.items()}])
-    if cfg.mcts.critic != "own" or cfg.mcts.normalize:
-        table += (f"\n\nMCTS over several sets: `--mcts.critic {cfg.mcts.critic}`"
-                  + (", values min-max normalized in the search (`--mcts.normalize`)." if cfg.mcts.normalize else "."))
+    notes = ([f"MCTS over several sets values its leaves by `--mcts.critic {cfg.mcts.critic}`"]
+             if cfg.mcts.critic != "own" else []) + (
+        ["every MCTS search min-max normalizes its values (`--mcts.normalize`)"] if cfg.mcts.normalize else [])
+    if notes:
+        table += "\n\n" + "; ".join(notes) + "."
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))
