@@ -18,11 +18,9 @@ import h5py
 import torch
 import torch.nn.functional as F
 
-from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
-from torchrl_playbook.envs.play_table import step_file
+from torchrl_playbook.config import PlaybookTrainConfig, cli, replace
 from torchrl_playbook.io import read_json
-from torchrl_playbook.pipeline import Run, load_data
-from torchrl_playbook.pipeline.extend import load_planning_set
+from torchrl_playbook.pipeline.extend import load_planning_set, read_play_table_run
 
 
 @dataclass
@@ -39,16 +37,8 @@ def main(argv=None) -> None:
     cfg = cli(SetValuesConfig, argv=argv, description=__doc__)
     torch.set_num_threads(1)
     run_dir = Path(cfg.run_dir)
-    config = read_json(run_dir / "config.json")
-    if "steps" not in config or "psi" not in config:
-        raise SystemExit(f"--run-dir: {run_dir / 'config.json'} is not a recipes/extend_play_table.py run")
+    config, files, demos, scenarios = read_play_table_run(run_dir, Path("/tmp/set_values"))
     H = replace(PlaybookTrainConfig(), config["playbook"]).horizon
-    files = [step_file(config["data_dir"], s) for s in config["steps"]]
-    scratch = Run(dir=Path("/tmp/set_values"))
-    demos = [load_data(DataConfig(files=(str(f),)), scratch, H, buffer=f"demos_step{i}") for i, f in enumerate(files)]
-    scen = config["scenarios"]
-    cache = Path(scen["cache_dir"] or run_dir / "scenarios")  # where the recipe put them
-    scenarios = torch.load(cache / f"k1_n{scen['scenarios']}.pt", weights_only=True)["scenarios"]
     D = demos[0].obs_dim
     meta = read_json(files[-1].with_suffix(".json"))["episodes"]
     with h5py.File(files[-1]) as f:

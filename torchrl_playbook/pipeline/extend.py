@@ -81,6 +81,30 @@ def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -
     return pb.eval(), sizes
 
 
+def read_play_table_run(run_dir: Path, scratch: Path) -> tuple[dict, list[Path], list[Demonstrations], list[dict]]:
+    """A ``recipes/extend_play_table.py`` run folder for a benchmark: its recorded config, every step's play file, their
+    demonstrations (buffers under ``scratch``, so nothing is written to the run) and the cached 1-chain scenarios.
+    Raises SystemExit naming ``--run-dir`` when the folder holds no such run."""
+    from torchrl_playbook.envs.play_table import step_file
+    from torchrl_playbook.pipeline.playbook_bc import load_data
+
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").exists() else {}
+    if not {"steps", "psi", "mcts"} <= set(config):
+        raise SystemExit(f"--run-dir: {run_dir / 'config.json'} is not a recipes/extend_play_table.py run")
+    from torchrl_playbook.config import DataConfig, replace
+
+    H = replace(PlaybookTrainConfig(), config["playbook"]).horizon
+    files = [step_file(config["data_dir"], s) for s in config["steps"]]
+    scratch_run = Run(dir=Path(scratch))
+    demos = [load_data(DataConfig(files=(str(f),)), scratch_run, H, buffer=f"demos_step{i}")
+             for i, f in enumerate(files)]
+    scen = config["scenarios"]
+    cache = Path(scen["cache_dir"] or run_dir / "scenarios")  # where the recipe put them
+    scenarios = torch.load(cache / f"k1_n{scen['scenarios']}.pt", weights_only=True)["scenarios"]
+    return config, files, demos, scenarios
+
+
 def load_planning_set(run_dir: Path, step: int, demos: list[Demonstrations]):
     """Step ``step``'s planning set of a ``recipes/extend_play_table.py`` run, read from its checkpoints
     (``psi_step{step}.pt``, ``delta_step{step}.pt``) and built on that step's grown playbook
