@@ -17,6 +17,9 @@ On PlayTable-v1 (``recipes/extend_play_table.py`` runs, the joint reference ``re
 
     python benchmarks/continual_table.py --play-table results/play_table/runs/extend_seed0 \
         --joint results/play_table/runs/extend_seed0_joint --out results/play_table/table3
+
+reads the evaluations of the paper's search; ``--critic`` and ``--normalize`` read those the recipe ran with
+``--mcts.critic`` and ``--mcts.normalize`` instead.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import cli
+from torchrl_playbook.planning.mcts import CRITIC_SUFFIX, MCTSConfig, search_suffix
 from torchrl_playbook.planning.scenarios import mean_std
 
 
@@ -47,6 +51,10 @@ class Table3Config:
     """output path without suffix"""
     metric: str = "success_once"
     """the evaluation summary's field"""
+    critic: str = "own"
+    """on PlayTable-v1, the search whose evaluations are read: ``--mcts.critic`` of the runs' evaluations"""
+    normalize: bool = False
+    """on PlayTable-v1, read the evaluations of ``--mcts.normalize``"""
 
     def __post_init__(self):
         run_checks(self)
@@ -54,6 +62,8 @@ class Table3Config:
     def check(self) -> None:
         if bool(self.extension) == bool(self.play_table):
             raise FieldError(self, "extension", "name the extension run folders, or --play-table's (not both)")
+        if self.critic not in CRITIC_SUFFIX:
+            raise FieldError(self, "critic", f"must be one of {', '.join(CRITIC_SUFFIX)}, got {self.critic!r}")
         for name in ("extension", "play_table", "finetune", "joint"):
             missing = [r for r in getattr(self, name) if not Path(r).is_dir()]
             if missing:
@@ -78,9 +88,11 @@ def step_rows(runs: list[Path], metric: str) -> dict[int, dict[str, list[float]]
 
 def play_table_report(cfg: Table3Config) -> str:
     """Table 3 on PlayTable-v1 (:func:`~torchrl_playbook.planning.continual_chain_table`) from the runs'
-    ``eval/step{i}_{planner}_k{k}.json`` and the joint runs' ``eval/mcts_k{k}.json``."""
+    ``eval/step{i}_{planner}{search}_k{k}.json`` and the joint runs' ``eval/mcts{search}_k{k}.json``, where
+    ``search`` names ``--critic`` and ``--normalize`` as the recipe does (the other searches' files are left out)."""
     from torchrl_playbook.planning import continual_chain_table
 
+    mcts = MCTSConfig(critic=cfg.critic, normalize=cfg.normalize)
     runs = [Path(r) for r in cfg.play_table]
     steps = json.loads((runs[0] / "config.json").read_text())["steps"]
     per_run = []
@@ -89,10 +101,13 @@ def play_table_report(cfg: Table3Config) -> str:
         for f in sorted((run / "eval").glob("step*_k*.json")):
             step, rest = f.stem[4:].split("_", 1)
             name, k = rest.rsplit("_k", 1)
-            cells[int(step), name, int(k)] = json.loads(f.read_text())
+            for planner, sets in (("mcts", 2), ("mcts_newest", 1)):
+                if name == planner + search_suffix(mcts, sets if int(step) else 1):
+                    cells[int(step), planner, int(k)] = json.loads(f.read_text())
         per_run.append(cells)
-    joint = [{int(f.stem.rsplit("_k", 1)[1]): json.loads(f.read_text())
-              for f in (Path(r) / "eval").glob("mcts_k*.json")} for r in cfg.joint]
+    joint_name = "mcts" + search_suffix(mcts, 1)
+    joint = [{int(k): json.loads(f.read_text()) for f in (Path(r) / "eval").glob("mcts*_k*.json")
+              for name, k in [f.stem.rsplit("_k", 1)] if name == joint_name} for r in cfg.joint]
     table = continual_chain_table(steps, per_run, joint)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)

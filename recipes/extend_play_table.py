@@ -16,7 +16,7 @@ exists then; the plays of earlier steps are frozen, so the earlier sets stay val
 sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
 newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic last`` or ``gain`` values the
 leaves otherwise and ``--mcts.normalize`` normalizes the values in the search (the evaluations are named by both,
-so every variant's stay in one folder).
+so every variant's stay in one folder); ``--evaluate last`` evaluates the final model only (Table 4).
 ``results.md``: Table 3's layout (rows: init, step 1..; columns: the sub-tasks, success on the 1-chains; a
 sub-task in no data learned so far is marked) and the average length of every chain length, then Figure 6's
 question (the share of old and new plays MCTS acts with, per goal sub-task); ``results.png`` draws both.
@@ -28,7 +28,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 
@@ -45,19 +45,12 @@ from torchrl_playbook.pipeline.extend import train_extension
 from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
 from torchrl_playbook.pipeline.run import remove_matching, run_recipe
 from torchrl_playbook.planning import PsiGreedy, continual_chain_table, evaluate_scenarios, make_scenarios
-from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet, search_suffix
 from torchrl_playbook.planning.scenarios import subtask_success
 
 TASK = "PlayTable-v1"
 STEP_SEED = 10**6
 """step i's play data starts at ManiSkill seed i * STEP_SEED"""
-CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
-
-
-def search_suffix(mcts: MCTSConfig, sets: int) -> str:
-    """An evaluation file's suffix for ``--mcts.critic`` (over several sets; over one the critics search alike) and
-    ``--mcts.normalize`` (which weighs a single set's values against PUCT's prior too)."""
-    return (CRITIC_SUFFIX[mcts.critic] if sets > 1 else "") + ("_norm" if mcts.normalize else "")
 
 
 @dataclass
@@ -79,6 +72,10 @@ class ExtendPlanConfig:
     delta: DeltaTrainConfig = field(default_factory=DeltaTrainConfig)
     mcts: MCTSConfig = field(default_factory=MCTSConfig)
     scenarios: ScenarioConfig = field(default_factory=lambda: ScenarioConfig(chains=(1, 2)))
+    evaluate: Literal["every", "last"] = "every"
+    """which evaluations run: after ``every`` step, MCTS over every set so far and from step 1 on over the newest
+    set alone; or after the ``last`` step only, over every set (the final model, as the paper's Table 4). Those
+    already in the run folder are read either way"""
     replan_every: Optional[int] = None
     """steps a chosen play is held before MCTS chooses again (default: the playbook's window H)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
@@ -106,6 +103,8 @@ class ExtendPlanConfig:
             if i and not set(names) - seen:
                 raise FieldError(self, "steps", f"step {i} ({step!r}) adds no sub-task to the earlier steps'")
             seen |= set(names)
+        if self.evaluate not in ("every", "last"):
+            raise FieldError(self, "evaluate", f"must be 'every' or 'last', got {self.evaluate!r}")
         positive(self, "replan_every", optional=True)
 
 
@@ -137,10 +136,10 @@ def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:
 def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
     """What ``--force`` removes: everything for a changed base (playbook, data, seed, threads), the extensions and
     every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
-    settings, and the evaluations always, unless only the chain lengths or the scenarios' folder changed (an
-    evaluation is kept per chain length)."""
-    # evaluations are named by these two (search_suffix), so a change adds files and stales none
-    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize")]
+    settings, and the evaluations always, unless only the chain lengths, the scenarios' folder or ``evaluate``
+    changed (an evaluation is kept per chain length)."""
+    # evaluations are named by the search (search_suffix) and ``evaluate`` only skips some: a change stales none
+    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize", "evaluate")]
     if not changed:
         return []
     heads = {f.split(".")[0] for f in changed}
@@ -192,6 +191,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
                     judged = search_suffix(cfg.mcts, len(planner.sets))
                     out = run.dir / "eval" / f"step{i}_{name}{judged}_k{k}.json"
                     cached = out.exists()
+                    if not cached and cfg.evaluate == "last" and (i < len(cfg.steps) - 1 or name != "mcts"):
+                        continue
                     row[name, k] = evaluate_scenarios(
                         lambda env, p=planner: selector_policy(playbook, p, env.action_spec, cfg.replan_every),
                         scenarios, cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos[0].obs_dim,
@@ -256,6 +257,8 @@ def plot(rows, usage: dict, path: Path) -> None:
     x = np.arange(len(SUBTASKS))
     width = 0.8 / len(rows)
     for i, row in enumerate(rows):
+        if ("mcts", 1) not in row:  # not evaluated (--evaluate last)
+            continue
         per = subtask_success(row["mcts", 1])
         a.bar(x + i * width, [per.get(s, (0.0, 0))[0] for s in SUBTASKS], width,
               label="init" if i == 0 else f"step {i}")

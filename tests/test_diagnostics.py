@@ -2,6 +2,7 @@
 Table 3 over continual-learning runs."""
 import json
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -120,6 +121,17 @@ def test_continual_table_on_the_play_table_reads_subtasks_and_the_joint_referenc
     assert rows[3] == "| step 1 (+press_button) | all so far | 0.50 ± 0.50 | — | *—* | 1.00 ± 0.00 | 1.50 ± 0.00 |"
     assert rows[4].startswith("| step 1 (+press_button) | the newest alone |")
     assert rows[5] == "| joint (all data at once) | one | 1.00 | — | — | 0.00 | — |"
+    # another search's evaluations in the same folders are read only when asked for, each under its planner
+    for d in runs:
+        for name, step in (("mcts_norm", 0), ("mcts_lastpsi_norm", 1), ("mcts_newest_norm", 1), ("mcts_lastpsi", 1)):
+            (Path(d) / "eval" / f"step{step}_{name}_k1.json").write_text(json.dumps(summary([("push_a", True)])))
+    (joint / "eval" / "mcts_norm_k1.json").write_text(json.dumps(summary([("push_a", False)])))
+    assert report(Table3Config(play_table=tuple(runs), joint=(str(joint),), out=str(tmp_path / "pt"))) == table
+    rows = report(Table3Config(play_table=tuple(runs), joint=(str(joint),), out=str(tmp_path / "pt"),
+                               critic="last", normalize=True)).splitlines()
+    assert [r.split(" | ")[:3] for r in rows[2:6]] == [
+        ["| init", "all so far", "1.00 ± 0.00"], ["| step 1 (+press_button)", "all so far", "1.00 ± 0.00"],
+        ["| step 1 (+press_button)", "the newest alone", "1.00 ± 0.00"], ["| joint (all data at once)", "one", "0.00"]]
 
 
 def test_play_table_folder_report_holds_every_finished_cell(tmp_path):

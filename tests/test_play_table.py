@@ -346,6 +346,16 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in (run_dir / "eval").glob("*.json")} == {
         **kept, "step1_mcts_lastpsi_k1.json": (run_dir / "eval" / "step1_mcts_lastpsi_k1.json").stat().st_mtime_ns}
     assert "--mcts.critic last" in (run_dir / "results.md").read_text()
+    # the 2-chains on the final model only (--evaluate last): one evaluation added, the table gains its column
+    kept = {p.name: p.stat().st_mtime_ns for p in (run_dir / "eval").glob("*.json")}
+    final = subprocess.run(cmd + ["--evaluate", "last", "--scenarios.chains", "1", "2", "--force"],
+                           capture_output=True, text=True, timeout=900)
+    assert final.returncode == 0, final.stderr[-3000:]
+    assert {p.name: p.stat().st_mtime_ns for p in (run_dir / "eval").glob("*.json")} == {
+        **kept, "step1_mcts_k2.json": (run_dir / "eval" / "step1_mcts_k2.json").stat().st_mtime_ns}
+    rows = [line.split(" | ")[-1] for line in final.stdout.splitlines() if line.startswith(("| init", "| step 1"))]
+    k2 = json.loads((run_dir / "eval" / "step1_mcts_k2.json").read_text())["avg_length"]
+    assert rows == ["— |", f"{k2:.2f} |", "— |"], final.stdout
     (run_dir / "checkpoints" / "delta_step1.pt").unlink()
     with pytest.raises(FileNotFoundError, match="delta_step1.pt"):
         set_choice.main(["--run-dir", str(run_dir)])

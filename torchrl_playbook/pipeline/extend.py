@@ -20,7 +20,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_playbook.config import ExtensionConfig, PlaybookConfig, PlaybookTrainConfig
+from torchrl_playbook.config import DataConfig, ExtensionConfig, PlaybookConfig, PlaybookTrainConfig, replace
 from torchrl_playbook.data import Demonstrations
 from torchrl_playbook.data.buffer import observation_moments
 from torchrl_playbook.modules import Playbook
@@ -92,8 +92,6 @@ def read_play_table_run(run_dir: Path, scratch: Path) -> tuple[dict, list[Path],
     config = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").exists() else {}
     if not {"steps", "psi", "mcts"} <= set(config):
         raise SystemExit(f"--run-dir: {run_dir / 'config.json'} is not a recipes/extend_play_table.py run")
-    from torchrl_playbook.config import DataConfig, replace
-
     H = replace(PlaybookTrainConfig(), config["playbook"]).horizon
     files = [step_file(config["data_dir"], s) for s in config["steps"]]
     scratch_run = Run(dir=Path(scratch))

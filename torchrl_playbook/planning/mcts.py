@@ -66,6 +66,15 @@ class MCTSConfig:
             raise FieldError(self, "critic", f"must be 'own', 'last' or 'gain', got {self.critic!r}")
 
 
+CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
+
+
+def search_suffix(cfg: MCTSConfig, sets: int) -> str:
+    """The suffix that names an evaluation by its search: ``critic`` (over several sets; over one the critics search
+    alike) and ``normalize`` (which weighs a single set's values against PUCT's prior too); "" for the paper's."""
+    return (CRITIC_SUFFIX[cfg.critic] if sets > 1 else "") + ("_norm" if cfg.normalize else "")
+
+
 @dataclass
 class PlanningSet:
     """One {Delta, Psi} pair: ``q_values(states, goals) -> [B, N_i]`` over its own plays, numbered from ``offset``
@@ -136,7 +145,8 @@ class MCTSPlanner(nn.Module):
         return max(range(len(self.sets)), key=lambda i: self._scaled(node.set_values[i] / node.set_visits[i])
                    + math.sqrt(2 * math.log(total) / node.set_visits[i]))
 
-    def _scaled(self, value: float) -> float:
+    def _scaled(self, value):
+        """``value`` (a float or a tensor) min-max normalized over the search's values when ``normalize`` is on."""
         lo, hi = self._bounds
         return (value - lo) / (hi - lo) if self.cfg.normalize and hi > lo else value
 
@@ -149,10 +159,7 @@ class MCTSPlanner(nn.Module):
                 q[a], n[a] = child.value, child.visits
         # PUCT; an unvisited play's value is the parent's (first-play urgency)
         q = torch.where(n > 0, q, torch.full_like(q, node.value if node.visits else 0.0))
-        lo, hi = self._bounds
-        if self.cfg.normalize and hi > lo:
-            q = (q - lo) / (hi - lo)
-        score = q + self.cfg.c_puct * prior * math.sqrt(max(1, node.visits)) / (1 + n)
+        score = self._scaled(q) + self.cfg.c_puct * prior * math.sqrt(max(1, node.visits)) / (1 + n)
         return int(score.argmax())
 
     def _value(self, i: int, state: torch.Tensor, goal: torch.Tensor) -> float:
