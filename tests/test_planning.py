@@ -130,6 +130,32 @@ def test_beam_search_returns_the_best_enumerable_sequence():
     assert len(narrow.plan(start, goal)[1]) == 3
 
 
+class _ToyDeltaNoJump(_ToyDelta):
+    """The toy whose play probabilities never propose play 2 (the jump of +3)."""
+
+    def _play_logits(self, n):
+        return torch.tensor([0.0, 0.0, -float("inf")]).expand(n, 3)
+
+
+def test_beam_search_scored_by_first_is_q_greedy_over_the_roots_sampled_plays():
+    """With ``score="first"`` the chosen play is the best by Q(s_t, g, .) of the ``expansion`` plays sampled from
+    Delta at the current state, whatever the horizon: the imagined futures never change it. Here Q's best play
+    (+3 toward the goal) is one Delta never proposes, so the search takes the next best of those it samples."""
+    toy = _ToyDeltaNoJump()
+    goal, start = torch.tensor([9.0]), torch.tensor([2.0])
+    q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731
+    assert int(q(start[None], goal[None]).argmax()) == 2  # Psi-greedy's play
+    for horizon in (1, 2, 4):
+        planner = BeamSearchPlanner(toy, q, BeamConfig(width=64, expansion=2, horizon=horizon, score="first"),
+                                    generator=torch.Generator().manual_seed(horizon))
+        first, plays, _ = planner.plan(start, goal)
+        assert first == 1 and len(plays) == horizon
+    # one sampled play at the root: the search executes Delta's sample, Q never chooses
+    firsts = {BeamSearchPlanner(toy, q, BeamConfig(expansion=1, horizon=3, score="first"),
+                                generator=torch.Generator().manual_seed(seed)).plan(start, goal)[0] for seed in range(20)}
+    assert firsts == {0, 1}
+
+
 def test_planners_score_states_by_psis_v_with_value_v():
     """With ``value="v"`` beam search and MCTS rank imagined states by the given V(s, g), not by max over plays of
     Q: here Q points at one cell and V at another, and each planner's plan ends where its value says."""

@@ -9,7 +9,10 @@ transformer, with its key-value cache reordered as beams are pruned. Scores (``s
 * ``"last"``: max over plays of Q(s_last, g, .) at the last imagined state (the paper's text: the distance between
   a plan's last state and the goal);
 * ``"max"``: the best such value along the imagined sequence;
-* ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code).
+* ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code). A sequence's score
+  is then fixed by its first play, so the executed play is the best by Q of the ``expansion`` plays sampled from
+  Delta at the current state, whatever the horizon: Q-greedy among Delta's proposals, the imagined futures
+  unused for the choice.
 
 A state's value (``value``, for ``"last"`` and ``"max"``): ``"max_q"``, max over plays of Q(s, g, .), or ``"v"``,
 IQL's V(s, g), the expectile of Q over the plays the data took (no play the data never took in such a state
