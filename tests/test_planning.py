@@ -166,8 +166,9 @@ def test_planners_score_states_by_psis_v_with_value_v():
     q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731  best near the goal, cell 9
     v = lambda s, g: -(s[:, 0] - 3.0).abs()  # noqa: E731  best at cell 3
     start = torch.tensor([2.0])
-    by_q = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3))
-    by_v = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, value="v"), state_value=v)
+    by_q = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, score="last"))
+    by_v = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, score="last", value="v"),
+                             state_value=v)
     end_q = by_q.plan(start, goal)[2][-1:]  # three plays from 2 end on odd cells: best max Q is -1 (5, 7, 9, 11)
     assert float(q(end_q, goal[None]).max()) == -1.0 and end_q.item() != 3.0
     assert by_v.plan(start, goal)[2][-1].item() == 3.0
