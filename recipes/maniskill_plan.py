@@ -26,7 +26,9 @@ from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs, train_delt
 from torchrl_playbook.pipeline.run import run_recipe
 from torchrl_playbook.planning.beam import BeamSearchPlanner
 from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
-from torchrl_playbook.planning import PsiBCQ, PsiGreedy, PsiPolicy, chain_table, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning import (
+    PsiBCQ, PsiGreedy, PsiPolicy, SampledPlay, chain_table, evaluate_scenarios, make_scenarios,
+)
 
 
 def main(cfg: PlanConfig) -> dict:
@@ -53,11 +55,13 @@ def main(cfg: PlanConfig) -> dict:
     planners = {"beam", "mcts"} & set(cfg.selectors)
     guided = ("beam" in planners and cfg.beam.proposal == "policy") or ("mcts" in planners and cfg.mcts.prior == "policy")
     gcbc = None
-    if "gcbc" in cfg.selectors or guided:
+    if {"gcbc", "gcbc_sample"} & set(cfg.selectors) or guided:
         with run.stage("gcbc"):
             gcbc = train_gcbc(cfg.gcbc, state_play, playbook, run)
         if "gcbc" in cfg.selectors:
             selectors["gcbc"] = gcbc
+        if "gcbc_sample" in cfg.selectors:
+            selectors["gcbc_sample"] = SampledPlay(gcbc)
     if planners:
         with run.stage("delta"):
             delta = train_delta(cfg.delta, state_play, run, playbook)

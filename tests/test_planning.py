@@ -324,7 +324,7 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     from torchrl_playbook.modules.policy import PlayBC
     from torchrl_playbook.objectives.psi import Psi, PsiConfig
     from torchrl_playbook.pipeline import selector_policy
-    from torchrl_playbook.planning import PsiBCQ, PsiGreedy, PsiPolicy, SetGoal
+    from torchrl_playbook.planning import PsiBCQ, PsiGreedy, PsiPolicy, SampledPlay, SetGoal
     from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 
     torch.manual_seed(0)
@@ -336,6 +336,7 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
     delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=5)).eval()
     selectors = dict(psi_greedy=greedy, psi_policy=PsiPolicy(greedy.psi), psi_bcq=PsiBCQ(greedy.psi),
                      gcbc=PlayBC(D, N, goal_dim=D, hidden=16).eval(),
+                     gcbc_sample=SampledPlay(PlayBC(D, N, goal_dim=D, hidden=16).eval()),
                      beam=BeamSearchPlanner(delta, greedy.q_values, BeamConfig(width=4, expansion=2, horizon=2)),
                      mcts=MCTSPlanner([PlanningSet(delta, greedy.q_values)], MCTSConfig(iterations=3, depth=2)))
     goal = torch.zeros(D)
@@ -355,6 +356,25 @@ def test_every_goal_conditioned_selector_runs_in_a_torchrl_collector():
             assert batch["context_length"][:, 0].tolist() == [0, 1, 1, 1, 2, 2, 2, 2]
             assert torch.equal(batch["context_observation"][3, -1], batch["observation"][0])
             assert torch.equal(batch["context_play"][6], torch.stack([plays[0], plays[3]]))
+
+
+def test_sampled_play_draws_from_the_selectors_probabilities_while_actions_stay_deterministic():
+    """``SampledPlay`` draws its play from the wrapped selector's logits (frequencies follow its softmax) and does
+    so under deterministic exploration too, where the scheduler would take the logits' argmax."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_playbook.planning import SampledPlay
+
+    logits = torch.tensor([2.0, 1.0, -10.0, 0.0])
+    sampled = SampledPlay(lambda observation, goal: logits.expand(len(observation), 4))
+    torch.manual_seed(0)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = TensorDict(observation=torch.zeros(20000, 3), goal=torch.zeros(20000, 3), batch_size=[20000])
+        plays = sampled.td_module()(td)["play_index"]
+    freq = torch.bincount(plays, minlength=4).float() / len(plays)
+    assert torch.allclose(freq, torch.softmax(logits, -1), atol=0.015) and freq[2] == 0
+    assert len(set(plays[:50].tolist())) > 1  # not the argmax every time
 
 
 def _walks(n: int, length: int = 4, seed: int = 0):

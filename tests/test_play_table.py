@@ -425,10 +425,11 @@ def test_plan_recipe_force_removes_only_what_a_change_makes_stale(tmp_path):
     assert left(["scenarios.chains"]) == (every, sorted([*SELECTOR_INPUTS, "mcts"]))  # kept per chain length
     assert left(["scenarios.scenarios"]) == (every, [])
     assert left(["playbook.steps"]) == ([], [])
-    assert left(["psi.steps"]) == (["delta", "gcbc", "playbook"], ["gcbc"])
-    assert left(["delta.steps"]) == (["gcbc", "playbook", "psi"], ["gcbc", "psi_bcq", "psi_greedy", "psi_policy"])
-    assert left(["bcq_threshold"]) == (every, ["beam", "gcbc", "mcts", "mcts", "psi_greedy", "psi_policy"])
-    assert left(["mcts.iterations"]) == (every, ["beam", "gcbc", "psi_bcq", "psi_greedy", "psi_policy"])
+    assert left(["psi.steps"]) == (["delta", "gcbc", "playbook"], ["gcbc", "gcbc_sample"])
+    assert left(["delta.steps"]) == (["gcbc", "playbook", "psi"],
+                                     ["gcbc", "gcbc_sample", "psi_bcq", "psi_greedy", "psi_policy"])
+    assert left(["bcq_threshold"]) == (every, ["beam", "gcbc", "gcbc_sample", "mcts", "mcts", "psi_greedy", "psi_policy"])
+    assert left(["mcts.iterations"]) == (every, ["beam", "gcbc", "gcbc_sample", "psi_bcq", "psi_greedy", "psi_policy"])
     guided = ["beam", "mcts", "psi_bcq", "psi_greedy", "psi_policy"]
     assert left(["gcbc.steps"]) == (["delta", "playbook", "psi"], sorted(guided + ["mcts"]))
     # beam search guided by GCBC (its proposal) reads it: a GCBC change stales it too

@@ -398,7 +398,7 @@ class ExtensionConfig:
 
 
 PLAY_TABLE_FILES = ("datasets/PlayTable-v1.h5",)
-SELECTORS = ("psi_greedy", "psi_policy", "psi_bcq", "gcbc", "beam", "mcts")
+SELECTORS = ("psi_greedy", "psi_policy", "psi_bcq", "gcbc", "gcbc_sample", "beam", "mcts")
 
 
 @dataclass
@@ -415,8 +415,9 @@ class PlanConfig:
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     selectors: tuple[Literal[SELECTORS], ...] = ("psi_greedy", "gcbc")  # type: ignore[valid-type]
     """play selectors to evaluate: psi_greedy (argmax of Psi's Q), psi_policy (Psi's IQL actor over plays), psi_bcq
-    (argmax Q among the plays Psi's actor supports), gcbc (goal-conditioned play BC), beam (beam search with Delta
-    and Psi), mcts (MCTS with the one planning set {Delta, Psi})"""
+    (argmax Q among the plays Psi's actor supports), gcbc (goal-conditioned play BC), gcbc_sample (the same, its
+    play drawn from its probabilities), beam (beam search with Delta and Psi), mcts (MCTS with the one planning
+    set {Delta, Psi})"""
     bcq_threshold: float = 0.3
     """psi_bcq: a play is supported where its probability under Psi's actor is at least this times the most
     probable play's (discrete BCQ's value)"""

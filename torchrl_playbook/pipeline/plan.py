@@ -154,7 +154,7 @@ PLAN_OUTPUTS = dict(playbook=("checkpoints/playbook.pt",), psi=("checkpoints/psi
                     delta=("checkpoints/delta.pt",))
 
 SELECTOR_INPUTS = dict(psi_greedy={"psi"}, psi_policy={"psi"}, psi_bcq={"psi", "bcq_threshold"}, gcbc={"gcbc"},
-                       beam={"psi", "delta", "beam"}, mcts={"psi", "delta", "mcts"})
+                       gcbc_sample={"gcbc"}, beam={"psi", "delta", "beam"}, mcts={"psi", "delta", "mcts"})
 """the config heads each selector's evaluation (``eval/{selector}_k*.json``) depends on, besides the playbook"""
 
 KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir")

@@ -7,7 +7,9 @@
   plays); argmax Q also ranks plays the data never took in a state, whose Q nothing trained;
 * :class:`PsiBCQ`: argmax Q among the plays Psi's actor supports (discrete BCQ's filter, Fujimoto et al. 2019);
 * Playbook+GCBC: :class:`~torchrl_playbook.modules.policy.PlayBC` with ``goal_dim`` set, trained by
-  :func:`torchrl_playbook.pipeline.plan.train_gcbc`.
+  :func:`torchrl_playbook.pipeline.plan.train_gcbc`;
+* :class:`SampledPlay`: a logits selector's play sampled from its probabilities even when the actions are
+  deterministic (Playbook+GCBC that draws its plays: a stochastic play choice without Psi or Delta).
 """
 from __future__ import annotations
 
@@ -52,6 +54,25 @@ class PsiPolicy(_PsiSelector):
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.psi.play_logits(observation, goal)
+
+
+class SampledPlay(nn.Module):
+    """``play_index`` drawn from ``selector(observation, goal=goal)``'s logits at every choice, whatever the
+    exploration type (the :class:`~torchrl_playbook.modules.policy.PlayScheduler` samples logits only under
+    ``ExplorationType.RANDOM``, which samples the actions too). Draws from torch's global generator, whose state
+    a resumed evaluation restores."""
+
+    def __init__(self, selector: nn.Module):
+        super().__init__()
+        self.selector = selector
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        logits = self.selector(observation, goal=goal)
+        return torch.distributions.Categorical(logits=logits).sample()
+
+    def td_module(self) -> TensorDictModule:
+        """``observation``, ``goal`` -> ``play_index``."""
+        return TensorDictModule(self, in_keys=["observation", "goal"], out_keys=[PLAY_INDEX])
 
 
 class PsiBCQ(PsiGreedy):
