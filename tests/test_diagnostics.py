@@ -179,3 +179,17 @@ def test_play_assignment_measures_each_play_on_the_primitives_it_could_weigh():
     expected[3:5, :6] = 1
     expected[5, 6:] = 1
     assert torch.equal(own, expected)
+
+
+def test_play_runs_counts_repeats_and_the_longest_run_per_episode(tmp_path, capsys):
+    """benchmarks/play_runs.py: choices every ``every`` steps; a repeat is a choice equal to the one before."""
+    import play_runs
+
+    assert play_runs.runs([1, 1, 2, 2, 2, 2, 1, 1], every=2) == ([False, True, False], 2)
+    assert play_runs.runs([3] * 6, every=2) == ([True, True], 3)
+    f = tmp_path / "gcbc_k2.json"
+    f.write_text(json.dumps({"results": [{"plays": [0, 0, 0, 0, 1, 1]}, {"plays": [0, 0, 1, 1, 2, 2]}]}))
+    play_runs.main(["--evals", str(f), "--every", "2", "--long", "3"])
+    out = capsys.readouterr().out
+    assert "2 episodes" in out and "again in 0.250 of choices" in out and "median 2" in out
+    assert "runs of >= 3: 0.00" in out
