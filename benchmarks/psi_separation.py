@@ -28,9 +28,9 @@ from torchrl_playbook.io import read_json
 from torchrl_playbook.modules.policy import PlayBC
 from torchrl_playbook.objectives.psi import PsiConfig
 from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
-from torchrl_playbook.pipeline.plan import build_psi
+from torchrl_playbook.pipeline.plan import build_delta, build_psi
 from torchrl_playbook.planning import PsiBCQ
-from torchrl_playbook.planning.delta import Delta, DeltaConfig
+from torchrl_playbook.planning.delta import DeltaConfig
 from torchrl_playbook.training.trainer import load_checkpoint
 
 BUCKETS = ((1, 1), (2, 3), (4, 7), (8, 15), (16, 10**9))
@@ -74,9 +74,8 @@ def main(argv=None) -> None:
             gcbc.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "gcbc.pt")["module"])
             gcbc.eval()
         delta = None
-        if (run_dir / "checkpoints" / "delta.pt").exists() and config["delta"]["model"]["tokens"] == "state":
-            states = state_play.storage[: state_play.num_windows]["observation"]
-            delta = Delta.fit(states, state_play.num_plays, DeltaConfig(**config["delta"]["model"]))
+        if (run_dir / "checkpoints" / "delta.pt").exists():
+            delta = build_delta(DeltaConfig(**config["delta"]["model"]), state_play.num_plays, playbook)
             delta.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "delta.pt")["module"])
             delta.eval()
         batch = goal_buffer(state_play, cfg.samples, p=config["psi"]["goal_p"], other_episode=0.0).sample()
