@@ -76,9 +76,9 @@ def main(argv=None) -> None:
         delta.eval()
         s0, g0 = torch.randn(S), torch.randn(S)
         horizon = dcfg.transitions - 1
-        for width in (64, 16):
-            planner = BeamSearchPlanner(delta, q, BeamConfig(width=width, expansion=2, horizon=horizon))
-            rows.append((label, f"beam search call ({width} beams, {horizon} plays)",
+        for width, roots in ((64, None), (64, 1), (16, None)):
+            planner = BeamSearchPlanner(delta, q, BeamConfig(width=width, expansion=2, horizon=horizon, roots=roots))
+            rows.append((label, f"beam search call ({width} beams, {horizon} plays{', one root' if roots else ''})",
                          _median_s(lambda: planner.plan(s0, g0), cfg.repeats)))
         mcts = MCTSPlanner([PlanningSet(delta, q)], MCTSConfig())
         rows.append((label, "MCTS call (16 searches, depth 3)", _median_s(lambda: mcts.plan(s0, g0), cfg.repeats)))
@@ -115,10 +115,11 @@ def main(argv=None) -> None:
     # TT+IQL's planner: a step is 53 state and 7 action tokens
     tt = TrajectoryModel.fit(torch.randn(4000, S), torch.rand(4000, 7) * 2 - 1, DeltaConfig(transitions=6)).eval()
     s0, g0 = torch.randn(S), torch.randn(S)
-    tt_cfg = TTPlanConfig()
-    tt_planner = TTBeamPlanner(tt, lambda s, g: -(s[:, 0] - g[:, 0]).abs(), tt_cfg)
-    rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps)",
-                 _median_s(lambda: tt_planner.plan(s0, g0), cfg.repeats)))
+    for roots in (None, 1):
+        tt_cfg = TTPlanConfig(roots=roots)
+        tt_planner = TTBeamPlanner(tt, lambda s, g: -(s[:, 0] - g[:, 0]).abs(), tt_cfg)
+        rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps"
+                     f"{', one root' if roots else ''})", _median_s(lambda: tt_planner.plan(s0, g0), cfg.repeats)))
     print(f"threads: {torch.get_num_threads()}\n")
     print("| Delta | what | seconds |\n|---|---|---|")
     for label, what, s in rows:

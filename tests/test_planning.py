@@ -114,7 +114,8 @@ def test_beam_search_returns_the_best_enumerable_sequence():
     toy = _ToyDelta()
     goal = torch.tensor([9.0])
     q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731  Q(s, g, p): distance after play p
-    planner = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, score="last"))
+    # one root expanding every play, 27 beams: all 27 sequences are kept, an exhaustive search
+    planner = BeamSearchPlanner(toy, q, BeamConfig(width=27, expansion=3, horizon=3, score="last", roots=1))
     start = torch.tensor([2.0])
     first, plays, states = planner.plan(start, goal)
     # brute force: the sequence whose last state is nearest the goal (by the same score)
@@ -137,10 +138,35 @@ class _ToyDeltaNoJump(_ToyDelta):
         return torch.tensor([0.0, 0.0, -float("inf")]).expand(n, 3)
 
 
+def test_beam_search_starts_from_width_roots_of_independent_rollouts():
+    """By default the search starts from ``width`` copies of the current state (the trajectory transformer's
+    ``beam_plan``): with one play sampled per beam it is the best of ``width`` independent rollouts of Delta,
+    which here finds a sequence ending on the goal (3 of the 27 sequences do) in every seed. From a single root
+    the same settings are one rollout, and the first play is whatever Delta sampled."""
+    toy = _ToyDelta()
+    goal, start = torch.tensor([9.0]), torch.tensor([2.0])
+    q = lambda s, g: -(s - g).abs().expand(-1, 3)  # noqa: E731  a state's value: its distance to the goal
+    ends, firsts = set(), set()
+    for seed in range(10):
+        wide = BeamSearchPlanner(toy, q, BeamConfig(width=64, expansion=1, horizon=3),
+                                 generator=torch.Generator().manual_seed(seed))
+        first, plays, states = wide.plan(start, goal)
+        assert states[-1].item() == 9.0 and sorted(plays.tolist()) == [1, 2, 2] and first == int(plays[0])
+        one = BeamSearchPlanner(toy, q, BeamConfig(width=64, expansion=1, horizon=3, roots=1),
+                                generator=torch.Generator().manual_seed(seed))
+        first, _, states = one.plan(start, goal)
+        ends.add(states[-1].item())
+        firsts.add(first)
+    assert len(ends) > 1 and firsts == {0, 1, 2}
+    with pytest.raises(FieldError, match="roots"):
+        BeamConfig(roots=0)
+
+
 def test_beam_search_scored_by_first_is_q_greedy_over_the_roots_sampled_plays():
-    """With ``score="first"`` the chosen play is the best by Q(s_t, g, .) of the ``expansion`` plays sampled from
-    Delta at the current state, whatever the horizon: the imagined futures never change it. Here Q's best play
-    (+3 toward the goal) is one Delta never proposes, so the search takes the next best of those it samples."""
+    """With ``score="first"`` the chosen play is the best by Q(s_t, g, .) of the ``roots`` x ``expansion`` plays
+    sampled from Delta at the current state, whatever the horizon: the imagined futures never change it. Here Q's
+    best play (+3 toward the goal) is one Delta never proposes, so the search takes the next best of those it
+    samples."""
     toy = _ToyDeltaNoJump()
     goal, start = torch.tensor([9.0]), torch.tensor([2.0])
     q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731
@@ -150,10 +176,14 @@ def test_beam_search_scored_by_first_is_q_greedy_over_the_roots_sampled_plays():
                                     generator=torch.Generator().manual_seed(horizon))
         first, plays, _ = planner.plan(start, goal)
         assert first == 1 and len(plays) == horizon
-    # one sampled play at the root: the search executes Delta's sample, Q never chooses
-    firsts = {BeamSearchPlanner(toy, q, BeamConfig(expansion=1, horizon=3, score="first"),
+    # one root sampling one play: the search executes Delta's sample, Q never chooses
+    firsts = {BeamSearchPlanner(toy, q, BeamConfig(expansion=1, horizon=3, score="first", roots=1),
                                 generator=torch.Generator().manual_seed(seed)).plan(start, goal)[0] for seed in range(20)}
     assert firsts == {0, 1}
+    # 64 roots sampling one play each: both proposable plays are drawn, and Q takes the better
+    firsts = {BeamSearchPlanner(toy, q, BeamConfig(expansion=1, horizon=3, score="first"),
+                                generator=torch.Generator().manual_seed(seed)).plan(start, goal)[0] for seed in range(20)}
+    assert firsts == {1}
 
 
 def test_planners_score_states_by_psis_v_with_value_v():
@@ -420,6 +450,8 @@ def test_trajectory_model_learns_the_dynamics_and_tt_plans_toward_the_goal():
     assert plan.shape == (3, 1) and imagined.shape == (4, 1), (plan, imagined)
     assert torch.equal(imagined[:, 0], torch.tensor([2.0, 3.0, 4.0, 5.0])), (plan, imagined)
     assert torch.equal(plan[:, 0], torch.ones(3))
+    with pytest.raises(FieldError, match="roots"):
+        TTPlanConfig(roots=0)
 
 
 def test_tt_policy_holds_each_plan_for_its_steps_in_a_torchrl_collector():

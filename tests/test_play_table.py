@@ -1,4 +1,5 @@
 """PlayTable-v1, its play expert, play data and the sub-task chain scenarios, on ManiSkill's CPU simulator."""
+import json
 from pathlib import Path
 
 import h5py
@@ -435,3 +436,32 @@ def test_plan_recipe_force_removes_only_what_a_change_makes_stale(tmp_path):
     # beam search guided by GCBC (its proposal) reads it: a GCBC change stales it too
     assert left(["gcbc.steps"], {"beam.proposal": "delta"}, {"beam.proposal": "policy"}) == (
         ["delta", "playbook", "psi"], ["mcts", "mcts", "psi_bcq", "psi_greedy", "psi_policy"])
+
+
+def test_a_plan_folder_recorded_before_beam_roots_is_stale_under_the_new_default(tmp_path):
+    """Beam search gained ``roots`` (the search's starting copies) with a default that changes its plans; a folder
+    recorded without the field ran with one root, so the new default is a change there (--force stales the beam
+    evaluations only) and ``--beam.roots 1`` is not."""
+    from torchrl_playbook.config import PlanConfig, RunConfig, replace
+    from torchrl_playbook.io import ConfigMismatchError
+    from torchrl_playbook.pipeline import open_run
+    from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs
+
+    def run(changes=None, force=False):
+        cfg = replace(PlanConfig(run=RunConfig(run_dir=str(tmp_path), force=force)), changes or {})
+        opened = open_run(cfg, "plan", cfg.seed, cfg.run, on_force=remove_stale_plan_outputs)
+        opened.record_config()
+
+    run()
+    recorded = json.loads((tmp_path / "config.json").read_text())
+    del recorded["beam"]["roots"]
+    (tmp_path / "config.json").write_text(json.dumps(recorded))
+    (tmp_path / "eval").mkdir()
+    for name in ("beam_k3.json", "gcbc_k3.json"):
+        (tmp_path / "eval" / name).write_text("{}")
+    run({"beam": {"roots": 1}})  # what the folder ran with
+    with pytest.raises(ConfigMismatchError, match=r"--beam.roots: '<absent>' -> None"):
+        run()
+    run(force=True)
+    assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == ["gcbc_k3.json"]
+    assert json.loads((tmp_path / "config.json").read_text())["beam"]["roots"] is None

@@ -93,14 +93,33 @@ def remove_matching(run_dir: Path, patterns) -> list[Path]:
     return removed
 
 
+RECORDED_BEFORE = {"beam.roots": 1, "tt.plan.roots": 1}
+"""Fields added to the code with a default that changes what a run computes, and the value a run folder recorded
+without them ran with (matched at any depth: ``plan.beam.roots`` too). Such a folder then differs from the new
+default, so its results are not taken for the new behaviour's."""
+
+
 def _defaults(config) -> Optional[dict]:
-    """Every field's default of a recipe's config dataclass (None for a dict, or one that needs arguments)."""
+    """Every field's default of a recipe's config dataclass (None for a dict, or one that needs arguments), as a
+    record lacking the field is read: :data:`RECORDED_BEFORE` where it names the field."""
     if isinstance(config, dict):
         return None
     try:
-        return to_dict(type(config)())
+        defaults = to_dict(type(config)())
     except TypeError:
         return None
+
+    def implied(d: dict, prefix: str = "") -> None:
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                implied(v, key + ".")
+            else:
+                for field, value in RECORDED_BEFORE.items():
+                    if key == field or key.endswith("." + field):
+                        d[k] = value
+    implied(defaults)
+    return defaults
 
 
 def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None, *,

@@ -1,18 +1,21 @@
 """Beam search over plays (sec. 5.2, App. D.1): imagine state-play futures with Delta, score them with Psi,
 execute the first play of the best one.
 
-From the current state, every beam samples ``expansion`` plays from Delta, then Delta samples the next state of
-each candidate; candidates are scored by Psi at their newest state and the best ``width`` are kept; after
-``horizon`` plays the best sequence's first play is returned. All beams run as one batch through the
+The search starts from ``roots`` copies of the current state (``width`` by default, as the trajectory
+transformer's ``beam_plan`` repeats its input ``beam_width`` times). Every beam samples ``expansion`` plays from
+Delta, then Delta samples the next state of each candidate; candidates are scored by Psi at their newest state and
+the best ``width`` are kept; after ``horizon`` plays the best sequence's first play is returned. With one root
+(``roots=1``) every sequence descends from the ``expansion`` plays sampled at the current state, so the executed
+play is one of those few, and the beams reach ``width`` only after log2(width) plays. All beams run as one batch through the
 transformer, with its key-value cache reordered as beams are pruned. Scores (``score``):
 
 * ``"last"``: max over plays of Q(s_last, g, .) at the last imagined state (the paper's text: the distance between
   a plan's last state and the goal);
 * ``"max"``: the best such value along the imagined sequence;
 * ``"first"``: Q(s_t, g, play_0) of the current state and the first play (the official code). A sequence's score
-  is then fixed by its first play, so the executed play is the best by Q of the ``expansion`` plays sampled from
-  Delta at the current state, whatever the horizon: Q-greedy among Delta's proposals, the imagined futures
-  unused for the choice.
+  is then fixed by its first play, so the executed play is the best by Q of the ``roots`` x ``expansion`` plays
+  sampled from Delta at the current state, whatever the horizon: Q-greedy among Delta's proposals, the imagined
+  futures unused for the choice.
 
 A state's value (``value``, for ``"last"`` and ``"max"``): ``"max_q"``, max over plays of Q(s, g, .), or ``"v"``,
 IQL's V(s, g), the expectile of Q over the plays the data took (no play the data never took in such a state
@@ -48,6 +51,9 @@ class BeamConfig:
     expansion: int = 2
     horizon: int = 5
     """plays imagined ahead"""
+    roots: Optional[int] = None
+    """copies of the current state the search starts from (None: ``width``; 1: a single root, whose ``expansion``
+    samples are then the only candidates for the executed play, as in the tables measured before this option)"""
     score: Literal["last", "max", "first"] = "last"
     """how a sequence is scored by Psi (module docstring)"""
     value: Literal["max_q", "v"] = "max_q"
@@ -64,6 +70,8 @@ class BeamConfig:
 
     def check(self) -> None:
         positive(self, "width", "expansion", "horizon")
+        if self.roots is not None:
+            positive(self, "roots")
         if self.context < 0:
             raise FieldError(self, "context", f"must be >= 0, got {self.context}")
         if self.proposal not in ("delta", "policy"):
@@ -112,10 +120,14 @@ class BeamSearchPlanner(nn.Module):
             past_states, past_plays = context[0][-self.context:], context[1][-self.context:]
             tokens = torch.cat([delta.sequence_tokens(past_states[None], past_plays[None]), tokens], 1)
         logits, cache = delta.start(tokens)
+        roots = cfg.roots or cfg.width
+        if roots > 1:
+            root = torch.zeros(roots, dtype=torch.long)
+            logits, cache = logits[root], reorder_cache(cache, root)
         pos = tokens.shape[1]  # position of the next token (a play)
-        states = state[None, None]  # [beams, t, S]
-        plays = torch.zeros(1, 0, dtype=torch.long)
-        best_along = torch.full((1,), -float("inf"))
+        states = state[None, None].expand(roots, 1, S)  # [beams, t, S]
+        plays = torch.zeros(roots, 0, dtype=torch.long)
+        best_along = torch.full((roots,), -float("inf"))
         first_score = None
         for p in range(cfg.horizon):
             beams = logits.shape[0]

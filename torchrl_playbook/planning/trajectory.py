@@ -4,8 +4,8 @@ action) steps, planned with beam search toward a goal and scored by goal-conditi
 The model is Delta's (:mod:`torchrl_playbook.planning.delta`: the same GPT, key-value cache and equal-count
 discretizer) with a step of ``D`` state tokens followed by ``A`` action tokens, every dimension in ``bins`` bins,
 instead of a state followed by one play token. The planner (:class:`TTBeamPlanner`) imagines ``horizon`` steps
-from the current state, every beam sampling ``expansion`` actions and then the next state, keeps the ``width``
-best by the value ``V(s, g)`` of their newest state (or the best along the sequence), and returns the best
+from ``roots`` copies of the current state (``width`` by default, as the trajectory transformer's ``beam_plan``),
+every beam sampling ``expansion`` actions and then the next state, keeps the ``width`` best by the value ``V(s, g)`` of their newest state (or the best along the sequence), and returns the best
 sequence's actions. :class:`TTPolicy` is the TorchRL policy: it executes the first ``replan_every`` of them
 before planning again (1 is the trajectory transformer's own receding horizon).
 """
@@ -33,6 +33,9 @@ class TTPlanConfig:
     expansion: int = 2
     horizon: int = 5
     """steps imagined ahead"""
+    roots: Optional[int] = None
+    """copies of the current state the search starts from (None: ``width``; 1: a single root, whose ``expansion``
+    sampled actions are then the only first actions, as in the tables measured before this option)"""
     replan_every: int = 5
     """steps executed from a plan before the next (at most ``horizon``; 1: plan at every step)"""
     score: Literal["last", "max"] = "last"
@@ -43,6 +46,8 @@ class TTPlanConfig:
 
     def check(self) -> None:
         positive(self, "width", "expansion", "horizon", "replan_every")
+        if self.roots is not None:
+            positive(self, "roots")
         if self.replan_every > self.horizon:
             raise FieldError(self, "replan_every", f"must be <= horizon ({self.horizon}), got {self.replan_every}")
 
@@ -99,9 +104,13 @@ class TTBeamPlanner(nn.Module):
         [horizon + 1, D]."""
         cfg, model, D, A = self.cfg, self.model, self.model.obs_dim, self.model.action_dim
         logits, cache = model.start(model.state_tokens(state[None]))
+        roots = cfg.roots or cfg.width
+        if roots > 1:
+            root = torch.zeros(roots, dtype=torch.long)
+            logits, cache = logits[root], reorder_cache(cache, root)
         pos = D
-        actions, states = state.new_zeros(1, 0, A), state[None, None]
-        best_along = torch.full((1,), -float("inf"))
+        actions, states = state.new_zeros(roots, 0, A), state[None, None].expand(roots, 1, D)
+        best_along = torch.full((roots,), -float("inf"))
         for _ in range(cfg.horizon):
             parent = torch.arange(logits.shape[0]).repeat_interleave(cfg.expansion)
             cache, logits = reorder_cache(cache, parent), logits[parent]
