@@ -33,6 +33,7 @@ from torchrl_playbook.pipeline import (
     build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline, train_trajectory_model, tt_iql_policy,
 )
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
+from torchrl_playbook.planning.scenarios import evaluation_seed
 
 PLAYBOOK_METHODS = ("psi_greedy", "psi_policy", "psi_bcq", "gcbc", "beam", "mcts")
 BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql", "tt_iql": "iql"}
@@ -104,7 +105,8 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
         for k, scenarios in sets.items():
             evaluate_scenarios(make_policy, scenarios,
                                sc.budget_per_subtask, out=run.dir / "eval" / f"{m}_k{k}.json",
-                               obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m)
+                               obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m,
+                               seed=evaluation_seed(seed, m, k))
 
 
 def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:

@@ -46,7 +46,7 @@ from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
 from torchrl_playbook.pipeline.run import remove_matching, run_recipe
 from torchrl_playbook.planning import PsiGreedy, continual_chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet, search_suffix
-from torchrl_playbook.planning.scenarios import subtask_success
+from torchrl_playbook.planning.scenarios import evaluation_seed, subtask_success
 
 TASK = "PlayTable-v1"
 STEP_SEED = 10**6
@@ -196,7 +196,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
                     row[name, k] = evaluate_scenarios(
                         lambda env, p=planner: selector_policy(playbook, p, env.action_spec, cfg.replan_every),
                         scenarios, cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos[0].obs_dim,
-                        progress=run.progress, name=f"step {i} {name}")
+                        progress=run.progress, name=f"step {i} {name}",
+                        seed=evaluation_seed(cfg.seed, f"step{i}_{name}{judged}", k))
                     if not cached:
                         run.log(f"eval/step{i}/{name}/k{k}/avg_length", row[name, k]["avg_length"])
         rows.append(row)

@@ -29,6 +29,7 @@ from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
 from torchrl_playbook.planning import (
     PsiBCQ, PsiGreedy, PsiPolicy, SampledPlay, chain_table, evaluate_scenarios, make_scenarios,
 )
+from torchrl_playbook.planning.scenarios import evaluation_seed
 
 
 def main(cfg: PlanConfig) -> dict:
@@ -85,7 +86,7 @@ def main(cfg: PlanConfig) -> dict:
                 summaries[name, k] = evaluate_scenarios(
                     lambda env, s=selector: selector_policy(playbook, s, env.action_spec, cfg.replan_every), scenarios,
                     cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos.obs_dim, progress=run.progress,
-                    name=name)
+                    name=name, seed=evaluation_seed(cfg.seed, name, k))
                 if not cached:
                     run.log(f"eval/{name}/k{k}/avg_length", summaries[name, k]["avg_length"])
     table = "\n\n".join(chain_table({name: [summaries[name, k]] for name in selectors}, k) for k in sets)

@@ -213,6 +213,20 @@ def test_a_killed_scenario_evaluation_resumes_exactly(tmp_path):
     torch.save(dict(k=1, budget_per_subtask=9, seeds=[], results=[], rng=None), str(other) + ".partial.pt")
     with pytest.raises(ValueError, match="other.json.partial.pt"):
         evaluate(Random(), other)
+    # with an evaluation seed the draws do not depend on what ran before in the process
+    from torchrl_playbook.planning.scenarios import evaluation_seed
+
+    def seeded(out, seed):
+        policy = Random()
+        evaluate_scenarios(lambda env: policy, scenarios, budget_per_subtask=4, out=out, progress=False, seed=seed)
+        return torch.cat(policy.actions)
+
+    torch.manual_seed(0)
+    first = seeded(tmp_path / "s1.json", evaluation_seed(0, "beam", 1))
+    torch.manual_seed(1)
+    torch.rand(5)
+    assert torch.equal(seeded(tmp_path / "s2.json", evaluation_seed(0, "beam", 1)), first) and len(first) == 12
+    assert not torch.equal(seeded(tmp_path / "s3.json", evaluation_seed(0, "mcts", 1)), first)
 
 
 @pytest.mark.slow

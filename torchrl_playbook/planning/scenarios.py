@@ -19,6 +19,7 @@ is told no order, so sub-tasks are counted in any order, not as prefixes of the 
 from __future__ import annotations
 
 import logging
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -194,16 +195,23 @@ def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
     return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
 
 
+def evaluation_seed(seed: int, name: str, k: int) -> int:
+    """The generator seed of selector ``name``'s evaluation on chains of ``k`` in a run of training seed ``seed``
+    (stable across processes, unlike ``hash``)."""
+    return zlib.crc32(f"{seed}/{name}/{k}".encode())
+
+
 def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
                        out: Optional[Path] = None, obs_pad_to: Optional[int] = None, progress: bool = True,
-                       name: str = "") -> dict:
+                       name: str = "", seed: Optional[int] = None) -> dict:
     """Run ``make_policy(env)`` on every scenario (one episode each); the summary (:func:`chain_metrics` plus every
     scenario's outcome) is cached as ``out`` (JSON) and read back from there when it exists.
 
     With ``out``, each finished scenario is also kept in ``OUT.partial.pt`` with every RNG's state after it (a
     planner samples from Delta), so a killed evaluation started again skips the scenarios it finished and goes on
     exactly as it would have: each scenario runs in a freshly built scene. A partial file of other scenarios or
-    another budget is an error naming it."""
+    another budget is an error naming it. ``seed`` (:func:`evaluation_seed`) seeds torch's generator before the
+    first scenario, so a sampling selector's draws do not depend on what ran before it in the process."""
     if out is not None and Path(out).exists():
         return read_json(out, "delete it to evaluate again")
     partial = None if out is None else Path(str(out) + ".partial.pt")
@@ -217,6 +225,8 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
                              "evaluate from the first scenario")
         results = saved["results"]
         set_rng_state(saved["rng"])
+    elif seed is not None:
+        torch.manual_seed(seed)
         logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
     if len(results) < len(seeds):
         env = scenario_env(obs_pad_to)
