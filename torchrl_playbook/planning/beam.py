@@ -6,8 +6,8 @@ transformer's ``beam_plan`` repeats its input ``beam_width`` times). Every beam 
 Delta, then Delta samples the next state of each candidate; candidates are scored by Psi at their newest state and
 the best ``width`` are kept; after ``horizon`` plays the best sequence's first play is returned. With one root
 (``roots=1``) every sequence descends from the ``expansion`` plays sampled at the current state, so the executed
-play is one of those few, and the beams reach ``width`` only after log2(width) plays. All beams run as one batch through the
-transformer, with its key-value cache reordered as beams are pruned. Scores (``score``):
+play is one of those few, and the beams reach ``width`` only after log2(width) plays. All beams run as one batch
+through the transformer, with its key-value cache reordered as beams are pruned. Scores (``score``):
 
 * ``"last"``: max over plays of Q(s_last, g, .) at the last imagined state (the paper's text: the distance between
   a plan's last state and the goal);
@@ -40,7 +40,7 @@ from torch import nn
 
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.modules.policy import CONTEXT_KEYS, PLAY_INDEX
-from torchrl_playbook.planning.delta import Delta, reorder_cache
+from torchrl_playbook.planning.delta import Delta, reorder_cache, root_copies
 
 
 @dataclass
@@ -121,9 +121,7 @@ class BeamSearchPlanner(nn.Module):
             tokens = torch.cat([delta.sequence_tokens(past_states[None], past_plays[None]), tokens], 1)
         logits, cache = delta.start(tokens)
         roots = cfg.roots or cfg.width
-        if roots > 1:
-            root = torch.zeros(roots, dtype=torch.long)
-            logits, cache = logits[root], reorder_cache(cache, root)
+        logits, cache = root_copies(logits, cache, roots)
         pos = tokens.shape[1]  # position of the next token (a play)
         states = state[None, None].expand(roots, 1, S)  # [beams, t, S]
         plays = torch.zeros(roots, 0, dtype=torch.long)

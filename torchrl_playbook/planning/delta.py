@@ -193,6 +193,15 @@ class GPT(nn.Module):
         return logits, cache
 
 
+def root_copies(logits: torch.Tensor, cache, roots: int):
+    """A search's ``roots`` starting copies of one sequence's ``logits`` [1, V] and ``cache`` (beam searches start
+    from ``width`` of them, as the trajectory transformer's ``beam_plan``)."""
+    if roots == 1:
+        return logits, cache
+    root = torch.zeros(roots, dtype=torch.long, device=logits.device)
+    return logits[root], reorder_cache(cache, root)
+
+
 def reorder_cache(cache, index: torch.Tensor):
     """The cache of the sequences ``index`` (beam pruning and expansion): a :class:`KVCache`, or any list of
     per-layer tensors indexed by sequence first."""

@@ -225,9 +225,9 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
                              "evaluate from the first scenario")
         results = saved["results"]
         set_rng_state(saved["rng"])
+        logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
     elif seed is not None:
         torch.manual_seed(seed)
-        logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
     if len(results) < len(seeds):
         env = scenario_env(obs_pad_to)
         try:

@@ -5,9 +5,10 @@ The model is Delta's (:mod:`torchrl_playbook.planning.delta`: the same GPT, key-
 discretizer) with a step of ``D`` state tokens followed by ``A`` action tokens, every dimension in ``bins`` bins,
 instead of a state followed by one play token. The planner (:class:`TTBeamPlanner`) imagines ``horizon`` steps
 from ``roots`` copies of the current state (``width`` by default, as the trajectory transformer's ``beam_plan``),
-every beam sampling ``expansion`` actions and then the next state, keeps the ``width`` best by the value ``V(s, g)`` of their newest state (or the best along the sequence), and returns the best
-sequence's actions. :class:`TTPolicy` is the TorchRL policy: it executes the first ``replan_every`` of them
-before planning again (1 is the trajectory transformer's own receding horizon).
+every beam sampling ``expansion`` actions and then the next state, keeps the ``width`` best by the value
+``V(s, g)`` of their newest state (or the best along the sequence), and returns the best sequence's actions.
+:class:`TTPolicy` is the TorchRL policy: it executes the first ``replan_every`` of them before planning again (1 is
+the trajectory transformer's own receding horizon).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from torchrl_playbook.checks import FieldError, positive, run_checks
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache, root_copies
 
 
 @dataclass
@@ -105,9 +106,7 @@ class TTBeamPlanner(nn.Module):
         cfg, model, D, A = self.cfg, self.model, self.model.obs_dim, self.model.action_dim
         logits, cache = model.start(model.state_tokens(state[None]))
         roots = cfg.roots or cfg.width
-        if roots > 1:
-            root = torch.zeros(roots, dtype=torch.long)
-            logits, cache = logits[root], reorder_cache(cache, root)
+        logits, cache = root_copies(logits, cache, roots)
         pos = D
         actions, states = state.new_zeros(roots, 0, A), state[None, None].expand(roots, 1, D)
         best_along = torch.full((roots,), -float("inf"))
