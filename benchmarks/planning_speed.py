@@ -3,6 +3,7 @@ batched sampling against a loop over beams, and the key-value cache against reco
 
     python benchmarks/planning_speed.py --threads 1
     python benchmarks/planning_speed.py --obs-dim 53 --plays 32 --repeats 3
+    python benchmarks/planning_speed.py --threads 1 --profile     # where one beam-search call goes
 
 Untrained models of PlayTable-v1's sizes (53-D states, 32 plays, 7-D actions for TT+IQL): the cost of a call does
 not depend on the weights. Prints one table; ratios are measured in the same run.
@@ -35,6 +36,8 @@ class SpeedConfig:
     """timed repetitions (the median is printed)"""
     threads: Optional[int] = None
     """torch threads"""
+    profile: bool = False
+    """print only where one beam-search call of the default Delta (64 roots, 5 plays) spends its time"""
 
 
 def _median_s(fn, repeats: int) -> float:
@@ -54,6 +57,16 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     S, N = cfg.obs_dim, cfg.plays
     q = lambda s, g: -(s[:, :1] - g[:, :1]).abs().expand(-1, N)  # noqa: E731  a stand-in Psi (cost ~0)
+    if cfg.profile:
+        from torch.profiler import profile
+
+        planner = BeamSearchPlanner(Delta.fit(torch.randn(4000, S), N, DeltaConfig()).eval(), q, BeamConfig())
+        s0, g0 = torch.randn(S), torch.randn(S)
+        print(f"one call: {_median_s(lambda: planner.plan(s0, g0), cfg.repeats):.3f} s (median)")
+        with profile() as prof:
+            planner.plan(s0, g0)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=10))
+        return
     rows = []
     pb = Playbook(PlaybookConfig(obs_dim=S, action_dim=7, num_plays=N, state_latent_dim=cfg.latent_dim)).eval()
     codec = LatentCodec(pb.normalizer, pb.state_vae)
