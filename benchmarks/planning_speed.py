@@ -1,5 +1,6 @@
 """Speed of Delta and the planners on the CPU: a training step, a planning call (beam search, MCTS), the beams'
-batched sampling against a loop over beams, and the key-value cache against recomputing the prefix.
+batched sampling against a loop over beams, the key-value cache against recomputing the prefix, and the cache's
+shared levels (the context for all beams, a beam's past for its expansions) against a copy per beam.
 
     python benchmarks/planning_speed.py --threads 1
     python benchmarks/planning_speed.py --obs-dim 53 --plays 32 --repeats 3
@@ -11,6 +12,7 @@ not depend on the weights. Prints one table; ratios are measured in the same run
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Optional
 
@@ -19,7 +21,7 @@ import torch
 from torchrl_playbook.config import cli
 from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, LatentCodec
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, KVCache, LatentCodec
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 from torchrl_playbook.planning.trajectory import TrajectoryModel, TTBeamPlanner, TTPlanConfig
 
@@ -37,7 +39,8 @@ class SpeedConfig:
     threads: Optional[int] = None
     """torch threads"""
     profile: bool = False
-    """print only where one beam-search call of the default Delta (64 roots, 5 plays) spends its time"""
+    """print only where one beam-search call of the default Delta and planner (64 roots, 5 plays after 2 earlier
+    transitions) spends its time"""
 
 
 def _median_s(fn, repeats: int) -> float:
@@ -48,6 +51,18 @@ def _median_s(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return sorted(times)[len(times) // 2]
+
+
+@contextmanager
+def copied_cache():
+    """Beam searches in which every beam and expansion holds its own copy of the keys and values before it (the
+    cache before ``KVCache.expand`` shared them), for the comparison."""
+    expand = KVCache.expand
+    KVCache.expand = lambda self, k: self.select(torch.arange(len(self.keys[0])).repeat_interleave(k))
+    try:
+        yield
+    finally:
+        KVCache.expand = expand
 
 
 def main(argv=None) -> None:
@@ -61,10 +76,10 @@ def main(argv=None) -> None:
         from torch.profiler import profile
 
         planner = BeamSearchPlanner(Delta.fit(torch.randn(4000, S), N, DeltaConfig()).eval(), q, BeamConfig())
-        s0, g0 = torch.randn(S), torch.randn(S)
-        print(f"one call: {_median_s(lambda: planner.plan(s0, g0), cfg.repeats):.3f} s (median)")
+        s0, g0, context = torch.randn(S), torch.randn(S), (torch.randn(2, S), torch.randint(0, N, (2,)))
+        print(f"one call: {_median_s(lambda: planner.plan(s0, g0, context), cfg.repeats):.3f} s (median)")
         with profile() as prof:
-            planner.plan(s0, g0)
+            planner.plan(s0, g0, context)
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=10))
         return
     rows = []
@@ -93,6 +108,14 @@ def main(argv=None) -> None:
             planner = BeamSearchPlanner(delta, q, BeamConfig(width=width, expansion=2, horizon=horizon, roots=roots))
             rows.append((label, f"beam search call ({width} beams, {horizon} plays{', one root' if roots else ''})",
                          _median_s(lambda: planner.plan(s0, g0), cfg.repeats)))
+        # the planner's defaults as an episode calls it, after 2 earlier transitions; the cache's sharing
+        planner = BeamSearchPlanner(delta, q, BeamConfig())
+        context = (torch.randn(planner.context, S), torch.randint(0, N, (planner.context,)))
+        what = f"beam search call (64 beams, {planner.cfg.horizon} plays after {planner.context} transitions"
+        rows.append((label, what + ")", _median_s(lambda: planner.plan(s0, g0, context), cfg.repeats)))
+        with copied_cache():
+            rows.append((label, what + ", cache copied per beam)",
+                         _median_s(lambda: planner.plan(s0, g0, context), cfg.repeats)))
         mcts = MCTSPlanner([PlanningSet(delta, q)], MCTSConfig())
         rows.append((label, "MCTS call (16 searches, depth 3)", _median_s(lambda: mcts.plan(s0, g0), cfg.repeats)))
 
@@ -133,6 +156,10 @@ def main(argv=None) -> None:
         tt_planner = TTBeamPlanner(tt, lambda s, g: -(s[:, 0] - g[:, 0]).abs(), tt_cfg)
         rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps"
                      f"{', one root' if roots else ''})", _median_s(lambda: tt_planner.plan(s0, g0), cfg.repeats)))
+    tt_default = TTBeamPlanner(tt, lambda s, g: -(s[:, 0] - g[:, 0]).abs(), TTPlanConfig())
+    with copied_cache():
+        rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps, "
+                     "cache copied per beam)", _median_s(lambda: tt_default.plan(s0, g0), cfg.repeats)))
     print(f"threads: {torch.get_num_threads()}\n")
     print("| Delta | what | seconds |\n|---|---|---|")
     for label, what, s in rows:

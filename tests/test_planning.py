@@ -6,7 +6,7 @@ import torch
 
 from torchrl_playbook.checks import FieldError
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, expand_cache, reorder_cache
 
 
 def test_quantile_bins_hold_equal_counts_and_decode_inside_their_bin():
@@ -54,6 +54,42 @@ def test_kv_cache_gives_the_logits_of_full_recomputation():
     ref = delta._masked(full[:, 2:3], 3)[:, 0]
     assert torch.allclose(play_logits, ref, atol=1e-5)
     assert torch.isinf(play_logits[:, 4:]).all() and torch.isfinite(play_logits[:, :4]).all()  # 4 plays of 8 ids
+
+
+def test_an_expanded_cache_shares_keys_and_gives_the_logits_of_full_recomputation():
+    """Beam search's sequences continue one context, and a beam's expansions continue the beam: ``expand`` keeps
+    what they share once (a level), ``select`` copies what pruning keeps; every token sees the logits of running
+    its whole sequence anew."""
+    delta = _delta().eval()
+    states, plays = torch.rand(1, 3, 3), torch.randint(0, 4, (1, 3))
+    head = delta.sequence_tokens(states, plays)[:, :3]  # the context every sequence shares
+    tails = torch.randint(0, delta.vocab, (6, 9))
+    whole = torch.cat([head.expand(6, -1), tails], 1)
+    full, _ = delta.gpt(whole)
+    _, cache = delta.gpt(head)
+    cache = expand_cache(cache, 6)
+    assert [k.shape[:3] for k, _ in cache.shared[0]] == [(1, 2, 3)] and cache.own == 0
+    logits, cache = delta.gpt(tails[:, :2], cache)  # several new tokens at once (causal among them)
+    steps = [logits]
+    for t in range(2, 4):  # then one at a time
+        logits, cache = delta.gpt(tails[:, t:t + 1], cache)
+        steps.append(logits)
+    assert torch.allclose(torch.cat(steps, 1), full[:, 3:7], atol=1e-5)
+    keep = torch.tensor([5, 1, 1])  # pruning: the kept sequences' own keys are copied, the context stays shared
+    cache = reorder_cache(cache, keep)
+    assert cache.shared[0][0][0].shape[0] == 1 and cache.own == 4
+    cache = expand_cache(cache, 2)  # each kept sequence continued twice: its keys become a level of 3 groups
+    assert [k.shape[0] for k, _ in cache.shared[0]] == [1, 3] and cache.own == 0
+    child = keep.repeat_interleave(2)  # the 6 continuations' sequences
+    tail = torch.randint(0, delta.vocab, (6, 3))
+    cont = torch.cat([head.expand(6, -1), tails[child, :4], tail], 1)
+    ref, _ = delta.gpt(cont)
+    logits, cache = delta.gpt(tail[:, :2], cache)
+    assert torch.allclose(logits, ref[:, 7:9], atol=1e-5)
+    picked = reorder_cache(cache, torch.tensor([4, 0]))  # the per-beam level is merged into the copies
+    assert [k.shape[0] for k, _ in picked.shared[0]] == [1] and picked.own == 6
+    last, _ = delta.gpt(tail[[4, 0], 2:3], picked)
+    assert torch.allclose(last, ref[[4, 0], 9:10], atol=1e-5)
 
 
 def test_delta_overfits_a_tiny_sequence_set():

@@ -40,7 +40,7 @@ from torch import nn
 
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.modules.policy import CONTEXT_KEYS, PLAY_INDEX
-from torchrl_playbook.planning.delta import Delta, reorder_cache, root_copies
+from torchrl_playbook.planning.delta import Delta, expand_cache, reorder_cache, root_copies
 
 
 @dataclass
@@ -137,7 +137,7 @@ class BeamSearchPlanner(nn.Module):
             chosen = torch.multinomial(probs, k, replacement=False, generator=self.generator)  # [beams, k]
             parent = torch.arange(beams).repeat_interleave(k)
             play = chosen.reshape(-1)
-            cache = reorder_cache(cache, parent)
+            cache = expand_cache(cache, k)
             plays = torch.cat([plays[parent], play[:, None]], 1)
             states, best_along = states[parent], best_along[parent]
             if p == 0:

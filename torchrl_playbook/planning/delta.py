@@ -90,17 +90,21 @@ class _Block(nn.Module):
         self.dropout = dropout
 
     def forward(self, x: torch.Tensor, cache: Optional[tuple] = None) -> tuple[torch.Tensor, tuple]:
-        """``cache``: None, or this layer's preallocated (keys, values, past) of :class:`KVCache`, written in place."""
+        """``cache``: None, or this layer's (keys, values, past, shared) of :class:`KVCache`: the preallocated
+        per-sequence buffers (written in place), how many of their positions are filled, and the levels of keys
+        and values that groups of sequences share before them."""
         B, T, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).split(C, dim=2)
         shape = lambda t: t.view(B, T, self.heads, C // self.heads).transpose(1, 2)  # noqa: E731
         q, k, v = shape(q), shape(k), shape(v)
-        past = 0
+        past, shared = 0, ()
         if cache is not None:
-            keys, values, past = cache
+            keys, values, past, shared = cache
             keys[:, :, past:past + T], values[:, :, past:past + T] = k, v
             k, v = keys[:, :, :past + T], values[:, :, :past + T]
-        if past == 0:
+        if shared:
+            y = _attend_shared(q, k, v, shared, past)
+        elif past == 0:
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0)
         elif T == 1:  # one new query sees everything before it
             y = F.scaled_dot_product_attention(q, k, v)
@@ -111,12 +115,56 @@ class _Block(nn.Module):
         return x + self.mlp(self.ln2(x)), (k, v)
 
 
+def _attend_shared(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, shared: list, past: int) -> torch.Tensor:
+    """Attention of queries ``q`` [B, h, T, d] over the keys and values of ``shared`` levels, then over the
+    sequence's own ``k``, ``v`` [B, h, past + T, d] (causal among the new queries).
+
+    A level is (keys, values) [G, h, P, d] that sequence b reads as group b // (B // G)'s: one batched product per
+    group and head over all its sequences' queries, so a level's keys are read once per group rather than once
+    per sequence (a search's context, held by every beam; a beam's past, held by all its expansions)."""
+    B, h, T, d = q.shape
+    q = q * d ** -0.5
+    scores = []
+    for sk, _ in shared:
+        G, P = sk.shape[0], sk.shape[2]
+        qg = q.view(G, B // G, h, T, d).transpose(1, 2).reshape(G * h, B // G * T, d)
+        s = torch.bmm(qg, sk.reshape(G * h, P, d).transpose(1, 2))  # [G * h, B // G * T, P]
+        scores.append(s.view(G, h, B // G, T, P).transpose(1, 2).reshape(B, h, T, P))
+    own = q @ k.transpose(-1, -2)  # [B, h, T, past + T]
+    if T > 1:
+        mask = torch.ones(T, past + T, dtype=torch.bool, device=q.device).tril(past)
+        own = own.masked_fill(~mask, float("-inf"))
+    w = torch.softmax(torch.cat(scores + [own], -1), -1)
+    start = sum(sk.shape[2] for sk, _ in shared)
+    y = w[..., start:] @ v
+    start = 0
+    for sk, sv in shared:
+        G, P = sk.shape[0], sk.shape[2]
+        wg = w[..., start:start + P].reshape(G, B // G, h, T, P).transpose(1, 2).reshape(G * h, B // G * T, P)
+        y = y + torch.bmm(wg, sv.reshape(G * h, P, d)).view(G, h, B // G, T, d).transpose(1, 2).reshape(B, h, T, d)
+        start += P
+    return y
+
+
 class KVCache:
     """Keys and values of every layer, preallocated for the model's whole block and filled in place, so a sampled
-    token costs no copy of the past (concatenating per token made copies the largest cost of a planning call)."""
+    token costs no copy of the past (concatenating per token made copies the largest cost of a planning call).
 
-    def __init__(self, keys: list, values: list, length: int):
+    :meth:`expand` continues every sequence ``k`` times without copying it: the positions filled so far become a
+    shared level that the ``k`` continuations read together (a level of G groups is held by sequences
+    b // (B // G)), and each continuation writes only its own later positions. So a beam search's context and
+    current state are kept once for all beams, and a beam's past once for its expansions; :meth:`select` copies
+    what pruning keeps of the per-beam levels, and leaves a level of one group shared."""
+
+    def __init__(self, keys: list, values: list, length: int, shared: Optional[list] = None):
         self.keys, self.values, self.length = keys, values, length
+        self.shared = shared or [[] for _ in keys]
+        """per layer, the levels (keys, values) [G, heads, P, head_dim] before every sequence's own positions"""
+
+    @property
+    def own(self) -> int:
+        """positions filled in the per-sequence buffers (after the shared levels)"""
+        return self.length - sum(k.shape[2] for k, _ in self.shared[0])
 
     @classmethod
     def from_layers(cls, layers: list, block: int) -> "KVCache":
@@ -131,15 +179,41 @@ class KVCache:
         return cls(keys, values, layers[0][0].shape[2])
 
     def layer(self, i: int) -> tuple:
-        return self.keys[i], self.values[i], self.length
+        return self.keys[i], self.values[i], self.own, self.shared[i]
 
     def select(self, index: torch.Tensor) -> "KVCache":
-        """The cache of the sequences ``index`` (only the filled positions are copied)."""
-        def pick(buf):
-            out = buf.new_empty(len(index), *buf.shape[1:])
-            out[:, :, :self.length] = buf[index, :, :self.length]
-            return out
-        return KVCache([pick(k) for k in self.keys], [pick(v) for v in self.values], self.length)
+        """The cache of the sequences ``index``: a level of one group stays shared; the others and the sequences'
+        own filled positions are copied into new per-sequence buffers (only filled positions are copied)."""
+        B, own = len(self.keys[0]), self.own
+        keys, values, shared = [], [], []
+        for buf_k, buf_v, levels in zip(self.keys, self.values, self.shared):
+            kept = [lv for lv in levels if lv[0].shape[0] == 1]
+            parts = [(lk[index // (B // lk.shape[0])], lv[index // (B // lk.shape[0])])
+                     for lk, lv in levels if lk.shape[0] > 1] + [(buf_k[index, :, :own], buf_v[index, :, :own])]
+            filled = sum(pk.shape[2] for pk, _ in parts)
+            capacity = filled + buf_k.shape[2] - own
+            out_k = buf_k.new_empty(len(index), buf_k.shape[1], capacity, buf_k.shape[3])
+            out_v = torch.empty_like(out_k)
+            at = 0
+            for pk, pv in parts:
+                out_k[:, :, at:at + pk.shape[2]], out_v[:, :, at:at + pk.shape[2]] = pk, pv
+                at += pk.shape[2]
+            keys.append(out_k)
+            values.append(out_v)
+            shared.append(kept)
+        return KVCache(keys, values, self.length, shared)
+
+    def expand(self, k: int) -> "KVCache":
+        """``k`` continuations of every sequence (sequence b's at b * k, ..., b * k + k - 1) that share its filled
+        positions as a level and get empty buffers for the rest of the block."""
+        B, own = len(self.keys[0]), self.own
+        keys, values, shared = [], [], []
+        for buf_k, buf_v, levels in zip(self.keys, self.values, self.shared):
+            rest = lambda buf: buf.new_empty(B * k, buf.shape[1], buf.shape[2] - own, buf.shape[3])  # noqa: E731
+            keys.append(rest(buf_k))
+            values.append(rest(buf_v))
+            shared.append(levels + ([(buf_k[:, :, :own], buf_v[:, :, :own])] if own else []))
+        return KVCache(keys, values, self.length, shared)
 
     def __len__(self) -> int:
         return self.length
@@ -195,11 +269,19 @@ class GPT(nn.Module):
 
 def root_copies(logits: torch.Tensor, cache, roots: int):
     """A search's ``roots`` starting copies of one sequence's ``logits`` [1, V] and ``cache`` (beam searches start
-    from ``width`` of them, as the trajectory transformer's ``beam_plan``)."""
+    from ``width`` of them, as the trajectory transformer's ``beam_plan``); the copies share the cache's keys."""
     if roots == 1:
         return logits, cache
-    root = torch.zeros(roots, dtype=torch.long, device=logits.device)
-    return logits[root], reorder_cache(cache, root)
+    return logits[torch.zeros(roots, dtype=torch.long, device=logits.device)], expand_cache(cache, roots)
+
+
+def expand_cache(cache, k: int):
+    """The cache of ``k`` continuations of every sequence, sequence b's at b * k, ..., b * k + k - 1 (beam
+    expansion): a :class:`KVCache` shares the sequences' keys with their continuations (:meth:`KVCache.expand`);
+    any list of per-layer tensors indexed by sequence first is repeated."""
+    if isinstance(cache, KVCache):
+        return cache.expand(k)
+    return reorder_cache(cache, torch.arange(len(cache[0][0])).repeat_interleave(k))
 
 
 def reorder_cache(cache, index: torch.Tensor):

@@ -23,7 +23,8 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from torchrl_playbook.checks import FieldError, positive, run_checks
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, reorder_cache, root_copies
+from torchrl_playbook.planning.delta import (Delta, DeltaConfig, QuantileDiscretizer, expand_cache, reorder_cache,
+                                             root_copies)
 
 
 @dataclass
@@ -112,7 +113,7 @@ class TTBeamPlanner(nn.Module):
         best_along = torch.full((roots,), -float("inf"))
         for _ in range(cfg.horizon):
             parent = torch.arange(logits.shape[0]).repeat_interleave(cfg.expansion)
-            cache, logits = reorder_cache(cache, parent), logits[parent]
+            cache, logits = expand_cache(cache, cfg.expansion), logits[parent]
             a_tok, logits, cache = model.sample_tokens(logits, cache, pos, A, self.generator)
             s_tok, logits, cache = model.sample_tokens(logits, cache, pos + A, D, self.generator)
             pos += A + D
