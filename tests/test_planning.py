@@ -6,7 +6,8 @@ import torch
 
 from torchrl_playbook.checks import FieldError
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, QuantileDiscretizer, expand_cache, reorder_cache
+from torchrl_playbook.planning.delta import (Delta, DeltaConfig, QuantileDiscretizer, expand_cache, reorder_cache,
+                                             sample_categorical)
 
 
 def test_quantile_bins_hold_equal_counts_and_decode_inside_their_bin():
@@ -90,6 +91,14 @@ def test_an_expanded_cache_shares_keys_and_gives_the_logits_of_full_recomputatio
     assert [k.shape[0] for k, _ in picked.shared[0]] == [1] and picked.own == 6
     last, _ = delta.gpt(tail[[4, 0], 2:3], picked)
     assert torch.allclose(last, ref[[4, 0], 9:10], atol=1e-5)
+
+
+def test_categorical_sampling_follows_the_probabilities_and_never_draws_an_impossible_entry():
+    probs = torch.tensor([[0.0, 0.2, 0.0, 0.8], [0.5, 0.0, 0.5, 0.0], [0.0, 0.0, 0.0, 1.0]]).repeat(4000, 1)
+    draws = sample_categorical(probs, torch.Generator().manual_seed(0)).view(4000, 3)
+    counts = torch.stack([torch.bincount(draws[:, r], minlength=4) for r in range(3)]) / 4000
+    assert (counts[probs[:3] == 0] == 0).all()
+    assert torch.allclose(counts, probs[:3], atol=0.03)
 
 
 def test_delta_overfits_a_tiny_sequence_set():

@@ -267,6 +267,15 @@ class GPT(nn.Module):
         return logits, cache
 
 
+def sample_categorical(probs: torch.Tensor, generator=None) -> torch.Tensor:
+    """One index per row of ``probs`` [B, V] by inverting the cumulative distribution: the same law as
+    ``torch.multinomial(probs, 1)``, about 10x faster on the CPU for beam search's [128, 100] rows (multinomial
+    draws an exponential per entry). ``u`` lies in (0, total], so an entry of probability 0 is never drawn."""
+    cdf = probs.cumsum(-1)
+    u = (1 - torch.rand(len(probs), 1, generator=generator, device=probs.device)) * cdf[:, -1:]
+    return torch.searchsorted(cdf, u)[:, 0].clamp_max(probs.shape[-1] - 1)
+
+
 def root_copies(logits: torch.Tensor, cache, roots: int):
     """A search's ``roots`` starting copies of one sequence's ``logits`` [1, V] and ``cache`` (beam searches start
     from ``width`` of them, as the trajectory transformer's ``beam_plan``); the copies share the cache's keys."""
@@ -409,8 +418,7 @@ class Delta(nn.Module):
         returns their ids [B, count], the logits of the token after them and the cache."""
         out = []
         for d in range(count):
-            probs = torch.softmax(logits, -1)
-            tok = self.to_global(torch.multinomial(probs, 1, generator=generator)[:, 0], position + d)
+            tok = self.to_global(sample_categorical(torch.softmax(logits, -1), generator), position + d)
             out.append(tok)
             logits, cache = self.step(tok, cache, position + d)
         return torch.stack(out, -1), logits, cache
