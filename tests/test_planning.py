@@ -6,8 +6,8 @@ import torch
 
 from torchrl_playbook.checks import FieldError
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import (Delta, DeltaConfig, QuantileDiscretizer, expand_cache, reorder_cache,
-                                             sample_categorical)
+from torchrl_playbook.planning.delta import (Delta, DeltaConfig, KVCache, QuantileDiscretizer, expand_cache,
+                                             reorder_cache, sample_categorical)
 
 
 def test_quantile_bins_hold_equal_counts_and_decode_inside_their_bin():
@@ -93,12 +93,34 @@ def test_an_expanded_cache_shares_keys_and_gives_the_logits_of_full_recomputatio
     assert torch.allclose(last, ref[[4, 0], 9:10], atol=1e-5)
 
 
+def test_beam_search_plans_the_same_with_a_shared_cache_as_with_a_copy_per_beam():
+    """The shared levels change what is stored, not what the search computes: with the same draws, the plan and
+    its imagined states equal those of a cache in which every beam holds its own copy."""
+    delta = _delta(transitions=5).eval()
+    q = lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 4)  # noqa: E731
+    planner = BeamSearchPlanner(delta, q, BeamConfig(width=6, expansion=2, horizon=2, context=2))
+    now, goal, context = torch.rand(3), torch.rand(3), (torch.rand(2, 3), torch.tensor([1, 3]))
+    torch.manual_seed(3)
+    shared = planner.plan(now, goal, context)
+    expand = KVCache.expand
+    KVCache.expand = lambda self, k: self.select(torch.arange(len(self.keys[0])).repeat_interleave(k))
+    try:
+        torch.manual_seed(3)
+        copied = planner.plan(now, goal, context)
+    finally:
+        KVCache.expand = expand
+    assert shared[0] == copied[0] and torch.equal(shared[1], copied[1])
+    assert torch.allclose(shared[2], copied[2])
+
+
 def test_categorical_sampling_follows_the_probabilities_and_never_draws_an_impossible_entry():
     probs = torch.tensor([[0.0, 0.2, 0.0, 0.8], [0.5, 0.0, 0.5, 0.0], [0.0, 0.0, 0.0, 1.0]]).repeat(4000, 1)
     draws = sample_categorical(probs, torch.Generator().manual_seed(0)).view(4000, 3)
     counts = torch.stack([torch.bincount(draws[:, r], minlength=4) for r in range(3)]) / 4000
     assert (counts[probs[:3] == 0] == 0).all()
     assert torch.allclose(counts, probs[:3], atol=0.03)
+    with pytest.raises(ValueError, match="sums to 0"):
+        sample_categorical(torch.softmax(torch.full((2, 3), -float("inf")), -1))
 
 
 def test_delta_overfits_a_tiny_sequence_set():

@@ -121,7 +121,8 @@ def _attend_shared(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, shared: li
 
     A level is (keys, values) [G, h, P, d] that sequence b reads as group b // (B // G)'s: one batched product per
     group and head over all its sequences' queries, so a level's keys are read once per group rather than once
-    per sequence (a search's context, held by every beam; a beam's past, held by all its expansions)."""
+    per sequence (a search's context, held by every beam; a beam's past, held by all its expansions). Sampling
+    only (no dropout): training runs without a cache."""
     B, h, T, d = q.shape
     q = q * d ** -0.5
     scores = []
@@ -270,10 +271,15 @@ class GPT(nn.Module):
 def sample_categorical(probs: torch.Tensor, generator=None) -> torch.Tensor:
     """One index per row of ``probs`` [B, V] by inverting the cumulative distribution: the same law as
     ``torch.multinomial(probs, 1)``, about 10x faster on the CPU for beam search's [128, 100] rows (multinomial
-    draws an exponential per entry). ``u`` lies in (0, total], so an entry of probability 0 is never drawn."""
+    draws an exponential per entry). ``u`` lies in (0, total], so an entry of probability 0 is never drawn (and,
+    should a parallel cumsum not be monotone, such a draw falls back to the likeliest entry)."""
     cdf = probs.cumsum(-1)
-    u = (1 - torch.rand(len(probs), 1, generator=generator, device=probs.device)) * cdf[:, -1:]
-    return torch.searchsorted(cdf, u)[:, 0].clamp_max(probs.shape[-1] - 1)
+    total = cdf[:, -1:]
+    if not bool(((total > 0) & torch.isfinite(total)).all()):
+        raise ValueError("sample_categorical: a row of probabilities sums to 0 or is not finite")
+    u = (1 - torch.rand(len(probs), 1, generator=generator, device=probs.device)) * total
+    idx = torch.searchsorted(cdf, u)[:, 0].clamp_max(probs.shape[-1] - 1)
+    return torch.where(probs.gather(1, idx[:, None])[:, 0] > 0, idx, probs.argmax(-1))
 
 
 def root_copies(logits: torch.Tensor, cache, roots: int):
