@@ -53,6 +53,23 @@ def _median_s(fn, repeats: int) -> float:
     return sorted(times)[len(times) // 2]
 
 
+def _paired_median_s(fn, repeats: int) -> tuple[float, float]:
+    """Median seconds of ``fn`` with the shared cache and with a copy per beam, the two timed in turn (so a busy
+    neighbour slows both alike)."""
+    def copied():
+        with copied_cache():
+            fn()
+    fn()
+    copied()
+    shared, own = [], []
+    for _ in range(repeats):
+        for f, out in ((fn, shared), (copied, own)):
+            t = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t)
+    return sorted(shared)[len(shared) // 2], sorted(own)[len(own) // 2]
+
+
 @contextmanager
 def copied_cache():
     """Beam searches in which every beam and expansion holds its own copy of the keys and values before it (the
@@ -111,11 +128,12 @@ def main(argv=None) -> None:
         # the planner's defaults as an episode calls it, after 2 earlier transitions; the cache's sharing
         planner = BeamSearchPlanner(delta, q, BeamConfig())
         context = (torch.randn(planner.context, S), torch.randint(0, N, (planner.context,)))
-        what = f"beam search call (64 beams, {planner.cfg.horizon} plays after {planner.context} transitions"
-        rows.append((label, what + ")", _median_s(lambda: planner.plan(s0, g0, context), cfg.repeats)))
-        with copied_cache():
-            rows.append((label, what + ", cache copied per beam)",
-                         _median_s(lambda: planner.plan(s0, g0, context), cfg.repeats)))
+        for roots in (None, 1):
+            planner = BeamSearchPlanner(delta, q, BeamConfig(roots=roots))
+            what = (f"beam search call (64 beams, {planner.cfg.horizon} plays after {planner.context} transitions"
+                    + (", one root" if roots else ""))
+            shared, copied = _paired_median_s(lambda: planner.plan(s0, g0, context), cfg.repeats)
+            rows += [(label, what + ")", shared), (label, what + ", cache copied per beam)", copied)]
         mcts = MCTSPlanner([PlanningSet(delta, q)], MCTSConfig())
         rows.append((label, "MCTS call (16 searches, depth 3)", _median_s(lambda: mcts.plan(s0, g0), cfg.repeats)))
 
@@ -157,9 +175,10 @@ def main(argv=None) -> None:
         rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps"
                      f"{', one root' if roots else ''})", _median_s(lambda: tt_planner.plan(s0, g0), cfg.repeats)))
     tt_default = TTBeamPlanner(tt, lambda s, g: -(s[:, 0] - g[:, 0]).abs(), TTPlanConfig())
-    with copied_cache():
-        rows.append(("TT+IQL (2 layers, 64)", f"beam search call ({tt_cfg.width} beams, {tt_cfg.horizon} steps, "
-                     "cache copied per beam)", _median_s(lambda: tt_default.plan(s0, g0), cfg.repeats)))
+    shared, copied = _paired_median_s(lambda: tt_default.plan(s0, g0), cfg.repeats)
+    what = f"beam search call ({tt_default.cfg.width} beams, {tt_default.cfg.horizon} steps"
+    rows += [("TT+IQL (2 layers, 64)", what + ", timed in turn with the next)", shared),
+             ("TT+IQL (2 layers, 64)", what + ", cache copied per beam)", copied)]
     print(f"threads: {torch.get_num_threads()}\n")
     print("| Delta | what | seconds |\n|---|---|---|")
     for label, what, s in rows:

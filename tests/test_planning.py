@@ -57,10 +57,11 @@ def test_kv_cache_gives_the_logits_of_full_recomputation():
     assert torch.isinf(play_logits[:, 4:]).all() and torch.isfinite(play_logits[:, :4]).all()  # 4 plays of 8 ids
 
 
-def test_an_expanded_cache_shares_keys_and_gives_the_logits_of_full_recomputation():
+def test_an_expanded_cache_shares_keys_and_gives_the_logits_of_full_recomputation(monkeypatch):
     """Beam search's sequences continue one context, and a beam's expansions continue the beam: ``expand`` keeps
     what they share once (a level), ``select`` copies what pruning keeps; every token sees the logits of running
     its whole sequence anew."""
+    monkeypatch.setattr(KVCache, "share_from", 1)  # share at these few sequences too
     delta = _delta().eval()
     states, plays = torch.rand(1, 3, 3), torch.randint(0, 4, (1, 3))
     head = delta.sequence_tokens(states, plays)[:, :3]  # the context every sequence shares
@@ -91,11 +92,15 @@ def test_an_expanded_cache_shares_keys_and_gives_the_logits_of_full_recomputatio
     assert [k.shape[0] for k, _ in picked.shared[0]] == [1] and picked.own == 6
     last, _ = delta.gpt(tail[[4, 0], 2:3], picked)
     assert torch.allclose(last, ref[[4, 0], 9:10], atol=1e-5)
+    monkeypatch.setattr(KVCache, "share_from", 32)  # below it, continuations get copies
+    few = expand_cache(picked, 2)
+    assert [k.shape[0] for k, _ in few.shared[0]] == [1] and few.own == 7 and len(few.keys[0]) == 4
 
 
-def test_beam_search_plans_the_same_with_a_shared_cache_as_with_a_copy_per_beam():
+def test_beam_search_plans_the_same_with_a_shared_cache_as_with_a_copy_per_beam(monkeypatch):
     """The shared levels change what is stored, not what the search computes: with the same draws, the plan and
     its imagined states equal those of a cache in which every beam holds its own copy."""
+    monkeypatch.setattr(KVCache, "share_from", 1)
     delta = _delta(transitions=5).eval()
     q = lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 4)  # noqa: E731
     planner = BeamSearchPlanner(delta, q, BeamConfig(width=6, expansion=2, horizon=2, context=2))

@@ -157,6 +157,10 @@ class KVCache:
     current state are kept once for all beams, and a beam's past once for its expansions; :meth:`select` copies
     what pruning keeps of the per-beam levels, and leaves a level of one group shared."""
 
+    share_from = 32
+    """the fewest continuations :meth:`expand` shares keys for; fewer get copies (below about 32 sequences the
+    per-group products cost more than the copies they save: ``benchmarks/planning_speed.py``)"""
+
     def __init__(self, keys: list, values: list, length: int, shared: Optional[list] = None):
         self.keys, self.values, self.length = keys, values, length
         self.shared = shared or [[] for _ in keys]
@@ -206,8 +210,11 @@ class KVCache:
 
     def expand(self, k: int) -> "KVCache":
         """``k`` continuations of every sequence (sequence b's at b * k, ..., b * k + k - 1) that share its filled
-        positions as a level and get empty buffers for the rest of the block."""
+        positions as a level and get empty buffers for the rest of the block (copies of it, below
+        :attr:`share_from` continuations)."""
         B, own = len(self.keys[0]), self.own
+        if B * k < self.share_from:
+            return self.select(torch.arange(B, device=self.keys[0].device).repeat_interleave(k))
         keys, values, shared = [], [], []
         for buf_k, buf_v, levels in zip(self.keys, self.values, self.shared):
             rest = lambda buf: buf.new_empty(B * k, buf.shape[1], buf.shape[2] - own, buf.shape[3])  # noqa: E731
