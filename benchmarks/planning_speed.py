@@ -11,6 +11,7 @@ not depend on the weights. Prints one table; ratios are measured in the same run
 """
 from __future__ import annotations
 
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -73,13 +74,13 @@ def _paired_median_s(fn, repeats: int) -> tuple[float, float]:
 @contextmanager
 def copied_cache():
     """Beam searches in which every beam and expansion holds its own copy of the keys and values before it (the
-    cache before ``KVCache.expand`` shared them), for the comparison."""
-    expand = KVCache.expand
-    KVCache.expand = lambda self, k: self.select(torch.arange(len(self.keys[0])).repeat_interleave(k))
+    cache before ``KVCache.expand`` shared them), for the comparison: no expansion reaches ``share_from``."""
+    share_from = KVCache.share_from
+    KVCache.share_from = sys.maxsize
     try:
         yield
     finally:
-        KVCache.expand = expand
+        KVCache.share_from = share_from
 
 
 def main(argv=None) -> None:
@@ -126,8 +127,7 @@ def main(argv=None) -> None:
             rows.append((label, f"beam search call ({width} beams, {horizon} plays{', one root' if roots else ''})",
                          _median_s(lambda: planner.plan(s0, g0), cfg.repeats)))
         # the planner's defaults as an episode calls it, after 2 earlier transitions; the cache's sharing
-        planner = BeamSearchPlanner(delta, q, BeamConfig())
-        context = (torch.randn(planner.context, S), torch.randint(0, N, (planner.context,)))
+        context = (torch.randn(BeamConfig().context, S), torch.randint(0, N, (BeamConfig().context,)))
         for roots in (None, 1):
             planner = BeamSearchPlanner(delta, q, BeamConfig(roots=roots))
             what = (f"beam search call (64 beams, {planner.cfg.horizon} plays after {planner.context} transitions"

@@ -107,13 +107,9 @@ def test_beam_search_plans_the_same_with_a_shared_cache_as_with_a_copy_per_beam(
     now, goal, context = torch.rand(3), torch.rand(3), (torch.rand(2, 3), torch.tensor([1, 3]))
     torch.manual_seed(3)
     shared = planner.plan(now, goal, context)
-    expand = KVCache.expand
-    KVCache.expand = lambda self, k: self.select(torch.arange(len(self.keys[0])).repeat_interleave(k))
-    try:
-        torch.manual_seed(3)
-        copied = planner.plan(now, goal, context)
-    finally:
-        KVCache.expand = expand
+    monkeypatch.setattr(KVCache, "share_from", 10 ** 9)  # every expansion copies
+    torch.manual_seed(3)
+    copied = planner.plan(now, goal, context)
     assert shared[0] == copied[0] and torch.equal(shared[1], copied[1])
     assert torch.allclose(shared[2], copied[2])
 
