@@ -4,7 +4,7 @@ shared levels (the context for all beams, a beam's past for its expansions) agai
 
     python benchmarks/planning_speed.py --threads 1
     python benchmarks/planning_speed.py --obs-dim 53 --plays 32 --repeats 3
-    python benchmarks/planning_speed.py --threads 1 --profile     # where one beam-search call goes
+    python benchmarks/planning_speed.py --threads 1 --profile     # where one beam-search call goes; a token draw
 
 Untrained models of PlayTable-v1's sizes (53-D states, 32 plays, 7-D actions for TT+IQL): the cost of a call does
 not depend on the weights. Prints one table; ratios are measured in the same run.
@@ -22,7 +22,7 @@ import torch
 from torchrl_playbook.config import cli
 from torchrl_playbook.modules import Playbook, PlaybookConfig
 from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
-from torchrl_playbook.planning.delta import Delta, DeltaConfig, KVCache, LatentCodec
+from torchrl_playbook.planning.delta import Delta, DeltaConfig, KVCache, LatentCodec, sample_categorical
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
 from torchrl_playbook.planning.trajectory import TrajectoryModel, TTBeamPlanner, TTPlanConfig
 
@@ -99,6 +99,12 @@ def main(argv=None) -> None:
         with profile() as prof:
             planner.plan(s0, g0, context)
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=10))
+        probs = torch.softmax(torch.randn(128, 100), -1)  # one state token's draw for 128 sequences
+        draws = {"torch.multinomial": lambda: torch.multinomial(probs, 1),
+                 "sample_categorical": lambda: sample_categorical(probs)}
+        for name, fn in draws.items():
+            ms = _median_s(lambda: [fn() for _ in range(100)], cfg.repeats) * 10
+            print(f"token draw [128, 100], {name}: {ms:.3f} ms")
         return
     rows = []
     pb = Playbook(PlaybookConfig(obs_dim=S, action_dim=7, num_plays=N, state_latent_dim=cfg.latent_dim)).eval()

@@ -277,16 +277,18 @@ class GPT(nn.Module):
 
 def sample_categorical(probs: torch.Tensor, generator=None) -> torch.Tensor:
     """One index per row of ``probs`` [B, V] by inverting the cumulative distribution: the same law as
-    ``torch.multinomial(probs, 1)``, about 10x faster on the CPU for beam search's [128, 100] rows (multinomial
-    draws an exponential per entry). ``u`` lies in (0, total], so an entry of probability 0 is never drawn (and,
-    should a parallel cumsum not be monotone, such a draw falls back to the likeliest entry)."""
+    ``torch.multinomial(probs, 1)``, about 4x faster on the CPU for beam search's [128, 100] rows (multinomial
+    draws an exponential per entry). ``u`` lies in (0, total], so an entry of probability 0 is never drawn (on a
+    GPU, whose parallel cumsum need not be monotone, such a draw falls back to the likeliest entry)."""
     cdf = probs.cumsum(-1)
     total = cdf[:, -1:]
-    if not bool(((total > 0) & torch.isfinite(total)).all()):
+    if not bool(total.min() > 0):  # False for a NaN too
         raise ValueError("sample_categorical: a row of probabilities sums to 0 or is not finite")
     u = (1 - torch.rand(len(probs), 1, generator=generator, device=probs.device)) * total
     idx = torch.searchsorted(cdf, u)[:, 0].clamp_max(probs.shape[-1] - 1)
-    return torch.where(probs.gather(1, idx[:, None])[:, 0] > 0, idx, probs.argmax(-1))
+    if probs.is_cuda:
+        idx = torch.where(probs.gather(1, idx[:, None])[:, 0] > 0, idx, probs.argmax(-1))
+    return idx
 
 
 def root_copies(logits: torch.Tensor, cache, roots: int):
