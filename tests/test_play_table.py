@@ -1,4 +1,5 @@
 """PlayTable-v1, its play expert, play data and the sub-task chain scenarios, on ManiSkill's CPU simulator."""
+import dataclasses
 import json
 from pathlib import Path
 
@@ -229,6 +230,49 @@ def test_a_killed_scenario_evaluation_resumes_exactly(tmp_path):
     assert not torch.equal(seeded(tmp_path / "s3.json", evaluation_seed(0, "mcts", 1)), first)
 
 
+def test_a_scenario_evaluation_extends_to_more_scenarios_and_cuts_to_fewer(tmp_path):
+    """An evaluation of the first 2 scenarios asked for 3 runs only the third, which draws what a 3-scenario
+    evaluation draws there; asked for 1 it gives the first's summary; a file of other scenarios is refused."""
+    from torchrl_playbook.io import read_json
+    from torchrl_playbook.planning import evaluate_scenarios, make_scenarios
+    from torchrl_playbook.planning.scenarios import evaluation_seed
+
+    three = make_scenarios(1, 3, progress=False)
+    two, one = (dataclasses.replace(three, scenarios=three.scenarios[:n]) for n in (2, 1))
+
+    class Random(TensorDictModuleBase):
+        in_keys, out_keys = ["observation"], ["action"]
+
+        def __init__(self):
+            super().__init__()
+            self.actions = []
+
+        def forward(self, td):
+            td["action"] = torch.rand(1, 7) * 2 - 1
+            self.actions.append(td["action"].clone())
+            return td
+
+    def evaluate(scenarios, out, seed=evaluation_seed(0, "beam", 1)):
+        policy = Random()
+        summary = evaluate_scenarios(lambda env: policy, scenarios, budget_per_subtask=4, out=out, progress=False,
+                                     name="beam", seed=seed)
+        return summary, policy.actions
+
+    whole, whole_actions = evaluate(three, tmp_path / "whole.json")
+    out = tmp_path / "grown.json"
+    first, _ = evaluate(two, out)
+    assert first["scenarios"] == 2
+    grown, actions = evaluate(three, out)
+    assert grown == whole and len(actions) == 4 and all(torch.equal(a, b) for a, b in zip(actions, whole_actions[8:]))
+    assert read_json(out)["scenarios"] == 3
+    cut, actions = evaluate(one, out)
+    assert actions == [] and cut["results"] == whole["results"][:1] and cut["scenarios"] == 1
+    assert read_json(out)["scenarios"] == 3  # cutting reads, never rewrites
+    other = dataclasses.replace(three, scenarios=three.scenarios[1:])
+    with pytest.raises(ValueError, match="grown.json: an evaluation of other scenarios"):
+        evaluate(other, out)
+
+
 @pytest.mark.slow
 def test_plan_recipe_smoke_and_resume(tmp_path):
     """recipes/maniskill_plan.py end to end on the shipped play data (smoke sizes), then resumed unchanged."""
@@ -438,7 +482,8 @@ def test_plan_recipe_force_removes_only_what_a_change_makes_stale(tmp_path):
 
     every = ["delta", "gcbc", "playbook", "psi"]
     assert left(["scenarios.chains"]) == (every, sorted([*SELECTOR_INPUTS, "mcts"]))  # kept per chain length
-    assert left(["scenarios.scenarios"]) == (every, [])
+    assert left(["scenarios.scenarios"]) == (every, sorted([*SELECTOR_INPUTS, "mcts"]))  # extended or cut
+    assert left(["scenarios.budget_per_subtask"]) == (every, [])
     assert left(["playbook.steps"]) == ([], [])
     assert left(["psi.steps"]) == (["delta", "gcbc", "playbook"], ["gcbc", "gcbc_sample"])
     assert left(["delta.steps"]) == (["gcbc", "playbook", "psi"],

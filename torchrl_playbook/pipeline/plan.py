@@ -157,8 +157,9 @@ SELECTOR_INPUTS = dict(psi_greedy={"psi"}, psi_policy={"psi"}, psi_bcq={"psi", "
                        gcbc_sample={"gcbc"}, beam={"psi", "delta", "beam"}, mcts={"psi", "delta", "mcts"})
 """the config heads each selector's evaluation (``eval/{selector}_k*.json``) depends on, besides the playbook"""
 
-KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir")
-"""config fields whose change alone stales no evaluation (each is kept per chain length)"""
+KEEPS_EVALUATIONS = ("scenarios.chains", "scenarios.cache_dir", "scenarios.scenarios")
+"""config fields whose change alone stales no evaluation (each is kept per chain length, and an evaluation of the
+first n scenarios is extended or cut to another number: :func:`~torchrl_playbook.planning.evaluate_scenarios`)"""
 
 
 def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
@@ -166,8 +167,8 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
     stale; a Psi, GCBC or Delta field that checkpoint and the evaluations of the selectors that read it
     (:data:`SELECTOR_INPUTS`; beam search and MCTS read GCBC too where they are guided by it); a selector's own
     settings (``beam.*``, ``mcts.*``, ``bcq_threshold``) its evaluations only; any other field (the scenarios'
-    number or budget, ``replan_every``) every evaluation. The chain lengths and the scenarios' folder alone stale
-    nothing: an evaluation is kept per chain length. ``old``, ``new``: the recorded and the new config, flattened."""
+    budget, ``replan_every``) every evaluation. The chain lengths, the scenarios' folder and their number alone
+    stale nothing: an evaluation is kept per chain length, and extended or cut to the number asked for. ``old``, ``new``: the recorded and the new config, flattened."""
     changed = [f for f in changed if f not in KEEPS_EVALUATIONS]
     if not changed:
         return []

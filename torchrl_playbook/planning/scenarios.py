@@ -195,46 +195,63 @@ def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
     return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
 
 
-def evaluation_seed(seed: int, name: str, k: int) -> int:
+def evaluation_seed(seed: int, name: str, k: int, scenario: Optional[int] = None) -> int:
     """The generator seed of selector ``name``'s evaluation on chains of ``k`` in a run of training seed ``seed``
-    (stable across processes, unlike ``hash``)."""
-    return zlib.crc32(f"{seed}/{name}/{k}".encode())
+    (stable across processes, unlike ``hash``); with ``scenario`` (a scenario's seed), the seed of that scenario's
+    episode within the evaluation."""
+    key = f"{seed}/{name}/{k}" + ("" if scenario is None else f"/{scenario}")
+    return zlib.crc32(key.encode())
 
 
 def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
                        out: Optional[Path] = None, obs_pad_to: Optional[int] = None, progress: bool = True,
                        name: str = "", seed: Optional[int] = None) -> dict:
     """Run ``make_policy(env)`` on every scenario (one episode each); the summary (:func:`chain_metrics` plus every
-    scenario's outcome) is cached as ``out`` (JSON) and read back from there when it exists.
+    scenario's outcome) is cached as ``out`` (JSON).
 
-    With ``out``, each finished scenario is also kept in ``OUT.partial.pt`` with every RNG's state after it (a
-    planner samples from Delta), so a killed evaluation started again skips the scenarios it finished and goes on
-    exactly as it would have: each scenario runs in a freshly built scene. A partial file of other scenarios or
-    another budget is an error naming it. ``seed`` (:func:`evaluation_seed`) seeds torch's generator before the
-    first scenario, so a sampling selector's draws do not depend on what ran before it in the process."""
-    if out is not None and Path(out).exists():
-        return read_json(out, "delete it to evaluate again")
-    partial = None if out is None else Path(str(out) + ".partial.pt")
+    An ``out`` of the same scenarios is read back; one of more scenarios gives the summary of the first ones asked
+    for; one of fewer (the first of those asked for) is extended with the rest. Any other ``out`` (other scenarios,
+    another budget) is an error naming it. With ``out``, each finished scenario is also kept in ``OUT.partial.pt``
+    with every RNG's state after it, so a killed evaluation started again skips the scenarios it finished; each
+    scenario runs in a freshly built scene. With ``seed`` (:func:`evaluation_seed`), torch's generator is seeded
+    before every scenario from ``seed`` and the scenario's own seed, so a sampling selector's draws on a scenario
+    depend neither on what ran before it in the process nor on how many scenarios come before it: a resumed or
+    extended evaluation draws what an uninterrupted one would. Without it the draws go on from the generator's
+    state (restored from the partial file on a resume)."""
     seeds = [s.seed for s in scenarios.scenarios]
     results = []
+    if out is not None and Path(out).exists():
+        saved = read_json(out, "delete it to evaluate again")
+        done = [r["seed"] for r in saved["results"]]
+        n = min(len(done), len(seeds))
+        if saved.get("k") != scenarios.k or saved.get("budget_per_subtask") != budget_per_subtask or \
+                done[:n] != seeds[:n]:
+            raise ValueError(f"{out}: an evaluation of other scenarios or another budget; delete it to evaluate "
+                             "these")
+        results = saved["results"][:n]
+        if n < len(seeds):
+            logger.info("%s: extending %d to %d scenarios", out, n, len(seeds))
+    partial = None if out is None else Path(str(out) + ".partial.pt")
     if partial is not None and partial.exists():
         saved = torch.load(partial, weights_only=True)
         if saved["k"] != scenarios.k or saved["budget_per_subtask"] != budget_per_subtask or \
                 saved["seeds"] != seeds[: len(saved["seeds"])]:
             raise ValueError(f"{partial}: a partial evaluation of other scenarios or another budget; delete it to "
                              "evaluate from the first scenario")
-        results = saved["results"]
-        set_rng_state(saved["rng"])
-        logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
-    elif seed is not None:
-        torch.manual_seed(seed)
-    if len(results) < len(seeds):
+        if len(saved["results"]) > len(results):
+            results = saved["results"]
+            set_rng_state(saved["rng"])
+            logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
+    ran = len(results) < len(seeds)
+    if ran:
         env = scenario_env(obs_pad_to)
         try:
             policy = make_policy(env)
             bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", initial=len(results), unit="scenario",
                            enabled=progress)
             for s in scenarios.scenarios[len(results):]:
+                if seed is not None:
+                    torch.manual_seed(evaluation_seed(seed, name, scenarios.k, s.seed))
                 results.append(run_scenario(policy, env, s, budget_per_subtask))
                 bar.update(1)
                 if partial is not None:
@@ -245,7 +262,7 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
             env.close()
     summary = dict(chain_metrics(results, scenarios.k), k=scenarios.k, budget_per_subtask=budget_per_subtask,
                    results=results)
-    if out is not None:
+    if out is not None and ran:
         write_json(summary, out)
         partial.unlink(missing_ok=True)
     return summary
