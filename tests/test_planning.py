@@ -145,6 +145,29 @@ def test_delta_overfits_a_tiny_sequence_set():
     assert torch.equal(delta.to_global(logits.argmax(-1), 4), tok[:, 4])
 
 
+def test_delta_loss_counts_only_the_real_tokens_of_padded_sequences():
+    """All tokens real: the plain loss. Padding: its values change nothing, and the loss is the mean over exactly
+    the real tokens (here: the first sequence whole, the second's first state and play, and its next state)."""
+    delta = _delta(transitions=3).eval()
+    states, plays = torch.rand(2, 3, 3), torch.randint(0, 4, (2, 3))
+    ones = torch.ones(2, 3, dtype=torch.bool)
+    assert torch.allclose(delta.loss(states, plays, ones, ones), delta.loss(states, plays))
+    state_real = torch.tensor([[True] * 3, [True, True, False]])
+    play_real = torch.tensor([[True] * 3, [True, False, False]])
+    masked = delta.loss(states, plays, state_real, play_real)
+    other_states, other_plays = states.clone(), plays.clone()
+    other_states[1, 2], other_plays[1, 1:] = torch.rand(3), (plays[1, 1:] + 1) % 4
+    assert torch.equal(delta.loss(other_states, other_plays, state_real, play_real), masked)
+    tok = delta.sequence_tokens(states, plays)
+    logits, _ = delta.gpt(tok[:, :-1], keep_cache=False)
+    logp = torch.log_softmax(delta._masked(logits, 1), -1)
+    pos = torch.arange(1, tok.shape[1]) % delta.stride
+    nll = -logp.gather(-1, (tok[:, 1:] - delta.offset[pos]).unsqueeze(-1)).squeeze(-1)  # [2, 11]
+    # sequence 1's real targets: state 0's last two tokens, play 0, state 1's three tokens
+    expected = (nll[0].sum() + nll[1, :6].sum()) / (11 + 6)
+    assert torch.allclose(masked, expected)
+
+
 class _ToyDelta:
     """A deterministic stand-in with Delta's sampling interface: a 1-D state on a grid of 16 cells, and play p
     moves it by MOVES[p] cells (every sequence of plays can be enumerated)."""

@@ -170,6 +170,31 @@ def test_conversion_one_play_per_window(tmp_path, stride, episodes, steps, last)
             sp.sequence_buffer(length=2, batch_size=1)
 
 
+def test_padded_sequences_hold_whole_short_episodes_and_their_last_state(tmp_path):
+    """Episodes of 2 and 3 windows (9 and 12 steps) in sequences of 3: the short one comes whole, the state it
+    ended in after its last window, then padding; the long one as a strict slice would."""
+    from torchrl_playbook.data import load_demonstrations
+    from torchrl_playbook.data.state_play import convert, padded_sequences
+    from test_data import _episode, _write
+
+    path = _write(tmp_path / "d.h5", [_episode(T, obs_dim=D, act_dim=A, seed=i) for i, T in enumerate([9, 12])])
+    sp = convert(_playbook().eval(), load_demonstrations(path, min_length=H), scratch_dir=tmp_path / "sp")
+    data = sp.storage[: sp.num_windows]
+    assert data["episode"].tolist() == [0, 0, 1, 1, 1]
+    batch = sp.sequence_buffer(length=3, batch_size=64, pad=True).sample()
+    assert batch.shape == (64, 3)
+    states, plays, state_real, play_real = padded_sequences(batch)
+    short = batch["episode"][:, 0] == 0
+    assert 0 < short.sum() < 64  # both episodes sampled
+    assert play_real[short].tolist() == [[True, True, False]] * int(short.sum())
+    assert state_real[short].tolist() == [[True, True, True]] * int(short.sum())
+    assert torch.equal(states[short][:, :2], data["observation"][:2].expand(int(short.sum()), 2, D))
+    assert torch.equal(states[short][:, 2], data["next", "observation"][1].expand(int(short.sum()), D))
+    assert torch.equal(plays[short][:, :2], data["play_index"][:2].expand(int(short.sum()), 2))
+    assert state_real[~short].all() and play_real[~short].all()
+    assert torch.equal(states[~short], data["observation"][2:].expand(int((~short).sum()), 3, D))
+
+
 @pytest.mark.parametrize("stride", [0, H + 1])
 def test_conversion_rejects_stride_outside_window(tmp_path, stride):
     from torchrl_playbook.data import load_demonstrations

@@ -306,6 +306,9 @@ class DeltaTrainConfig:
     """sequences per batch"""
     lr: float = 6e-4
     """AdamW learning rate"""
+    pad_short: bool = False
+    """Delta: also train on episodes shorter than a sequence, whole, with the state each ended in, right-padded and
+    the padding masked out of the loss (by default only episodes of ``transitions`` windows or more are sampled)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -326,6 +329,8 @@ class TTTrainConfig(DeltaTrainConfig):
 
     def check(self) -> None:
         super().check()
+        if self.pad_short:
+            raise FieldError(self, "pad_short", "TT+IQL pads episode ends itself (demonstration windows): Delta only")
         if self.model.tokens != "state":
             raise FieldError(self, "tokens", "TT+IQL tokenizes states and actions themselves: must be 'state'")
         if self.plan.horizon + 1 > self.model.transitions:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
 
 from torchrl_playbook.data.buffer import Demonstrations, scratch_folder
@@ -45,13 +45,20 @@ class StatePlayData:
         rb.extend(data)
         return rb
 
-    def sequence_buffer(self, length: int, batch_size: int) -> TensorDictReplayBuffer:
-        """Sequences of ``length`` consecutive plays inside one episode (for trajectory models and planners)."""
+    def sequence_buffer(self, length: int, batch_size: int, pad: bool = False) -> TensorDictReplayBuffer:
+        """Sequences of ``length`` consecutive plays inside one episode (for trajectory models and planners).
+
+        By default only episodes of at least ``length`` windows are sampled, and a batch is flat ([batch_size *
+        length]). With ``pad``, every episode is: a shorter one comes whole, right-padded with copies of its last
+        window, and the batch is [batch_size, length] with ``("collector", "mask")`` marking the real windows
+        (TorchRL's ``SliceSampler(strict_length=False, output_layout="batch_time")``; :func:`padded_sequences`).
+        """
         if self.stride not in (None, self.horizon):
             # with overlapping windows, neighbouring entries are not one play after the other
             raise ValueError(f"sequence_buffer needs non-overlapping windows; this data was converted with "
                              f"stride={self.stride} < horizon={self.horizon}")
-        sampler = SliceSampler(slice_len=length, traj_key="episode", strict_length=True, cache_values=True)
+        sampler = SliceSampler(slice_len=length, traj_key="episode", strict_length=not pad, cache_values=True,
+                               output_layout="batch_time" if pad else "flat")
         return TensorDictReplayBuffer(storage=self.storage, sampler=sampler, batch_size=batch_size * length)
 
     def play_histogram(self, task: Optional[int] = None) -> torch.Tensor:
@@ -59,6 +66,26 @@ class StatePlayData:
         data = self.storage[: self.num_windows]
         idx = data["play_index"] if task is None else data["play_index"][data["task"] == task]
         return torch.bincount(idx, minlength=self.num_plays)
+
+
+def padded_sequences(batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A padded batch of :meth:`StatePlayData.sequence_buffer` ([B, L]) as a trajectory model's training sequence:
+    ``(states [B, L, D], plays [B, L], state_real [B, L], play_real [B, L])``.
+
+    In a sequence of n < L real windows (a whole short episode), position n holds the state the episode ended in
+    (the last window's ``("next", "observation")``), a real state without a real play after it; the positions
+    after it are padding. So a model trained on these learns every transition of a short episode, its last
+    included, and nothing from the padding once it is masked out of the loss (causal attention never reads later
+    positions).
+    """
+    states, plays = batch["observation"].clone(), batch["play_index"]
+    play_real = batch["collector", "mask"]
+    state_real = play_real.clone()
+    n = play_real.sum(1)
+    rows = (n < play_real.shape[1]).nonzero().squeeze(-1)
+    states[rows, n[rows]] = batch["next", "observation"][rows, n[rows] - 1]
+    state_real[rows, n[rows]] = True
+    return states, plays, state_real, play_real
 
 
 @torch.no_grad()

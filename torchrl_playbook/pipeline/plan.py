@@ -27,7 +27,7 @@ from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, ma
 from torchrl_playbook.config import GCBCTrainConfig, PsiTrainConfig, TTTrainConfig
 from torchrl_playbook.data import Demonstrations
 from torchrl_playbook.data.goals import GoalRelabel, GoalReplayBuffer, goal_buffer
-from torchrl_playbook.data.state_play import StatePlayData
+from torchrl_playbook.data.state_play import StatePlayData, padded_sequences
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 from torchrl_playbook.objectives import PlayBCLoss, Psi
@@ -193,7 +193,8 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
 
 
 def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None, name: str = "delta"):
-    """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (``checkpoints/{name}.pt``);
+    """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (with ``cfg.pad_short``,
+    shorter episodes too: :func:`~torchrl_playbook.data.state_play.padded_sequences`; ``checkpoints/{name}.pt``);
     the discretizer is fitted on every stored window state (on their state-VAE latents with
     ``cfg.model.tokens = "latent"``, which needs ``playbook``). Returned in eval mode."""
     from torchrl_playbook.planning.delta import Delta, LatentCodec
@@ -206,9 +207,11 @@ def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | N
             raise ValueError("a Delta over state latents (delta.tokens = 'latent') needs the playbook's state VAE")
         codec = LatentCodec(playbook.normalizer, playbook.state_vae)
     delta = Delta.fit(states, state_play.num_plays, cfg.model, codec=codec)
-    rb = state_play.sequence_buffer(L, cfg.batch_size)
+    rb = state_play.sequence_buffer(L, cfg.batch_size, pad=cfg.pad_short)
 
     def loss_fn(batch):
+        if cfg.pad_short:
+            return TensorDict(loss_nll=delta.loss(*padded_sequences(batch)))
         batch = batch.reshape(-1, L)
         return TensorDict(loss_nll=delta.loss(batch["observation"], batch["play_index"]))
 

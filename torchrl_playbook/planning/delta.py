@@ -403,14 +403,24 @@ class Delta(nn.Module):
         return local + self.offset[position % self.stride]
 
     # -- training -------------------------------------------------------------------------------------------
-    def loss(self, states: torch.Tensor, plays: torch.Tensor) -> torch.Tensor:
-        """Next-token cross-entropy of the sequences ([B, L, D], [B, L])."""
+    def loss(self, states: torch.Tensor, plays: torch.Tensor, state_real: Optional[torch.Tensor] = None,
+             play_real: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Next-token cross-entropy of the sequences ([B, L, D], [B, L]).
+
+        ``state_real``, ``play_real`` ([B, L] bool, both or neither): which states and plays are data, the others
+        padding (:func:`~torchrl_playbook.data.state_play.padded_sequences`); the mean is then over the real
+        tokens only. Padding must come after the real tokens of its sequence (causal attention)."""
         tok = self.sequence_tokens(states, plays)
         logits, _ = self.gpt(tok[:, :-1], keep_cache=False)
         logits = self._masked(logits, 1)
         pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
         target = tok[:, 1:] - self.offset[pos]
-        return F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1))
+        if state_real is None:
+            return F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1))
+        real = torch.cat([state_real.unsqueeze(-1).expand(-1, -1, self.stride - 1), play_real.unsqueeze(-1)], -1)
+        real = real.reshape(real.shape[0], -1)[:, 1:].reshape(-1)
+        ce = F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1), reduction="none")
+        return ce[real].mean()
 
     # -- sampling -------------------------------------------------------------------------------------------
     @torch.no_grad()
