@@ -136,8 +136,8 @@ def ensure_step_data(cfg: ExtendPlanConfig, i: int) -> Path:
 def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
     """What ``--force`` removes: everything for a changed base (playbook, data, seed, threads), the extensions and
     every planning set after the base for a changed extension, that planning-set part for changed Psi or Delta
-    settings, and the evaluations always, unless only the chain lengths, the scenarios' folder or ``evaluate``
-    changed (an evaluation is kept per chain length)."""
+    settings, and the evaluations always, unless only the chain lengths, the scenarios' folder or number or
+    ``evaluate`` changed (an evaluation is kept per chain length, and extended or cut to the number asked for)."""
     # evaluations are named by the search (search_suffix) and ``evaluate`` only skips some: a change stales none
     changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize", "evaluate")]
     if not changed:

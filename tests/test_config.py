@@ -97,6 +97,11 @@ def test_configs_built_in_python_are_checked_too():
     with pytest.raises(FieldError, match="EvalConfig.episodes"):
         replace(PlaybookBCConfig(), {"eval": {"episodes": 0}})
     assert PlaybookTrainConfig().steps == 10_000 and EvalConfig(seed=32948).seed == 32948
+    from torchrl_playbook.config import DeltaTrainConfig, TTTrainConfig
+
+    assert DeltaTrainConfig(pad_short=True).pad_short
+    with pytest.raises(FieldError, match="TTTrainConfig.pad_short"):
+        TTTrainConfig(pad_short=True)
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -166,6 +166,8 @@ def test_delta_loss_counts_only_the_real_tokens_of_padded_sequences():
     # sequence 1's real targets: state 0's last two tokens, play 0, state 1's three tokens
     expected = (nll[0].sum() + nll[1, :6].sum()) / (11 + 6)
     assert torch.allclose(masked, expected)
+    with pytest.raises(ValueError, match="both state_real and play_real"):
+        delta.loss(states, plays, state_real)
 
 
 class _ToyDelta:

@@ -271,6 +271,23 @@ def test_a_scenario_evaluation_extends_to_more_scenarios_and_cuts_to_fewer(tmp_p
     other = dataclasses.replace(three, scenarios=three.scenarios[1:])
     with pytest.raises(ValueError, match="grown.json: an evaluation of other scenarios"):
         evaluate(other, out)
+    # an extension killed after its last scenario but before its JSON: the partial file becomes the JSON
+    from torchrl_playbook.training.trainer import rng_state
+    out = tmp_path / "killed.json"
+    evaluate(two, out)
+    partial = Path(str(out) + ".partial.pt")
+    seeds = [s.seed for s in three.scenarios]
+    torch.save(dict(k=1, budget_per_subtask=4, seeds=seeds, results=whole["results"], rng=rng_state()), partial)
+    summary, actions = evaluate(three, out)
+    assert actions == [] and summary == whole and read_json(out) == whole and not partial.exists()
+    # a longer evaluation under way (partial of 3, JSON of 1): asked for 2, it is read and left as it is
+    out = tmp_path / "under_way.json"
+    evaluate(one, out)
+    partial = Path(str(out) + ".partial.pt")
+    torch.save(dict(k=1, budget_per_subtask=4, seeds=seeds, results=whole["results"], rng=rng_state()), partial)
+    summary, actions = evaluate(two, out)
+    assert actions == [] and summary["results"] == whole["results"][:2] and partial.exists()
+    assert read_json(out)["scenarios"] == 1
 
 
 @pytest.mark.slow

@@ -171,28 +171,36 @@ def test_conversion_one_play_per_window(tmp_path, stride, episodes, steps, last)
 
 
 def test_padded_sequences_hold_whole_short_episodes_and_their_last_state(tmp_path):
-    """Episodes of 2 and 3 windows (9 and 12 steps) in sequences of 3: the short one comes whole, the state it
-    ended in after its last window, then padding; the long one as a strict slice would."""
+    """Episodes of 2 and 6 windows (9 and 24 steps) in sequences of 4: the short one comes whole, then the state
+    it ended in, then padding; the long one as consecutive windows from a random start, all real."""
     from torchrl_playbook.data import load_demonstrations
     from torchrl_playbook.data.state_play import convert, padded_sequences
     from test_data import _episode, _write
 
-    path = _write(tmp_path / "d.h5", [_episode(T, obs_dim=D, act_dim=A, seed=i) for i, T in enumerate([9, 12])])
+    path = _write(tmp_path / "d.h5", [_episode(T, obs_dim=D, act_dim=A, seed=i) for i, T in enumerate([9, 24])])
     sp = convert(_playbook().eval(), load_demonstrations(path, min_length=H), scratch_dir=tmp_path / "sp")
     data = sp.storage[: sp.num_windows]
-    assert data["episode"].tolist() == [0, 0, 1, 1, 1]
-    batch = sp.sequence_buffer(length=3, batch_size=64, pad=True).sample()
-    assert batch.shape == (64, 3)
+    assert data["episode"].tolist() == [0, 0] + [1] * 6
+    batch = sp.sequence_buffer(length=4, batch_size=64, pad=True).sample()
+    assert batch.shape == (64, 4)
     states, plays, state_real, play_real = padded_sequences(batch)
     short = batch["episode"][:, 0] == 0
-    assert 0 < short.sum() < 64  # both episodes sampled
-    assert play_real[short].tolist() == [[True, True, False]] * int(short.sum())
-    assert state_real[short].tolist() == [[True, True, True]] * int(short.sum())
-    assert torch.equal(states[short][:, :2], data["observation"][:2].expand(int(short.sum()), 2, D))
-    assert torch.equal(states[short][:, 2], data["next", "observation"][1].expand(int(short.sum()), D))
-    assert torch.equal(plays[short][:, :2], data["play_index"][:2].expand(int(short.sum()), 2))
+    n = int(short.sum())
+    assert 0 < n < 64  # both episodes sampled
+    assert play_real[short].tolist() == [[True, True, False, False]] * n
+    assert state_real[short].tolist() == [[True, True, True, False]] * n
+    assert torch.equal(states[short][:, :2], data["observation"][:2].expand(n, 2, D))
+    assert torch.equal(states[short][:, 2], data["next", "observation"][1].expand(n, D))
+    assert torch.equal(plays[short][:, :2], data["play_index"][:2].expand(n, 2))
     assert state_real[~short].all() and play_real[~short].all()
-    assert torch.equal(states[~short], data["observation"][2:].expand(int((~short).sum()), 3, D))
+    first = 2 + batch["step_count"][~short][:, 0] // H  # storage row of each long sequence's first window
+    assert len(set(first.tolist())) > 1  # random starts
+    rows = first.unsqueeze(1) + torch.arange(4)
+    assert torch.equal(states[~short], data["observation"][rows]) and torch.equal(plays[~short], data["play_index"][rows])
+    broken = batch.clone()
+    broken["collector", "mask"][0] = torch.tensor([True, False, True, False])
+    with pytest.raises(ValueError, match="real windows first"):
+        padded_sequences(broken)
 
 
 @pytest.mark.parametrize("stride", [0, H + 1])

@@ -52,6 +52,8 @@ class StatePlayData:
         length]). With ``pad``, every episode is: a shorter one comes whole, right-padded with copies of its last
         window, and the batch is [batch_size, length] with ``("collector", "mask")`` marking the real windows
         (TorchRL's ``SliceSampler(strict_length=False, output_layout="batch_time")``; :func:`padded_sequences`).
+        The sampler draws an episode uniformly, then a start in it, so a short episode's windows come more often
+        than a long one's.
         """
         if self.stride not in (None, self.horizon):
             # with overlapping windows, neighbouring entries are not one play after the other
@@ -72,17 +74,20 @@ def padded_sequences(batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor,
     """A padded batch of :meth:`StatePlayData.sequence_buffer` ([B, L]) as a trajectory model's training sequence:
     ``(states [B, L, D], plays [B, L], state_real [B, L], play_real [B, L])``.
 
-    In a sequence of n < L real windows (a whole short episode), position n holds the state the episode ended in
-    (the last window's ``("next", "observation")``), a real state without a real play after it; the positions
-    after it are padding. So a model trained on these learns every transition of a short episode, its last
-    included, and nothing from the padding once it is masked out of the loss (causal attention never reads later
-    positions).
+    In a sequence of n < L real windows (a whole short episode), position n holds the state at the end of its last
+    window (``("next", "observation")``; steps after the last whole window are not converted), a real state without
+    a real play after it; the positions after it are padding. So a model trained on these learns every transition
+    of a short episode, its last included, and nothing from the padding once it is masked out of the loss (causal
+    attention never reads later positions).
     """
     states, plays = batch["observation"].clone(), batch["play_index"]
     play_real = batch["collector", "mask"]
     state_real = play_real.clone()
     n = play_real.sum(1)
-    rows = (n < play_real.shape[1]).nonzero().squeeze(-1)
+    L = play_real.shape[1]
+    if not torch.equal(play_real, torch.arange(L, device=n.device) < n.unsqueeze(1)) or not (n > 0).all():
+        raise ValueError("padded_sequences: every sequence must be real windows first, then padding")
+    rows = (n < L).nonzero().squeeze(-1)
     states[rows, n[rows]] = batch["next", "observation"][rows, n[rows] - 1]
     state_real[rows, n[rows]] = True
     return states, plays, state_real, play_real

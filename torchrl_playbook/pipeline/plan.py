@@ -195,12 +195,15 @@ def remove_stale_plan_outputs(run_dir, changed: list[str], old: dict, new: dict)
 def train_delta(cfg, state_play: StatePlayData, run: Run, playbook: Playbook | None = None, name: str = "delta"):
     """Delta on ``state_play``'s sequences of ``cfg.model.transitions`` consecutive windows (with ``cfg.pad_short``,
     shorter episodes too: :func:`~torchrl_playbook.data.state_play.padded_sequences`; ``checkpoints/{name}.pt``);
-    the discretizer is fitted on every stored window state (on their state-VAE latents with
-    ``cfg.model.tokens = "latent"``, which needs ``playbook``). Returned in eval mode."""
+    the discretizer is fitted on every stored window state, with ``pad_short`` the episodes' ending states too (on
+    their state-VAE latents with ``cfg.model.tokens = "latent"``, which needs ``playbook``). Returned in eval mode."""
     from torchrl_playbook.planning.delta import Delta, LatentCodec
 
     L = cfg.model.transitions
-    states = state_play.storage[: state_play.num_windows]["observation"]
+    stored = state_play.storage[: state_play.num_windows]
+    states = stored["observation"]
+    if cfg.pad_short:  # the episodes' ending states are targets too: bin them with the rest
+        states = torch.cat([states, stored["next", "observation"][stored["next", "done"].reshape(-1)]])
     codec = None
     if cfg.model.tokens == "latent":
         if playbook is None:

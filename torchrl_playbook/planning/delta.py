@@ -415,6 +415,8 @@ class Delta(nn.Module):
         logits = self._masked(logits, 1)
         pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
         target = tok[:, 1:] - self.offset[pos]
+        if (state_real is None) != (play_real is None):
+            raise ValueError("Delta.loss: give both state_real and play_real, or neither")
         if state_real is None:
             return F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1))
         real = torch.cat([state_real.unsqueeze(-1).expand(-1, -1, self.stride - 1), play_real.unsqueeze(-1)], -1)

@@ -195,12 +195,10 @@ def subtask_success(summary: dict) -> dict[str, tuple[float, int]]:
     return {s: (float(np.mean(v)), len(v)) for s, v in by.items()}
 
 
-def evaluation_seed(seed: int, name: str, k: int, scenario: Optional[int] = None) -> int:
+def evaluation_seed(seed: int, name: str, k: int) -> int:
     """The generator seed of selector ``name``'s evaluation on chains of ``k`` in a run of training seed ``seed``
-    (stable across processes, unlike ``hash``); with ``scenario`` (a scenario's seed), the seed of that scenario's
-    episode within the evaluation."""
-    key = f"{seed}/{name}/{k}" + ("" if scenario is None else f"/{scenario}")
-    return zlib.crc32(key.encode())
+    (stable across processes, unlike ``hash``)."""
+    return zlib.crc32(f"{seed}/{name}/{k}".encode())
 
 
 def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
@@ -212,12 +210,14 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
     An ``out`` of the same scenarios is read back; one of more scenarios gives the summary of the first ones asked
     for; one of fewer (the first of those asked for) is extended with the rest. Any other ``out`` (other scenarios,
     another budget) is an error naming it. With ``out``, each finished scenario is also kept in ``OUT.partial.pt``
-    with every RNG's state after it, so a killed evaluation started again skips the scenarios it finished; each
-    scenario runs in a freshly built scene. With ``seed`` (:func:`evaluation_seed`), torch's generator is seeded
-    before every scenario from ``seed`` and the scenario's own seed, so a sampling selector's draws on a scenario
-    depend neither on what ran before it in the process nor on how many scenarios come before it: a resumed or
-    extended evaluation draws what an uninterrupted one would. Without it the draws go on from the generator's
-    state (restored from the partial file on a resume)."""
+    with every RNG's state after it, so a killed evaluation started again skips the scenarios it finished (a
+    partial file of more scenarios than asked for is read for the first ones and kept); each scenario runs in a
+    freshly built scene. With ``seed`` (:func:`evaluation_seed`), torch's generator is seeded before every
+    scenario from ``seed`` and the scenario's own seed, so a sampling selector's draws on a scenario depend neither
+    on what ran before it in the process nor on how many scenarios come before it: a resumed or extended
+    evaluation draws what an uninterrupted one would (torch's draws: numpy's and Python's generators are not
+    seeded; no selector uses them). Without it the draws go on from the generator's state (restored from the
+    partial file on a resume)."""
     seeds = [s.seed for s in scenarios.scenarios]
     results = []
     if out is not None and Path(out).exists():
@@ -229,21 +229,24 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
             raise ValueError(f"{out}: an evaluation of other scenarios or another budget; delete it to evaluate "
                              "these")
         results = saved["results"][:n]
-        if n < len(seeds):
-            logger.info("%s: extending %d to %d scenarios", out, n, len(seeds))
+    from_json, keep_partial = len(results), False
     partial = None if out is None else Path(str(out) + ".partial.pt")
-    if partial is not None and partial.exists():
+    if len(results) < len(seeds) and partial is not None and partial.exists():
         saved = torch.load(partial, weights_only=True)
+        m = min(len(saved["seeds"]), len(seeds))
         if saved["k"] != scenarios.k or saved["budget_per_subtask"] != budget_per_subtask or \
-                saved["seeds"] != seeds[: len(saved["seeds"])]:
+                saved["seeds"][:m] != seeds[:m]:
             raise ValueError(f"{partial}: a partial evaluation of other scenarios or another budget; delete it to "
                              "evaluate from the first scenario")
-        if len(saved["results"]) > len(results):
+        if len(saved["results"]) > len(seeds):  # a longer evaluation under way: read its first ones, keep it
+            results, keep_partial = saved["results"][: len(seeds)], True
+        elif len(saved["results"]) > len(results):
             results = saved["results"]
             set_rng_state(saved["rng"])
             logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
-    ran = len(results) < len(seeds)
-    if ran:
+    if 0 < from_json == len(results) < len(seeds):
+        logger.info("%s: extending %d to %d scenarios", out, from_json, len(seeds))
+    if len(results) < len(seeds):
         env = scenario_env(obs_pad_to)
         try:
             policy = make_policy(env)
@@ -251,7 +254,7 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
                            enabled=progress)
             for s in scenarios.scenarios[len(results):]:
                 if seed is not None:
-                    torch.manual_seed(evaluation_seed(seed, name, scenarios.k, s.seed))
+                    torch.manual_seed(zlib.crc32(f"{seed}/{s.seed}".encode()))
                 results.append(run_scenario(policy, env, s, budget_per_subtask))
                 bar.update(1)
                 if partial is not None:
@@ -262,7 +265,7 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
             env.close()
     summary = dict(chain_metrics(results, scenarios.k), k=scenarios.k, budget_per_subtask=budget_per_subtask,
                    results=results)
-    if out is not None and ran:
+    if out is not None and len(results) > from_json and not keep_partial:
         write_json(summary, out)
         partial.unlink(missing_ok=True)
     return summary
