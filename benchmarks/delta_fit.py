@@ -1,0 +1,124 @@
+"""How well each run folder's Delta predicts its own state-play data: the mean next-token negative log-likelihood
+(nats) of state tokens and of play tokens, on the sequences of the long episodes (every start of a sequence of
+Delta's length inside an episode with that many windows, up to ``--sequences`` of them) and on the short
+episodes (each whole, with the state it ended in, the rest padding and not counted), as ``--delta.pad-short``
+trains on them.
+
+    python benchmarks/delta_fit.py --run-dirs results/play_table/runs/seed0_pb30k_propose \\
+        results/play_table/runs/seed0_pb30k_pad
+
+Every folder must hold the same playbook (a copy of one folder, its Delta retrained) so that the state-play data,
+converted once from the first folder's playbook, is each Delta's own training data. In-sample figures: the
+folders' Deltas trained on all of it. Deltas fitted with other discretizers (``pad_short`` adds the episodes'
+ending states to the fit) score tokens of slightly different bins.
+"""
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
+from torchrl_playbook.io import read_json
+from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
+from torchrl_playbook.pipeline.plan import build_delta
+from torchrl_playbook.planning.delta import DeltaConfig
+from torchrl_playbook.training.trainer import load_checkpoint
+
+
+@dataclass
+class DeltaFitConfig:
+    """Delta's in-sample fit on long and short episodes."""
+
+    run_dirs: list[str] = field(default_factory=lambda: ["results/play_table/runs/seed0_pb30k_propose"])
+    """maniskill_plan run folders with checkpoints/playbook.pt (the same in all) and checkpoints/delta.pt"""
+    sequences: int = 4000
+    """long-episode sequences scored (drawn among every start, the same for every folder)"""
+    seed: int = 0
+
+
+def _sequences(data, L: int, limit: int, generator: torch.Generator):
+    """(states [N, L, D], plays [N, L], state_real, play_real) of the long episodes' sequences and of the short
+    episodes (whole, then the ending state), as two tuples."""
+    episode = data["episode"]
+    bounds = torch.nonzero(torch.diff(episode, prepend=episode[:1] - 1)).squeeze(-1).tolist() + [len(episode)]
+    starts, short = [], []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        (starts.extend(range(a, b - L + 1)) if b - a >= L else short.append((a, b)))
+    starts = torch.tensor(starts)
+    starts = starts[torch.randperm(len(starts), generator=generator)[:limit]]
+    rows = starts.unsqueeze(1) + torch.arange(L)
+    ones = torch.ones(len(starts), L, dtype=torch.bool)
+    long = (data["observation"][rows], data["play_index"][rows], ones, ones)
+    D = data["observation"].shape[-1]
+    states = torch.zeros(len(short), L, D)
+    plays = torch.zeros(len(short), L, dtype=torch.long)
+    state_real = torch.zeros(len(short), L, dtype=torch.bool)
+    play_real = torch.zeros(len(short), L, dtype=torch.bool)
+    for i, (a, b) in enumerate(short):
+        n = b - a
+        states[i, :n], plays[i, :n] = data["observation"][a:b], data["play_index"][a:b]
+        states[i, n:] = data["next", "observation"][b - 1]  # the ending state, then copies of it (not counted)
+        state_real[i, : n + 1], play_real[i, :n] = True, True
+    return long, (states, plays, state_real, play_real)
+
+
+@torch.no_grad()
+def _nll(delta, states, plays, state_real, play_real, batch: int = 256) -> tuple[float, float]:
+    """Mean NLL of the real state tokens and of the real play tokens (each as a target)."""
+    sums, counts = torch.zeros(2), torch.zeros(2)
+    for i in range(0, len(states), batch):
+        s, p = states[i : i + batch], plays[i : i + batch]
+        tok = delta.sequence_tokens(s, p)
+        logits, _ = delta.gpt(tok[:, :-1], keep_cache=False)
+        logits = delta._masked(logits, 1)
+        pos = torch.arange(1, tok.shape[1]) % delta.stride
+        ce = F.cross_entropy(logits.reshape(-1, delta.width), (tok[:, 1:] - delta.offset[pos]).reshape(-1),
+                             reduction="none").view(len(s), -1)
+        real = torch.cat([state_real[i : i + batch].unsqueeze(-1).expand(-1, -1, delta.stride - 1),
+                          play_real[i : i + batch].unsqueeze(-1)], -1).reshape(len(s), -1)[:, 1:]
+        is_play = (pos == delta.stride - 1).expand_as(real)
+        for j, kind in enumerate((~is_play, is_play)):
+            sums[j] += ce[real & kind].sum()
+            counts[j] += (real & kind).sum()
+    return tuple((sums / counts).tolist())
+
+
+def main(argv=None) -> None:
+    cfg = cli(DeltaFitConfig, argv=argv, description=__doc__)
+    torch.set_num_threads(1)
+    first = Path(cfg.run_dirs[0])
+    config = read_json(first / "config.json")
+    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Run(dir=Path(tmp), progress=False)
+        demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
+        playbook = build_playbook(pb_cfg, demos)
+        playbook.load_state_dict(load_checkpoint(first / "checkpoints" / "playbook.pt")["module"])
+        playbook.eval()
+        state_play = convert(playbook, demos, run)
+        data = state_play.storage[: state_play.num_windows]
+        rows = []
+        for d in map(Path, cfg.run_dirs):
+            c = read_json(d / "config.json")
+            if c["playbook"] != config["playbook"] or c["data"] != config["data"] or c["seed"] != config["seed"]:
+                raise ValueError(f"{d}: another playbook, data or seed than {first}; its Delta saw other data")
+            delta = build_delta(DeltaConfig(**c["delta"]["model"]), state_play.num_plays, playbook)
+            delta.load_state_dict(load_checkpoint(d / "checkpoints" / "delta.pt")["module"])
+            delta.eval()
+            long, short = _sequences(data, delta.max_transitions(), cfg.sequences,
+                                     torch.Generator().manual_seed(cfg.seed))
+            rows.append((d.name, c["delta"].get("pad_short", False), _nll(delta, *long), _nll(delta, *short),
+                         len(long[0]), len(short[0])))
+    print("| run folder | pad_short | long episodes: state / play NLL | short episodes: state / play NLL |")
+    print("|---|---|---|---|")
+    for name, pad, lg, sh, n_long, n_short in rows:
+        print(f"| {name} | {pad} | {lg[0]:.3f} / {lg[1]:.3f} | {sh[0]:.3f} / {sh[1]:.3f} |")
+    print(f"\n{rows[0][4]} long-episode sequences, {rows[0][5]} short episodes; nats per token")
+
+
+if __name__ == "__main__":
+    main()
