@@ -38,7 +38,7 @@ class GeneralizationConfig:
     holdout: float = 0.2
     """share of the long episodes held out"""
     dropouts: list[float] = field(default_factory=lambda: [0.0])
-    """one training per value (Delta's attention dropout)"""
+    """one training per value (Delta's dropout: embeddings, attention, residual branches)"""
     steps: int | None = None
     """optimization steps (the folder's delta.steps when None)"""
     every: int = 250

@@ -145,6 +145,19 @@ def test_delta_overfits_a_tiny_sequence_set():
     assert torch.equal(delta.to_global(logits.argmax(-1), 4), tok[:, 4])
 
 
+def test_delta_dropout_acts_in_training_only():
+    states, plays = torch.rand(2, 3, 3), torch.randint(0, 4, (2, 3))
+    plain = _delta(transitions=3)
+    torch.manual_seed(0)
+    dropped = Delta.fit(torch.rand(500, 3), 4, DeltaConfig(layers=2, heads=2, embed=32, bins=8, transitions=3,
+                                                           dropout=0.5))
+    dropped.load_state_dict(plain.state_dict())
+    tok = plain.sequence_tokens(states, plays)
+    assert torch.equal(plain.train().gpt(tok, keep_cache=False)[0], plain.eval().gpt(tok, keep_cache=False)[0])
+    assert torch.equal(dropped.eval().gpt(tok, keep_cache=False)[0], plain.gpt(tok, keep_cache=False)[0])
+    assert not torch.allclose(dropped.train().gpt(tok, keep_cache=False)[0], plain.gpt(tok, keep_cache=False)[0])
+
+
 def test_delta_loss_counts_only_the_real_tokens_of_padded_sequences():
     """All tokens real: the plain loss. Padding: its values change nothing, and the loss is the mean over exactly
     the real tokens (here: the first sequence whole, the second's first state and play, and its next state)."""

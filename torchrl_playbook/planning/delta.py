@@ -36,6 +36,7 @@ class DeltaConfig:
     """transitions per training sequence, and the most the model attends to (beam search's context of 2 earlier
     transitions + the current state + its horizon of 5)"""
     dropout: float = 0.0
+    """dropout on the embeddings, the attention weights and the residual branches, in training only (nanoGPT's)"""
     tokens: Literal["state", "latent"] = "state"
     """what a state's tokens discretize: the state itself, or the playbook's state-VAE latent (the official code's:
     fewer tokens per transition; imagined latents are decoded back to states for Psi)"""
@@ -111,8 +112,12 @@ class _Block(nn.Module):
         else:  # new queries see every cached key and the new keys up to their own position
             mask = torch.ones(T, past + T, dtype=torch.bool, device=x.device).tril(past)
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        x = x + self.proj(y.transpose(1, 2).reshape(B, T, C))
-        return x + self.mlp(self.ln2(x)), (k, v)
+        x = x + self._drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
+        return x + self._drop(self.mlp(self.ln2(x))), (k, v)
+
+    def _drop(self, x: torch.Tensor) -> torch.Tensor:
+        """Residual dropout (nanoGPT's), in training only."""
+        return F.dropout(x, self.dropout) if self.training and self.dropout > 0 else x
 
 
 def _attend_shared(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, shared: list, past: int) -> torch.Tensor:
@@ -237,7 +242,7 @@ class GPT(nn.Module):
 
     def __init__(self, vocab: int, block: int, cfg: DeltaConfig, stride: int = 1, width: Optional[int] = None):
         super().__init__()
-        self.block, self.stride = block, stride
+        self.block, self.stride, self.dropout = block, stride, cfg.dropout
         width = width or vocab
         self.tok = nn.Embedding(vocab, cfg.embed)
         self.pos = nn.Embedding(block, cfg.embed)
@@ -262,6 +267,8 @@ class GPT(nn.Module):
         if past + T > self.block:
             raise ValueError(f"sequence of {past + T} tokens exceeds the model's block of {self.block}")
         x = self.tok(idx) + self.pos(torch.arange(past, past + T, device=idx.device))
+        if self.training and self.dropout > 0:
+            x = F.dropout(x, self.dropout)
         layers = []
         for i, blk in enumerate(self.blocks):
             x, kv = blk(x, None if cache is None else cache.layer(i))
