@@ -320,8 +320,8 @@ def test_plan_recipe_smoke_and_resume(tmp_path):
 @pytest.mark.slow
 def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     """recipes/maniskill_plan.py with beam search and MCTS guided by Playbook+GCBC, scoring by Psi's V, Delta over
-    the state VAE's latents, Psi's own policy and Psi-BCQ on a Psi with CQL's term (smoke sizes): GCBC is trained
-    for the planners although not evaluated itself."""
+    the state VAE's latents trained on padded short episodes too, Psi's own policy and Psi-BCQ on a Psi with CQL's
+    term (smoke sizes): GCBC is trained for the planners although not evaluated itself."""
     import json
     import subprocess
     import sys
@@ -332,9 +332,10 @@ def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     cmd = [sys.executable, str(root / "recipes" / "maniskill_plan.py"), "--preset", "smoke", "--run-dir", str(run_dir),
            "--no-progress", "--threads", "1", "--selectors", "beam", "mcts", "psi_policy", "psi_bcq", "--beam.proposal",
            "policy", "--mcts.prior", "policy", "--delta.tokens", "latent", "--beam.value", "v", "--mcts.value", "v",
-           "--psi.conservative", "0.01"]
+           "--psi.conservative", "0.01", "--delta.pad-short"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
+    assert json.loads((run_dir / "config.json").read_text())["delta"]["pad_short"] is True
     for name in ("beam", "mcts", "psi_policy", "psi_bcq"):
         assert json.loads((run_dir / "eval" / f"{name}_k1.json").read_text())["scenarios"] == 2
     assert not (run_dir / "eval" / "gcbc_k1.json").exists() and (run_dir / "checkpoints" / "gcbc.pt").exists()
