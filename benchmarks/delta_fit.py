@@ -40,13 +40,30 @@ class DeltaFitConfig:
     seed: int = 0
 
 
+def folder_state_play(run_dir: Path, tmp: str):
+    """A maniskill_plan folder's recorded config, its playbook (eval mode) and the state-play data that playbook
+    converts from the folder's demonstrations (scratch files under ``tmp``)."""
+    config = read_json(run_dir / "config.json")
+    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])
+    run = Run(dir=Path(tmp), progress=False)
+    demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
+    playbook = build_playbook(pb_cfg, demos)
+    playbook.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "playbook.pt")["module"])
+    playbook.eval()
+    return config, playbook, convert(playbook, demos, run)
+
+
+def episode_bounds(episode: torch.Tensor) -> list[tuple[int, int]]:
+    """(first row, end row) of each episode of consecutive rows with the same ``episode`` id."""
+    cuts = torch.nonzero(torch.diff(episode, prepend=episode[:1] - 1)).squeeze(-1).tolist() + [len(episode)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
 def _sequences(data, L: int, limit: int, generator: torch.Generator):
     """(states [N, L, D], plays [N, L], state_real, play_real) of the long episodes' sequences and of the short
     episodes (whole, then the ending state), as two tuples."""
-    episode = data["episode"]
-    bounds = torch.nonzero(torch.diff(episode, prepend=episode[:1] - 1)).squeeze(-1).tolist() + [len(episode)]
     starts, short = [], []
-    for a, b in zip(bounds[:-1], bounds[1:]):
+    for a, b in episode_bounds(data["episode"]):
         (starts.extend(range(a, b - L + 1)) if b - a >= L else short.append((a, b)))
     starts = torch.tensor(starts)
     starts = starts[torch.randperm(len(starts), generator=generator)[:limit]]
@@ -91,15 +108,8 @@ def main(argv=None) -> None:
     cfg = cli(DeltaFitConfig, argv=argv, description=__doc__)
     torch.set_num_threads(1)
     first = Path(cfg.run_dirs[0])
-    config = read_json(first / "config.json")
-    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])
     with tempfile.TemporaryDirectory() as tmp:
-        run = Run(dir=Path(tmp), progress=False)
-        demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
-        playbook = build_playbook(pb_cfg, demos)
-        playbook.load_state_dict(load_checkpoint(first / "checkpoints" / "playbook.pt")["module"])
-        playbook.eval()
-        state_play = convert(playbook, demos, run)
+        config, playbook, state_play = folder_state_play(first, tmp)
         data = state_play.storage[: state_play.num_windows]
         rows = []
         for d in map(Path, cfg.run_dirs):

@@ -20,13 +20,10 @@ from pathlib import Path
 
 import torch
 
-from torchrl_playbook.config import DataConfig, DeltaTrainConfig, PlaybookTrainConfig, cli, replace
-from torchrl_playbook.io import read_json
-from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
-from torchrl_playbook.planning.delta import Delta, DeltaConfig
-from torchrl_playbook.training.trainer import load_checkpoint
+from torchrl_playbook.config import DeltaTrainConfig, cli, replace
+from torchrl_playbook.planning.delta import Delta
 
-from delta_fit import _nll
+from delta_fit import _nll, episode_bounds, folder_state_play
 
 
 @dataclass
@@ -52,23 +49,14 @@ def main(argv=None) -> None:
     cfg = cli(GeneralizationConfig, argv=argv, description=__doc__)
     torch.set_num_threads(1)
     run_dir = Path(cfg.run_dir)
-    config = read_json(run_dir / "config.json")
-    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])
+    with tempfile.TemporaryDirectory() as tmp:
+        config, _, state_play = folder_state_play(run_dir, tmp)
+        data = state_play.storage[: state_play.num_windows]
     train_cfg = replace(DeltaTrainConfig(), config["delta"])
     steps = cfg.steps or train_cfg.steps
-    with tempfile.TemporaryDirectory() as tmp:
-        run = Run(dir=Path(tmp), progress=False)
-        demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
-        playbook = build_playbook(pb_cfg, demos)
-        playbook.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "playbook.pt")["module"])
-        playbook.eval()
-        state_play = convert(playbook, demos, run)
-        data = state_play.storage[: state_play.num_windows]
     L = train_cfg.model.transitions
     g = torch.Generator().manual_seed(cfg.seed)
-    episode = data["episode"]
-    bounds = torch.nonzero(torch.diff(episode, prepend=episode[:1] - 1)).squeeze(-1).tolist() + [len(episode)]
-    long = [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b - a >= L]
+    long = [(a, b) for a, b in episode_bounds(data["episode"]) if b - a >= L]
     order = torch.randperm(len(long), generator=g).tolist()
     n_out = round(cfg.holdout * len(long))
     held_out, held_in = [long[i] for i in order[:n_out]], [long[i] for i in order[n_out:]]
