@@ -19,11 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
-from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
+from torchrl_playbook.config import cli
 from torchrl_playbook.io import read_json
-from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
+from torchrl_playbook.pipeline import load_plan_folder
 from torchrl_playbook.pipeline.plan import build_delta
 from torchrl_playbook.planning.delta import DeltaConfig
 from torchrl_playbook.training.trainer import load_checkpoint
@@ -38,19 +37,6 @@ class DeltaFitConfig:
     sequences: int = 4000
     """long-episode sequences scored (drawn among every start, the same for every folder)"""
     seed: int = 0
-
-
-def folder_state_play(run_dir: Path, tmp: str):
-    """A maniskill_plan folder's recorded config, its playbook (eval mode) and the state-play data that playbook
-    converts from the folder's demonstrations (scratch files under ``tmp``)."""
-    config = read_json(run_dir / "config.json")
-    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])
-    run = Run(dir=Path(tmp), progress=False)
-    demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
-    playbook = build_playbook(pb_cfg, demos)
-    playbook.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "playbook.pt")["module"])
-    playbook.eval()
-    return config, playbook, convert(playbook, demos, run)
 
 
 def episode_bounds(episode: torch.Tensor) -> list[tuple[int, int]]:
@@ -86,22 +72,9 @@ def _sequences(data, L: int, limit: int, generator: torch.Generator):
 @torch.no_grad()
 def _nll(delta, states, plays, state_real, play_real, batch: int = 256) -> tuple[float, float]:
     """Mean NLL of the real state tokens and of the real play tokens (each as a target)."""
-    sums, counts = torch.zeros(2), torch.zeros(2)
-    for i in range(0, len(states), batch):
-        s, p = states[i : i + batch], plays[i : i + batch]
-        tok = delta.sequence_tokens(s, p)
-        logits, _ = delta.gpt(tok[:, :-1], keep_cache=False)
-        logits = delta._masked(logits, 1)
-        pos = torch.arange(1, tok.shape[1]) % delta.stride
-        ce = F.cross_entropy(logits.reshape(-1, delta.width), (tok[:, 1:] - delta.offset[pos]).reshape(-1),
-                             reduction="none").view(len(s), -1)
-        real = torch.cat([state_real[i : i + batch].unsqueeze(-1).expand(-1, -1, delta.stride - 1),
-                          play_real[i : i + batch].unsqueeze(-1)], -1).reshape(len(s), -1)[:, 1:]
-        is_play = (pos == delta.stride - 1).expand_as(real)
-        for j, kind in enumerate((~is_play, is_play)):
-            sums[j] += ce[real & kind].sum()
-            counts[j] += (real & kind).sum()
-    return tuple((sums / counts).tolist())
+    parts = [delta.token_nll(states[i : i + batch], plays[i : i + batch], state_real[i : i + batch],
+                             play_real[i : i + batch]) for i in range(0, len(states), batch)]
+    return tuple(float(torch.cat([p[kind] for p in parts]).mean()) for kind in ("state", "play"))
 
 
 def main(argv=None) -> None:
@@ -109,7 +82,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     first = Path(cfg.run_dirs[0])
     with tempfile.TemporaryDirectory() as tmp:
-        config, playbook, state_play = folder_state_play(first, tmp)
+        config, playbook, state_play = load_plan_folder(first, tmp)
         data = state_play.storage[: state_play.num_windows]
         rows = []
         for d in map(Path, cfg.run_dirs):

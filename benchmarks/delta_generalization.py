@@ -21,9 +21,10 @@ from pathlib import Path
 import torch
 
 from torchrl_playbook.config import DeltaTrainConfig, cli, replace
+from torchrl_playbook.pipeline import load_plan_folder
 from torchrl_playbook.planning.delta import Delta
 
-from delta_fit import _nll, episode_bounds, folder_state_play
+from delta_fit import _nll, episode_bounds
 
 
 @dataclass
@@ -50,7 +51,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     run_dir = Path(cfg.run_dir)
     with tempfile.TemporaryDirectory() as tmp:
-        config, _, state_play = folder_state_play(run_dir, tmp)
+        config, _, state_play = load_plan_folder(run_dir, tmp)
         data = state_play.storage[: state_play.num_windows]
     train_cfg = replace(DeltaTrainConfig(), config["delta"])
     steps = cfg.steps or train_cfg.steps

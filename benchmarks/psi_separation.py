@@ -22,12 +22,11 @@ from pathlib import Path
 
 import torch
 
-from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, replace
+from torchrl_playbook.config import cli
 from torchrl_playbook.data.goals import goal_buffer
-from torchrl_playbook.io import read_json
 from torchrl_playbook.modules.policy import PlayBC
 from torchrl_playbook.objectives.psi import PsiConfig
-from torchrl_playbook.pipeline import Run, build_playbook, convert, load_data
+from torchrl_playbook.pipeline import load_plan_folder
 from torchrl_playbook.pipeline.plan import build_delta, build_psi
 from torchrl_playbook.planning import PsiBCQ
 from torchrl_playbook.planning.delta import DeltaConfig
@@ -53,15 +52,9 @@ def main(argv=None) -> None:
     cfg = cli(SeparationConfig, argv=argv, description=__doc__)
     torch.manual_seed(cfg.seed)
     run_dir = Path(cfg.run_dir)
-    config = read_json(run_dir / "config.json")
-    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])  # the model the run recorded
     with tempfile.TemporaryDirectory() as tmp:
-        run = Run(dir=Path(tmp), progress=False)
-        demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
-        playbook = build_playbook(pb_cfg, demos)
-        playbook.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "playbook.pt")["module"])
-        playbook.eval()
-        state_play = convert(playbook, demos, run)
+        config, playbook, state_play = load_plan_folder(run_dir, tmp)
+        obs_dim = playbook.config.obs_dim
         psi_model = PsiConfig(**config["psi"]["model"])
         psi = build_psi(psi_model, state_play.num_plays, playbook)
         psi_ckpt = load_checkpoint(run_dir / "checkpoints" / "psi.pt")
@@ -69,7 +62,7 @@ def main(argv=None) -> None:
         psi.eval()
         gcbc = None
         if (run_dir / "checkpoints" / "gcbc.pt").exists():
-            gcbc = PlayBC(demos.obs_dim, state_play.num_plays, goal_dim=demos.obs_dim,
+            gcbc = PlayBC(obs_dim, state_play.num_plays, goal_dim=obs_dim,
                           hidden=config["gcbc"]["hidden"], normalizer=playbook.normalizer)
             gcbc.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "gcbc.pt")["module"])
             gcbc.eval()

@@ -181,6 +181,15 @@ def test_delta_loss_counts_only_the_real_tokens_of_padded_sequences():
     assert torch.allclose(masked, expected)
     with pytest.raises(ValueError, match="both state_real and play_real"):
         delta.loss(states, plays, state_real)
+    # token_nll: the same terms, split into state and play targets (targets 2, 6, 10 of a sequence are plays)
+    split = delta.token_nll(states, plays, state_real, play_real)
+    play_at = [2, 6, 10]
+    state_at = [j for j in range(11) if j not in play_at]
+    torch.testing.assert_close(split["play"], torch.cat([nll[0, play_at], nll[1, [2]]]))
+    torch.testing.assert_close(split["state"], torch.cat([nll[0, state_at], nll[1, [0, 1, 3, 4, 5]]]))
+    whole = delta.token_nll(states, plays)
+    assert len(whole["state"]) == 2 * 8 and len(whole["play"]) == 2 * 3
+    torch.testing.assert_close(torch.cat([whole["state"], whole["play"]]).mean(), delta.loss(states, plays))
 
 
 class _ToyDelta:

@@ -311,6 +311,18 @@ def test_plan_recipe_smoke_and_resume(tmp_path):
     for ckpt in ("playbook", "psi", "gcbc"):
         assert (run_dir / "checkpoints" / f"{ckpt}.pt").exists()
     assert "| ≥ 1 of 1 done |" in out.stdout
+    # the folder read back (as the benchmarks read it): its playbook, and the state-play data its selectors saw
+    from torchrl_playbook.pipeline import load_plan_folder
+    from torchrl_playbook.training.trainer import load_checkpoint
+
+    config, playbook, state_play = load_plan_folder(run_dir, tmp_path / "scratch")
+    assert config == json.loads((run_dir / "config.json").read_text()) and not playbook.training
+    saved = load_checkpoint(run_dir / "checkpoints" / "playbook.pt")["module"]
+    assert all(torch.equal(v, saved[k]) for k, v in playbook.state_dict().items())
+    recorded = json.loads((run_dir / "play_usage.json").read_text())
+    assert {t: state_play.play_histogram(i).tolist() for i, t in enumerate(recorded)} == recorded
+    with pytest.raises(FileNotFoundError, match="not a maniskill_plan run folder"):
+        load_plan_folder(tmp_path / "scratch", tmp_path / "scratch2")
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "resumed" in again.stderr
     table = lambda s: [line for line in s.splitlines() if line.startswith("| ")]  # noqa: E731

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -24,16 +25,21 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import RandomSampler
 
 from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, make_actor, make_baseline
-from torchrl_playbook.config import GCBCTrainConfig, PsiTrainConfig, TTTrainConfig
+from torchrl_playbook.config import (
+    DataConfig, GCBCTrainConfig, PlaybookTrainConfig, PsiTrainConfig, TTTrainConfig, replace,
+)
 from torchrl_playbook.data import Demonstrations
 from torchrl_playbook.data.goals import GoalRelabel, GoalReplayBuffer, goal_buffer
 from torchrl_playbook.data.state_play import StatePlayData, padded_sequences
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PlayBC, make_playbook_policy
 from torchrl_playbook.objectives import PlayBCLoss, Psi
+from torchrl_playbook.io import read_json
+from torchrl_playbook.pipeline.playbook_bc import build_playbook, convert, load_data
 from torchrl_playbook.pipeline.run import Run, remove_matching
 from torchrl_playbook.planning.trajectory import TTPlanConfig
 from torchrl_playbook.training import OfflineTrainer
+from torchrl_playbook.training.trainer import load_checkpoint
 
 
 def build_psi(model_cfg, num_plays: int, playbook: Playbook) -> Psi:
@@ -49,6 +55,26 @@ def build_delta(model_cfg, num_plays: int, playbook: Playbook):
 
     codec = LatentCodec(playbook.normalizer, playbook.state_vae) if model_cfg.tokens == "latent" else None
     return Delta.fit(torch.zeros(2, playbook.config.obs_dim), num_plays, model_cfg, codec=codec)
+
+
+def load_plan_folder(run_dir: str | Path, scratch: str | Path) -> tuple[dict, Playbook, StatePlayData]:
+    """A ``recipes/maniskill_plan.py`` run folder, read only: its recorded config, its trained playbook (eval mode)
+    and the state-play data that playbook converts from the folder's demonstrations, rebuilt under ``scratch``
+    (buffers are rebuilt by every run, so this is the data the folder's Psi, GCBC and Delta trained on)."""
+    run_dir = Path(run_dir)
+    ckpt = run_dir / "checkpoints" / "playbook.pt"
+    for path in (run_dir / "config.json", ckpt):
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: missing; {run_dir} is not a maniskill_plan run folder with a trained "
+                                    "playbook")
+    config = read_json(run_dir / "config.json")
+    pb_cfg = replace(PlaybookTrainConfig(), config["playbook"])
+    run = Run(dir=Path(scratch), progress=False)
+    demos = load_data(DataConfig.from_dict(config["data"]), run, pb_cfg.horizon)
+    playbook = build_playbook(pb_cfg, demos)
+    playbook.load_state_dict(load_checkpoint(ckpt)["module"])
+    playbook.eval()
+    return config, playbook, convert(playbook, demos, run)
 
 
 def train_psi(cfg: PsiTrainConfig, state_play: StatePlayData, playbook: Playbook, run: Run, name: str = "psi") -> Psi:

@@ -410,6 +410,18 @@ class Delta(nn.Module):
         return local + self.offset[position % self.stride]
 
     # -- training -------------------------------------------------------------------------------------------
+    def _next_token_logits(self, states: torch.Tensor, plays: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits [B, T - 1, width] of every token after the first, and its target within its slot's vocabulary."""
+        tok = self.sequence_tokens(states, plays)
+        logits, _ = self.gpt(tok[:, :-1], keep_cache=False)
+        pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
+        return self._masked(logits, 1), tok[:, 1:] - self.offset[pos]
+
+    def _real_targets(self, state_real: torch.Tensor, play_real: torch.Tensor) -> torch.Tensor:
+        """[B, L] state and play masks -> [B, T - 1]: which next-token targets are data."""
+        real = torch.cat([state_real.unsqueeze(-1).expand(-1, -1, self.stride - 1), play_real.unsqueeze(-1)], -1)
+        return real.reshape(real.shape[0], -1)[:, 1:]
+
     def loss(self, states: torch.Tensor, plays: torch.Tensor, state_real: Optional[torch.Tensor] = None,
              play_real: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Next-token cross-entropy of the sequences ([B, L, D], [B, L]).
@@ -417,19 +429,27 @@ class Delta(nn.Module):
         ``state_real``, ``play_real`` ([B, L] bool, both or neither): which states and plays are data, the others
         padding (:func:`~torchrl_playbook.data.state_play.padded_sequences`); the mean is then over the real
         tokens only. Padding must come after the real tokens of its sequence (causal attention)."""
-        tok = self.sequence_tokens(states, plays)
-        logits, _ = self.gpt(tok[:, :-1], keep_cache=False)
-        logits = self._masked(logits, 1)
-        pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
-        target = tok[:, 1:] - self.offset[pos]
         if (state_real is None) != (play_real is None):
             raise ValueError("Delta.loss: give both state_real and play_real, or neither")
+        logits, target = self._next_token_logits(states, plays)
         if state_real is None:
             return F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1))
-        real = torch.cat([state_real.unsqueeze(-1).expand(-1, -1, self.stride - 1), play_real.unsqueeze(-1)], -1)
-        real = real.reshape(real.shape[0], -1)[:, 1:].reshape(-1)
         ce = F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1), reduction="none")
-        return ce[real].mean()
+        return ce[self._real_targets(state_real, play_real).reshape(-1)].mean()
+
+    @torch.no_grad()
+    def token_nll(self, states: torch.Tensor, plays: torch.Tensor, state_real: Optional[torch.Tensor] = None,
+                  play_real: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
+        """The per-token terms of :meth:`loss`, split by kind: ``{"state": nll, "play": nll}``, each the 1-D
+        tensor of the next-token NLL (nats) of every real target of that kind (all of them without masks)."""
+        if (state_real is None) != (play_real is None):
+            raise ValueError("Delta.token_nll: give both state_real and play_real, or neither")
+        logits, target = self._next_token_logits(states, plays)
+        ce = F.cross_entropy(logits.transpose(1, 2), target, reduction="none")  # [B, T - 1]
+        real = (torch.ones_like(ce, dtype=torch.bool) if state_real is None
+                else self._real_targets(state_real, play_real))
+        is_play = (torch.arange(1, ce.shape[1] + 1, device=ce.device) % self.stride == self.stride - 1).expand_as(ce)
+        return {"state": ce[real & ~is_play], "play": ce[real & is_play]}
 
     # -- sampling -------------------------------------------------------------------------------------------
     @torch.no_grad()
