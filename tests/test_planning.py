@@ -25,14 +25,16 @@ def test_quantile_bins_hold_equal_counts_and_decode_inside_their_bin():
             assert members.min() - 1e-6 <= back[tok[:, d] == b, d][0] <= members.max() + 1e-6
 
 
-def _delta(obs_dim=3, plays=4, transitions=3, seed=0):
+def _delta(obs_dim=3, plays=4, transitions=3, seed=0, tie_head=False):
     torch.manual_seed(seed)
     states = torch.rand(500, obs_dim)
-    return Delta.fit(states, plays, DeltaConfig(layers=2, heads=2, embed=32, bins=8, transitions=transitions))
+    return Delta.fit(states, plays, DeltaConfig(layers=2, heads=2, embed=32, bins=8, transitions=transitions,
+                                                tie_head=tie_head))
 
 
-def test_kv_cache_gives_the_logits_of_full_recomputation():
-    delta = _delta().eval()
+@pytest.mark.parametrize("tie_head", [False, True])
+def test_kv_cache_gives_the_logits_of_full_recomputation(tie_head):
+    delta = _delta(tie_head=tie_head).eval()
     states, plays = torch.rand(5, 3, 3), torch.randint(0, 4, (5, 3))
     tok = delta.sequence_tokens(states, plays)
     full, _ = delta.gpt(tok)
@@ -124,9 +126,11 @@ def test_categorical_sampling_follows_the_probabilities_and_never_draws_an_impos
         sample_categorical(torch.softmax(torch.full((2, 3), -float("inf")), -1))
 
 
-def test_delta_overfits_a_tiny_sequence_set():
-    delta = _delta()
-    states = torch.rand(4, 3, 3)
+@pytest.mark.parametrize("tie_head", [False, True])
+def test_delta_overfits_a_tiny_sequence_set(tie_head):
+    delta = _delta(tie_head=tie_head)
+    states = torch.rand(4, 3, 3, generator=torch.Generator().manual_seed(0))
+    states[:, 0, 0] = torch.tensor([0.06, 0.31, 0.56, 0.81])  # first tokens apart: every next token determined
     plays = torch.tensor([[0, 1, 2], [3, 2, 1], [1, 1, 0], [2, 0, 3]])
     opt = torch.optim.Adam(delta.gpt.parameters(), 3e-3)
     first = float(delta.loss(states, plays).detach())
@@ -143,6 +147,28 @@ def test_delta_overfits_a_tiny_sequence_set():
     assert torch.equal(delta.to_global(logits.argmax(-1), 3), tok[:, 3])
     logits, cache = delta.step(tok[:, 3], cache, 3)
     assert torch.equal(delta.to_global(logits.argmax(-1), 4), tok[:, 4])
+
+
+def test_a_tied_head_scores_each_bin_and_play_by_its_own_input_embedding():
+    """--delta.tie-head: no head of its own; the logit of bin b of state dimension d (of play p) is the final
+    hidden state times the embedding of the token that bin (play) is, and gradients reach the embedding from it."""
+    delta = _delta(tie_head=True).eval()
+    assert delta.gpt.head is None and not any(name.startswith("gpt.head") for name, _ in delta.named_parameters())
+    states, plays = torch.rand(2, 3, 3), torch.randint(0, 4, (2, 3))
+    tok = delta.sequence_tokens(states, plays)
+    logits, _ = delta.gpt(tok, keep_cache=False)
+    hidden = {}
+    delta.gpt.ln.register_forward_hook(lambda m, i, o: hidden.setdefault("h", o))
+    delta.gpt(tok, keep_cache=False)
+    E = delta.gpt.tok.weight
+    for t in (0, 1, 2, 3, 6):  # outputs predicting dims 1, 2, the play, state 1's dim 0, state 1's play
+        slot = (t + 1) % delta.stride
+        count = 4 if slot == delta.obs_dim else 8
+        ids = delta.offset[slot] + torch.arange(count)
+        torch.testing.assert_close(logits[:, t, :count], hidden["h"][:, t] @ E[ids].T)
+    state_dict = delta.state_dict()
+    assert "gpt.head_ids" in state_dict and "gpt.head" not in state_dict
+    assert "gpt.head" in _delta().state_dict()  # the default keeps its per-position heads
 
 
 def test_delta_dropout_acts_in_training_only():

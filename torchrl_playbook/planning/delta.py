@@ -37,6 +37,10 @@ class DeltaConfig:
     transitions + the current state + its horizon of 5)"""
     dropout: float = 0.0
     """dropout on the embeddings, the attention weights and the residual branches, in training only (nanoGPT's)"""
+    tie_head: bool = False
+    """the output heads read the token embeddings (nanoGPT's weight tying): a bin's logit is the product with that
+    bin's own input embedding, so carrying a state dimension's bin forward is one mapping for every bin, not one
+    learned per bin (by default each position has its own head, as the trajectory transformer's)"""
     tokens: Literal["state", "latent"] = "state"
     """what a state's tokens discretize: the state itself, or the playbook's state-VAE latent (the official code's:
     fewer tokens per transition; imagined latents are decoded back to states for Psi)"""
@@ -240,7 +244,10 @@ class GPT(nn.Module):
     ``width`` ids its next token may take, so no output is spent on the ids of other positions.
     """
 
-    def __init__(self, vocab: int, block: int, cfg: DeltaConfig, stride: int = 1, width: Optional[int] = None):
+    def __init__(self, vocab: int, block: int, cfg: DeltaConfig, stride: int = 1, width: Optional[int] = None,
+                 head_ids: Optional[torch.Tensor] = None):
+        """``head_ids`` [stride, width]: with ``cfg.tie_head``, the global id of each position's local outputs (its
+        entries past a position's own count are masked by the caller and may hold any id)."""
         super().__init__()
         self.block, self.stride, self.dropout = block, stride, cfg.dropout
         width = width or vocab
@@ -248,7 +255,15 @@ class GPT(nn.Module):
         self.pos = nn.Embedding(block, cfg.embed)
         self.blocks = nn.ModuleList(_Block(cfg.embed, cfg.heads, cfg.dropout) for _ in range(cfg.layers))
         self.ln = nn.LayerNorm(cfg.embed)
-        self.head = nn.Parameter(torch.randn(stride, cfg.embed, width) * 0.02)
+        if cfg.tie_head:
+            if head_ids is None:
+                head_ids = torch.arange(width).expand(stride, width)
+            if head_ids.shape != (stride, width) or not bool(((head_ids >= 0) & (head_ids < vocab)).all()):
+                raise ValueError(f"GPT: head_ids must be [{stride}, {width}] ids below {vocab}")
+            self.head = None
+            self.register_buffer("head_ids", head_ids.clone())
+        else:
+            self.head = nn.Parameter(torch.randn(stride, cfg.embed, width) * 0.02)
         self.apply(self._init)
 
     @staticmethod
@@ -273,8 +288,11 @@ class GPT(nn.Module):
         for i, blk in enumerate(self.blocks):
             x, kv = blk(x, None if cache is None else cache.layer(i))
             layers.append(kv)
-        heads = self.head[(torch.arange(past, past + T, device=idx.device) + 1) % self.stride]  # [T, C, width]
-        logits = torch.einsum("btc,tcw->btw", self.ln(x), heads)
+        slot = (torch.arange(past, past + T, device=idx.device) + 1) % self.stride
+        if self.head is None:  # tied: each output is the embedding of the token it stands for
+            logits = torch.einsum("btc,twc->btw", self.ln(x), self.tok.weight[self.head_ids[slot]])
+        else:
+            logits = torch.einsum("btc,tcw->btw", self.ln(x), self.head[slot])  # [T, C, width] heads
         if cache is not None:
             cache.length += T
         elif keep_cache:
@@ -364,10 +382,12 @@ class Delta(nn.Module):
             allowed[self.obs_dim, :num_plays] = True
         self.stride, self.width = allowed.shape  # tokens per transition; the heads' local outputs
         self.vocab = int(allowed.sum())
-        self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg, self.stride, self.width)
+        offset = torch.arange(self.stride) * cfg.bins  # local -> global id
+        head_ids = (offset[:, None] + torch.arange(self.width)).clamp_max(self.vocab - 1)  # past the count: masked
+        self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg, self.stride, self.width, head_ids)
         # the heads' outputs are local (bin b or play p) and masked past a position's own count
         self.register_buffer("allowed", allowed)
-        self.register_buffer("offset", torch.arange(self.stride) * cfg.bins)  # local -> global id
+        self.register_buffer("offset", offset)
 
     @classmethod
     def fit(cls, states: torch.Tensor, num_plays: int, cfg: Optional[DeltaConfig] = None,
