@@ -36,6 +36,9 @@ class DeltaFitConfig:
     """maniskill_plan run folders with checkpoints/playbook.pt (the same in all) and checkpoints/delta.pt"""
     sequences: int = 4000
     """long-episode sequences scored (drawn among every start, the same for every folder)"""
+    per_dim: bool = False
+    """also, per state dimension: the NLL of its tokens in the states after a sequence's first (which have a
+    state before them), and how often its bin is the same as in the state before"""
     seed: int = 0
 
 
@@ -77,6 +80,24 @@ def _nll(delta, states, plays, state_real, play_real, batch: int = 256) -> tuple
     return tuple(float(torch.cat([p[kind] for p in parts]).mean()) for kind in ("state", "play"))
 
 
+@torch.no_grad()
+def _per_dim(delta, states, plays, state_real, play_real, batch: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """[D] mean NLL of each state dimension's real tokens after the first state of each sequence, and [D] the
+    share of those states whose bin in that dimension equals the state before's."""
+    later = state_real.clone()
+    later[:, 0] = False  # the first state has no state before it
+    sums, counts = torch.zeros(delta.obs_dim), torch.zeros(delta.obs_dim)
+    for i in range(0, len(states), batch):
+        part = delta.token_nll(states[i : i + batch], plays[i : i + batch], later[i : i + batch],
+                               play_real[i : i + batch])
+        sums.index_add_(0, part["state_dim"], part["state"])
+        counts.index_add_(0, part["state_dim"], torch.ones_like(part["state"]))
+    bins = delta.discretizer.encode(states if delta.codec is None else delta.codec.encode(states.float()))
+    pairs = state_real[:, 1:] & state_real[:, :-1]
+    same = (bins[:, 1:] == bins[:, :-1])[pairs].float().mean(0)
+    return sums / counts, same
+
+
 def main(argv=None) -> None:
     cfg = cli(DeltaFitConfig, argv=argv, description=__doc__)
     torch.set_num_threads(1)
@@ -84,7 +105,7 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         config, playbook, state_play = load_plan_folder(first, tmp)
         data = state_play.storage[: state_play.num_windows]
-        rows = []
+        rows, dims = [], []
         for d in map(Path, cfg.run_dirs):
             c = read_json(d / "config.json")
             if c["playbook"] != config["playbook"] or c["data"] != config["data"] or c["seed"] != config["seed"]:
@@ -96,11 +117,22 @@ def main(argv=None) -> None:
                                      torch.Generator().manual_seed(cfg.seed))
             rows.append((d.name, c["delta"].get("pad_short", False), _nll(delta, *long), _nll(delta, *short),
                          len(long[0]), len(short[0])))
+            if cfg.per_dim:
+                dims.append((d.name, _per_dim(delta, *long), _per_dim(delta, *short)))
     print("| run folder | pad_short | long episodes: state / play NLL | short episodes: state / play NLL |")
     print("|---|---|---|---|")
     for name, pad, lg, sh, n_long, n_short in rows:
         print(f"| {name} | {pad} | {lg[0]:.3f} / {lg[1]:.3f} | {sh[0]:.3f} / {sh[1]:.3f} |")
     print(f"\n{rows[0][4]} long-episode sequences, {rows[0][5]} short episodes; nats per token")
+    for name, (nll_long, same_long), (nll_short, same_short) in dims:
+        print(f"\n{name}, per state dimension (states after the first of each sequence):\n")
+        print("| dim | long: NLL | long: same bin as before | short: NLL | short: same bin as before |")
+        print("|---|---|---|---|---|")
+        for j in range(len(nll_long)):
+            print(f"| {j} | {nll_long[j]:.2f} | {same_long[j]:.2f} | {nll_short[j]:.2f} | {same_short[j]:.2f} |")
+        static = same_short > 0.99
+        print(f"\nshort episodes, the {int(static.sum())} dimensions whose bin stays (same > 0.99): NLL "
+              f"{nll_short[static].mean():.2f}; the others {nll_short[~static].mean():.2f}")
 
 
 if __name__ == "__main__":

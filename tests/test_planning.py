@@ -213,6 +213,7 @@ def test_delta_loss_counts_only_the_real_tokens_of_padded_sequences():
     state_at = [j for j in range(11) if j not in play_at]
     torch.testing.assert_close(split["play"], torch.cat([nll[0, play_at], nll[1, [2]]]))
     torch.testing.assert_close(split["state"], torch.cat([nll[0, state_at], nll[1, [0, 1, 3, 4, 5]]]))
+    assert split["state_dim"].tolist() == [1, 2, 0, 1, 2, 0, 1, 2] + [1, 2, 0, 1, 2]
     whole = delta.token_nll(states, plays)
     assert len(whole["state"]) == 2 * 8 and len(whole["play"]) == 2 * 3
     torch.testing.assert_close(torch.cat([whole["state"], whole["play"]]).mean(), delta.loss(states, plays))

@@ -461,15 +461,17 @@ class Delta(nn.Module):
     def token_nll(self, states: torch.Tensor, plays: torch.Tensor, state_real: Optional[torch.Tensor] = None,
                   play_real: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
         """The per-token terms of :meth:`loss`, split by kind: ``{"state": nll, "play": nll}``, each the 1-D
-        tensor of the next-token NLL (nats) of every real target of that kind (all of them without masks)."""
+        tensor of the next-token NLL (nats) of every real target of that kind (all of them without masks), and
+        ``"state_dim"``: the state dimension (token slot) of each ``"state"`` entry."""
         if (state_real is None) != (play_real is None):
             raise ValueError("Delta.token_nll: give both state_real and play_real, or neither")
         logits, target = self._next_token_logits(states, plays)
         ce = F.cross_entropy(logits.transpose(1, 2), target, reduction="none")  # [B, T - 1]
         real = (torch.ones_like(ce, dtype=torch.bool) if state_real is None
                 else self._real_targets(state_real, play_real))
-        is_play = (torch.arange(1, ce.shape[1] + 1, device=ce.device) % self.stride == self.stride - 1).expand_as(ce)
-        return {"state": ce[real & ~is_play], "play": ce[real & is_play]}
+        slot = (torch.arange(1, ce.shape[1] + 1, device=ce.device) % self.stride).expand_as(ce)
+        is_play = slot == self.stride - 1
+        return {"state": ce[real & ~is_play], "play": ce[real & is_play], "state_dim": slot[real & ~is_play]}
 
     # -- sampling -------------------------------------------------------------------------------------------
     @torch.no_grad()
