@@ -87,6 +87,9 @@ class ExtendPlanConfig:
         run_checks(self)
 
     def check(self) -> None:
+        if self.delta.extra_files:
+            raise FieldError(self, "delta.extra_files", "each step's Delta trains on that step's data: "
+                             "recipes/maniskill_plan.py only")
         if len(self.steps) < 2:
             raise FieldError(self, "steps", f"must name two or more steps (the base and an extension), got {self.steps}")
         if len(self.episodes) != len(self.steps):

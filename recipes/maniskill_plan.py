@@ -8,6 +8,7 @@ and evaluate the selectors on sub-task chains.
     python recipes/maniskill_plan.py --selectors psi_greedy gcbc beam mcts   # and the planners with Delta
     python recipes/maniskill_plan.py --selectors psi_policy beam --beam.value v   # IQL's own policy; V as value
     python recipes/maniskill_plan.py --selectors psi_bcq --psi.conservative 0.01  # Q among supported plays; CQL term
+    python recipes/maniskill_plan.py --selectors beam --delta.tie-head --delta.extra-files more_play.h5  # Delta on more
 
 Everything lands in the run folder (``torchrl_playbook.pipeline.run``): started again with the same ``--run-dir``
 it resumes every stage and refuses a changed config unless ``--force``. Scenarios are described in
@@ -15,6 +16,7 @@ it resumes every stage and refuses a changed config unless ``--force``. Scenario
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -35,8 +37,16 @@ from torchrl_playbook.planning.scenarios import evaluation_seed
 def main(cfg: PlanConfig) -> dict:
     start = time.time()
     run = open_run(cfg, "plan", cfg.seed, cfg.run, cfg.logger, on_force=remove_stale_plan_outputs)
+    planners = {"beam", "mcts"} & set(cfg.selectors)
     with run.stage("load"):
         demos = load_data(cfg.data, run, cfg.playbook.horizon)
+        delta_demos = None
+        if planners and cfg.delta.extra_files:  # read now: a bad file fails before any training
+            delta_demos = load_data(dataclasses.replace(cfg.data, files=cfg.data.files + cfg.delta.extra_files), run,
+                                    cfg.playbook.horizon, buffer="delta_demos")
+            if delta_demos.tasks != demos.tasks:
+                raise ValueError(f"--delta.extra-files {list(cfg.delta.extra_files)}: tasks {delta_demos.tasks}, "
+                                 f"--data.files' are {demos.tasks}")
     run.record_config()
     with run.stage("playbook"):
         playbook = train_playbook(cfg.playbook, demos, run)
@@ -53,7 +63,6 @@ def main(cfg: PlanConfig) -> dict:
             selectors["psi_policy"] = PsiPolicy(psi)
         if "psi_bcq" in cfg.selectors:
             selectors["psi_bcq"] = PsiBCQ(psi, cfg.bcq_threshold)
-    planners = {"beam", "mcts"} & set(cfg.selectors)
     guided = ("beam" in planners and cfg.beam.proposal == "policy") or ("mcts" in planners and cfg.mcts.prior == "policy")
     gcbc = None
     if {"gcbc", "gcbc_sample"} & set(cfg.selectors) or guided:
@@ -65,7 +74,9 @@ def main(cfg: PlanConfig) -> dict:
             selectors["gcbc_sample"] = SampledPlay(gcbc)
     if planners:
         with run.stage("delta"):
-            delta = train_delta(cfg.delta, state_play, run, playbook)
+            delta_data = state_play if delta_demos is None else convert(playbook, delta_demos, run,
+                                                                        name="delta_state_play")
+            delta = train_delta(cfg.delta, delta_data, run, playbook)
         policy = None if gcbc is None else (lambda s, g: gcbc(s, goal=g))
         if "beam" in cfg.selectors:
             selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam, policy=policy,

@@ -344,15 +344,26 @@ def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     cmd = [sys.executable, str(root / "recipes" / "maniskill_plan.py"), "--preset", "smoke", "--run-dir", str(run_dir),
            "--no-progress", "--threads", "1", "--selectors", "beam", "mcts", "psi_policy", "psi_bcq", "--beam.proposal",
            "policy", "--mcts.prior", "policy", "--delta.tokens", "latent", "--beam.value", "v", "--mcts.value", "v",
-           "--psi.conservative", "0.01", "--delta.pad-short"]
+           "--psi.conservative", "0.01", "--delta.pad-short", "--delta.tie-head", "--delta.extra-files",
+           "datasets/PlayTable-v1.h5"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads((run_dir / "config.json").read_text())["delta"]["pad_short"] is True
+    # Delta's data: --data.files and the extra file (here the same one again: twice the windows on every play);
+    # the selectors' state-play data is --data.files' alone
+    usage = json.loads((run_dir / "play_usage.json").read_text())["PlayTable-v1"]
+    assert json.loads((run_dir / "delta_state_play_usage.json").read_text())["PlayTable-v1"] == [2 * n for n in usage]
     for name in ("beam", "mcts", "psi_policy", "psi_bcq"):
         assert json.loads((run_dir / "eval" / f"{name}_k1.json").read_text())["scenarios"] == 2
     assert not (run_dir / "eval" / "gcbc_k1.json").exists() and (run_dir / "checkpoints" / "gcbc.pt").exists()
     delta = torch.load(run_dir / "checkpoints" / "delta.pt", weights_only=False)["module"]
     assert any(k.startswith("codec.vae.") for k in delta)  # the latent codec is part of Delta
+    assert "gpt.head_ids" in delta and "gpt.head" not in delta  # tied heads
+    # a missing extra file is refused at the start, before any training
+    bad_cmd = [str(tmp_path / "bad") if c == str(run_dir) else c for c in cmd[:-1]] + ["no_such_play.h5"]
+    bad = subprocess.run(bad_cmd, capture_output=True, text=True, timeout=600)
+    assert bad.returncode != 0 and "no_such_play.h5" in bad.stderr
+    assert not (tmp_path / "bad" / "checkpoints" / "playbook.pt").exists()
     assert (run_dir / "metrics" / "plan" / "scalars" / "psi" / "loss_conservative.csv").exists()
 
 

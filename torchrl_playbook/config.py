@@ -309,6 +309,9 @@ class DeltaTrainConfig:
     pad_short: bool = False
     """Delta: also train on episodes shorter than a sequence, whole, with the state each ended in, right-padded and
     the padding masked out of the loss (by default only episodes of ``transitions`` windows or more are sampled)"""
+    extra_files: tuple[str, ...] = ()
+    """Delta: more play data for Delta alone, demonstration files of the same task converted by the trained
+    playbook and trained on with ``--data.files``' (the playbook, Psi and GCBC train on ``--data.files`` only)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -316,6 +319,7 @@ class DeltaTrainConfig:
     def check(self) -> None:
         positive(self, "steps", "batch_size")
         check_range(self, "lr", 0, lo_open=True)
+        self.extra_files = tuple(self.extra_files)
 
 
 @dataclass
@@ -331,6 +335,8 @@ class TTTrainConfig(DeltaTrainConfig):
         super().check()
         if self.pad_short:
             raise FieldError(self, "pad_short", "TT+IQL pads episode ends itself (demonstration windows): Delta only")
+        if self.extra_files:
+            raise FieldError(self, "extra_files", "TT+IQL trains on --data.files' demonstrations: Delta only")
         if self.model.tokens != "state":
             raise FieldError(self, "tokens", "TT+IQL tokenizes states and actions themselves: must be 'state'")
         if self.plan.horizon + 1 > self.model.transitions:
