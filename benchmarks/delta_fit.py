@@ -9,7 +9,8 @@ trains on them.
 
 Every folder must hold the same playbook (a copy of one folder, its Delta retrained) so that the state-play data,
 converted once from the first folder's playbook, is each Delta's own training data. In-sample figures: the
-folders' Deltas trained on all of it. Deltas fitted with other discretizers (``pad_short`` adds the episodes'
+folders' Deltas trained on all of it (on its long episodes; a folder run with ``--delta.extra-files`` trained on
+more, its short episodes stay unseen). Deltas fitted with other discretizers (``pad_short`` adds the episodes'
 ending states to the fit) score tokens of slightly different bins.
 """
 from __future__ import annotations
@@ -77,6 +78,8 @@ def _nll(delta, states, plays, state_real, play_real, batch: int = 256) -> tuple
     """Mean NLL of the real state tokens and of the real play tokens (each as a target)."""
     parts = [delta.token_nll(states[i : i + batch], plays[i : i + batch], state_real[i : i + batch],
                              play_real[i : i + batch]) for i in range(0, len(states), batch)]
+    if not parts:  # no sequences of that kind (a folder without short episodes)
+        return float("nan"), float("nan")
     return tuple(float(torch.cat([p[kind] for p in parts]).mean()) for kind in ("state", "play"))
 
 

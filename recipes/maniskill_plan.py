@@ -17,6 +17,7 @@ it resumes every stage and refuses a changed config unless ``--force``. Scenario
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from pathlib import Path
 
@@ -33,6 +34,8 @@ from torchrl_playbook.planning import (
 )
 from torchrl_playbook.planning.scenarios import evaluation_seed
 
+logger = logging.getLogger("maniskill_plan")
+
 
 def main(cfg: PlanConfig) -> dict:
     start = time.time()
@@ -44,9 +47,12 @@ def main(cfg: PlanConfig) -> dict:
         if planners and cfg.delta.extra_files:  # read now: a bad file fails before any training
             delta_demos = load_data(dataclasses.replace(cfg.data, files=cfg.data.files + cfg.delta.extra_files), run,
                                     cfg.playbook.horizon, buffer="delta_demos")
-            if delta_demos.tasks != demos.tasks:
-                raise ValueError(f"--delta.extra-files {list(cfg.delta.extra_files)}: tasks {delta_demos.tasks}, "
-                                 f"--data.files' are {demos.tasks}")
+            if delta_demos.tasks != demos.tasks or delta_demos.obs_dim != demos.obs_dim:
+                raise ValueError(f"--delta.extra-files {list(cfg.delta.extra_files)}: tasks {delta_demos.tasks} "
+                                 f"with {delta_demos.obs_dim}-D states together, --data.files' alone "
+                                 f"{demos.tasks} with {demos.obs_dim}-D")
+        elif cfg.delta.extra_files:
+            logger.warning("--delta.extra-files unused: no planner (beam, mcts) among the selectors")
     run.record_config()
     with run.stage("playbook"):
         playbook = train_playbook(cfg.playbook, demos, run)

@@ -166,6 +166,8 @@ def test_a_tied_head_scores_each_bin_and_play_by_its_own_input_embedding():
         count = 4 if slot == delta.obs_dim else 8
         ids = delta.offset[slot] + torch.arange(count)
         torch.testing.assert_close(logits[:, t, :count], hidden["h"][:, t] @ E[ids].T)
+    delta.gpt(tok, keep_cache=False)[0][0, 0, 3].backward()  # the logit of bin 3 of dimension 1
+    assert delta.gpt.tok.weight.grad[delta.offset[1] + 3].abs().sum() > 0
     state_dict = delta.state_dict()
     assert "gpt.head_ids" in state_dict and "gpt.head" not in state_dict
     assert "gpt.head" in _delta().state_dict()  # the default keeps its per-position heads

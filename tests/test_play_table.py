@@ -339,26 +339,46 @@ def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     import sys
     from pathlib import Path
 
+    import h5py
+
     root = Path(__file__).resolve().parents[1]
     run_dir = tmp_path / "run"
+    # more play data for Delta: the shipped file's first 10 episodes, a file of their own
+    extra = tmp_path / "more_play.h5"
+    meta = json.loads((root / "datasets" / "PlayTable-v1.json").read_text())
+    meta["episodes"] = meta["episodes"][:10]
+    (tmp_path / "more_play.json").write_text(json.dumps(meta))
+    with h5py.File(root / "datasets" / "PlayTable-v1.h5") as src, h5py.File(extra, "w") as dst:
+        for e in meta["episodes"]:
+            src.copy(f"traj_{e['episode_id']}", dst)
     cmd = [sys.executable, str(root / "recipes" / "maniskill_plan.py"), "--preset", "smoke", "--run-dir", str(run_dir),
            "--no-progress", "--threads", "1", "--selectors", "beam", "mcts", "psi_policy", "psi_bcq", "--beam.proposal",
            "policy", "--mcts.prior", "policy", "--delta.tokens", "latent", "--beam.value", "v", "--mcts.value", "v",
-           "--psi.conservative", "0.01", "--delta.pad-short", "--delta.tie-head", "--delta.extra-files",
-           "datasets/PlayTable-v1.h5"]
+           "--psi.conservative", "0.01", "--delta.pad-short", "--delta.tie-head", "--delta.extra-files", str(extra)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads((run_dir / "config.json").read_text())["delta"]["pad_short"] is True
-    # Delta's data: --data.files and the extra file (here the same one again: twice the windows on every play);
-    # the selectors' state-play data is --data.files' alone
-    usage = json.loads((run_dir / "play_usage.json").read_text())["PlayTable-v1"]
-    assert json.loads((run_dir / "delta_state_play_usage.json").read_text())["PlayTable-v1"] == [2 * n for n in usage]
+    # Delta's data: --data.files and the extra file; the selectors' state-play data is --data.files' alone
+    usage = sum(json.loads((run_dir / "play_usage.json").read_text())["PlayTable-v1"])
+    assert usage < sum(json.loads((run_dir / "delta_state_play_usage.json").read_text())["PlayTable-v1"])
     for name in ("beam", "mcts", "psi_policy", "psi_bcq"):
         assert json.loads((run_dir / "eval" / f"{name}_k1.json").read_text())["scenarios"] == 2
     assert not (run_dir / "eval" / "gcbc_k1.json").exists() and (run_dir / "checkpoints" / "gcbc.pt").exists()
     delta = torch.load(run_dir / "checkpoints" / "delta.pt", weights_only=False)["module"]
     assert any(k.startswith("codec.vae.") for k in delta)  # the latent codec is part of Delta
     assert "gpt.head_ids" in delta and "gpt.head" not in delta  # tied heads
+    # Delta's discretizer was fitted on more than the selectors' data (as train_delta fits it: the window states
+    # and, with pad_short, the ending states, on their latents)
+    from torchrl_playbook.pipeline import load_plan_folder
+    from torchrl_playbook.planning.delta import LatentCodec, QuantileDiscretizer
+
+    config, playbook, state_play = load_plan_folder(run_dir, tmp_path / "scratch")
+    stored = state_play.storage[: state_play.num_windows]
+    states = torch.cat([stored["observation"], stored["next", "observation"][stored["next", "done"].reshape(-1)]])
+    with torch.no_grad():
+        latents = LatentCodec(playbook.normalizer, playbook.state_vae).encode(states.float())
+    own = QuantileDiscretizer(latents, config["delta"]["model"]["bins"]).inner
+    assert own.shape == delta["discretizer.inner"].shape and not torch.allclose(own, delta["discretizer.inner"])
     # a missing extra file is refused at the start, before any training
     bad_cmd = [str(tmp_path / "bad") if c == str(run_dir) else c for c in cmd[:-1]] + ["no_such_play.h5"]
     bad = subprocess.run(bad_cmd, capture_output=True, text=True, timeout=600)

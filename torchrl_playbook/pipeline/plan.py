@@ -60,7 +60,8 @@ def build_delta(model_cfg, num_plays: int, playbook: Playbook):
 def load_plan_folder(run_dir: str | Path, scratch: str | Path) -> tuple[dict, Playbook, StatePlayData]:
     """A ``recipes/maniskill_plan.py`` run folder, read only: its recorded config, its trained playbook (eval mode)
     and the state-play data that playbook converts from the folder's demonstrations, rebuilt under ``scratch``
-    (buffers are rebuilt by every run, so this is the data the folder's Psi, GCBC and Delta trained on)."""
+    (buffers are rebuilt by every run, so this is the data the folder's Psi and GCBC trained on, and its Delta
+    unless the folder was run with ``--delta.extra-files``)."""
     run_dir = Path(run_dir)
     ckpt = run_dir / "checkpoints" / "playbook.pt"
     for path in (run_dir / "config.json", ckpt):

@@ -257,7 +257,9 @@ class GPT(nn.Module):
         self.ln = nn.LayerNorm(cfg.embed)
         if cfg.tie_head:
             if head_ids is None:
-                head_ids = torch.arange(width).expand(stride, width)
+                if stride > 1:
+                    raise ValueError("GPT: a tied head over several positions per transition needs head_ids")
+                head_ids = torch.arange(width)[None]
             if head_ids.shape != (stride, width) or not bool(((head_ids >= 0) & (head_ids < vocab)).all()):
                 raise ValueError(f"GPT: head_ids must be [{stride}, {width}] ids below {vocab}")
             self.head = None
@@ -383,7 +385,11 @@ class Delta(nn.Module):
         self.stride, self.width = allowed.shape  # tokens per transition; the heads' local outputs
         self.vocab = int(allowed.sum())
         offset = torch.arange(self.stride) * cfg.bins  # local -> global id
-        head_ids = (offset[:, None] + torch.arange(self.width)).clamp_max(self.vocab - 1)  # past the count: masked
+        head_ids = offset[:, None] + torch.arange(self.width)
+        if int(head_ids[allowed].max()) >= self.vocab:
+            raise ValueError(f"Delta: allowed {tuple(allowed.shape)} does not fit the id layout d * bins + local "
+                             f"of a vocabulary of {self.vocab}")
+        head_ids = head_ids.clamp_max(self.vocab - 1)  # past a position's count: masked, any id will do
         self.gpt = GPT(self.vocab, cfg.transitions * self.stride, cfg, self.stride, self.width, head_ids)
         # the heads' outputs are local (bin b or play p) and masked past a position's own count
         self.register_buffer("allowed", allowed)
