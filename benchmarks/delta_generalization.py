@@ -1,6 +1,6 @@
 """Does Delta generalize to episodes it did not train on? Delta trained as ``train_delta`` trains it (the same
-model, AdamW, learning rate, weight decay, gradient clipping, batch and steps), on the sequences of all but a held-out share of a
-maniskill_plan run folder's long episodes (those with at least a sequence of windows), its state-play data
+model, AdamW, learning rate, weight decay, gradient clipping, batch and steps), on the sequences of all but a
+held-out share of a maniskill_plan run folder's long episodes (those with at least a sequence of windows), its state-play data
 converted by the folder's playbook; every ``--every`` steps the mean next-token NLL (nats) of state and of play
 tokens on held-in sequences and on the held-out episodes' sequences.
 
@@ -73,11 +73,12 @@ def main(argv=None) -> None:
         L = train_cfg.model.transitions
         extra_long = []
         if cfg.extra_files:
-            demos = load_data(DataConfig.from_dict({**config["data"], "files": cfg.extra_files}), Run(Path(tmp), progress=False),
+            scratch = Run(Path(tmp), progress=False)
+            demos = load_data(DataConfig.from_dict({**config["data"], "files": cfg.extra_files}), scratch,
                               playbook.config.horizon, buffer="extra")
             if demos.tasks != state_play.tasks:
                 raise ValueError(f"--extra-files: tasks {demos.tasks}, the folder's are {state_play.tasks}")
-            extra = convert(playbook, demos, Run(Path(tmp), progress=False), name="extra_state_play")
+            extra = convert(playbook, demos, scratch, name="extra_state_play")
             extra = extra.storage[: extra.num_windows]
             extra_long = [(a + len(data), b + len(data)) for a, b in episode_bounds(extra["episode"]) if b - a >= L]
             data = {"episode": data["episode"],  # the folder's episodes only: the held-out draw is among them

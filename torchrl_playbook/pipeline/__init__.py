@@ -7,8 +7,8 @@ from torchrl_playbook.pipeline.playbook_bc import (
     train_play_bc, train_playbook,
 )
 from torchrl_playbook.pipeline.plan import (
-    gc_baseline_policy, gc_iql_value, load_plan_folder, selector_policy, train_delta, train_gc_baseline, train_gcbc, train_psi,
-    train_trajectory_model, tt_iql_policy,
+    gc_baseline_policy, gc_iql_value, load_plan_folder, selector_policy, train_delta, train_gc_baseline, train_gcbc,
+    train_psi, train_trajectory_model, tt_iql_policy,
 )
 from torchrl_playbook.pipeline.run import Run, make_logger, open_run
 

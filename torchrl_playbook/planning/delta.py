@@ -443,8 +443,13 @@ class Delta(nn.Module):
         pos = torch.arange(1, tok.shape[1], device=tok.device) % self.stride
         return self._masked(logits, 1), tok[:, 1:] - self.offset[pos]
 
-    def _real_targets(self, state_real: torch.Tensor, play_real: torch.Tensor) -> torch.Tensor:
-        """[B, L] state and play masks -> [B, T - 1]: which next-token targets are data."""
+    def _real_targets(self, state_real: Optional[torch.Tensor], play_real: Optional[torch.Tensor], caller: str
+                      ) -> Optional[torch.Tensor]:
+        """[B, L] state and play masks -> [B, T - 1]: which next-token targets are data (None without masks)."""
+        if (state_real is None) != (play_real is None):
+            raise ValueError(f"Delta.{caller}: give both state_real and play_real, or neither")
+        if state_real is None:
+            return None
         real = torch.cat([state_real.unsqueeze(-1).expand(-1, -1, self.stride - 1), play_real.unsqueeze(-1)], -1)
         return real.reshape(real.shape[0], -1)[:, 1:]
 
@@ -455,13 +460,12 @@ class Delta(nn.Module):
         ``state_real``, ``play_real`` ([B, L] bool, both or neither): which states and plays are data, the others
         padding (:func:`~torchrl_playbook.data.state_play.padded_sequences`); the mean is then over the real
         tokens only. Padding must come after the real tokens of its sequence (causal attention)."""
-        if (state_real is None) != (play_real is None):
-            raise ValueError("Delta.loss: give both state_real and play_real, or neither")
+        real = self._real_targets(state_real, play_real, "loss")
         logits, target = self._next_token_logits(states, plays)
-        if state_real is None:
+        if real is None:
             return F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1))
         ce = F.cross_entropy(logits.reshape(-1, self.width), target.reshape(-1), reduction="none")
-        return ce[self._real_targets(state_real, play_real).reshape(-1)].mean()
+        return ce[real.reshape(-1)].mean()
 
     @torch.no_grad()
     def token_nll(self, states: torch.Tensor, plays: torch.Tensor, state_real: Optional[torch.Tensor] = None,
@@ -469,12 +473,10 @@ class Delta(nn.Module):
         """The per-token terms of :meth:`loss`, split by kind: ``{"state": nll, "play": nll}``, each the 1-D
         tensor of the next-token NLL (nats) of every real target of that kind (all of them without masks), and
         ``"state_dim"``: the state dimension (token slot) of each ``"state"`` entry."""
-        if (state_real is None) != (play_real is None):
-            raise ValueError("Delta.token_nll: give both state_real and play_real, or neither")
+        real = self._real_targets(state_real, play_real, "token_nll")
         logits, target = self._next_token_logits(states, plays)
         ce = F.cross_entropy(logits.transpose(1, 2), target, reduction="none")  # [B, T - 1]
-        real = (torch.ones_like(ce, dtype=torch.bool) if state_real is None
-                else self._real_targets(state_real, play_real))
+        real = torch.ones_like(ce, dtype=torch.bool) if real is None else real
         slot = (torch.arange(1, ce.shape[1] + 1, device=ce.device) % self.stride).expand_as(ce)
         is_play = slot == self.stride - 1
         return {"state": ce[real & ~is_play], "play": ce[real & is_play], "state_dim": slot[real & ~is_play]}
