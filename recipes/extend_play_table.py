@@ -40,7 +40,7 @@ from torchrl_playbook.config import (
 from torchrl_playbook.data import TrajectoryFileError, read_metadata
 from torchrl_playbook.envs.play_table import SUBTASKS, step_file, step_subtasks
 from torchrl_playbook.io import write_json
-from torchrl_playbook.pipeline import convert, load_data, open_run, selector_policy, train_playbook, train_psi
+from torchrl_playbook.pipeline import SelectorPolicy, convert, load_data, open_run, train_playbook, train_psi
 from torchrl_playbook.pipeline.extend import train_extension
 from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
 from torchrl_playbook.pipeline.run import remove_matching, run_recipe
@@ -197,10 +197,11 @@ def main(cfg: ExtendPlanConfig) -> dict:
                     if not cached and cfg.evaluate == "last" and (i < len(cfg.steps) - 1 or name != "mcts"):
                         continue
                     row[name, k] = evaluate_scenarios(
-                        lambda env, p=planner: selector_policy(playbook, p, env.action_spec, cfg.replan_every),
-                        scenarios, cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos[0].obs_dim,
+                        SelectorPolicy(playbook, planner, cfg.replan_every), scenarios,
+                        cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos[0].obs_dim,
                         progress=run.progress, name=f"step {i} {name}",
-                        seed=evaluation_seed(cfg.seed, f"step{i}_{name}{judged}", k))
+                        seed=evaluation_seed(cfg.seed, f"step{i}_{name}{judged}", k), workers=cfg.scenarios.workers,
+                        threads=cfg.run.threads)
                     if not cached:
                         run.log(f"eval/step{i}/{name}/k{k}/avg_length", row[name, k]["avg_length"])
         rows.append(row)

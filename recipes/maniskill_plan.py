@@ -23,7 +23,7 @@ from pathlib import Path
 
 from torchrl_playbook.config import PLAN_PRESETS, PlanConfig
 from torchrl_playbook.pipeline import (
-    convert, load_data, open_run, selector_policy, train_gcbc, train_playbook, train_psi,
+    SelectorPolicy, convert, load_data, open_run, train_gcbc, train_playbook, train_psi,
 )
 from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs, train_delta
 from torchrl_playbook.pipeline.run import run_recipe
@@ -83,7 +83,7 @@ def main(cfg: PlanConfig) -> dict:
             delta_data = state_play if delta_demos is None else convert(playbook, delta_demos, run,
                                                                         name="delta_state_play")
             delta = train_delta(cfg.delta, delta_data, run, playbook)
-        policy = None if gcbc is None else (lambda s, g: gcbc(s, goal=g))
+        policy = None if gcbc is None else gcbc.goal_logits
         if "beam" in cfg.selectors:
             selectors["beam"] = BeamSearchPlanner(delta, greedy.q_values, cfg.beam, policy=policy,
                                                   state_value=psi.distance_value)
@@ -101,9 +101,9 @@ def main(cfg: PlanConfig) -> dict:
                 out = run.dir / "eval" / f"{name}_k{k}.json"
                 cached = out.exists()
                 summaries[name, k] = evaluate_scenarios(
-                    lambda env, s=selector: selector_policy(playbook, s, env.action_spec, cfg.replan_every), scenarios,
-                    cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos.obs_dim, progress=run.progress,
-                    name=name, seed=evaluation_seed(cfg.seed, name, k))
+                    SelectorPolicy(playbook, selector, cfg.replan_every), scenarios, cfg.scenarios.budget_per_subtask,
+                    out=out, obs_pad_to=demos.obs_dim, progress=run.progress, name=name,
+                    seed=evaluation_seed(cfg.seed, name, k), workers=cfg.scenarios.workers, threads=cfg.run.threads)
                 if not cached:
                     run.log(f"eval/{name}/k{k}/avg_length", summaries[name, k]["avg_length"])
     table = "\n\n".join(chain_table({name: [summaries[name, k]] for name in selectors}, k) for k in sets)

@@ -333,7 +333,8 @@ def test_plan_recipe_smoke_and_resume(tmp_path):
 def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     """recipes/maniskill_plan.py with beam search and MCTS guided by Playbook+GCBC, scoring by Psi's V, Delta over
     the state VAE's latents trained on padded short episodes too, Psi's own policy and Psi-BCQ on a Psi with CQL's
-    term (smoke sizes): GCBC is trained for the planners although not evaluated itself."""
+    term (smoke sizes), each evaluated in two worker processes: GCBC is trained for the planners although not
+    evaluated itself."""
     import json
     import subprocess
     import sys
@@ -354,7 +355,8 @@ def test_plan_recipe_runs_the_planners_guided_and_over_latents(tmp_path):
     cmd = [sys.executable, str(root / "recipes" / "maniskill_plan.py"), "--preset", "smoke", "--run-dir", str(run_dir),
            "--no-progress", "--threads", "1", "--selectors", "beam", "mcts", "psi_policy", "psi_bcq", "--beam.proposal",
            "policy", "--mcts.prior", "policy", "--delta.tokens", "latent", "--beam.value", "v", "--mcts.value", "v",
-           "--psi.conservative", "0.01", "--delta.pad-short", "--delta.tie-head", "--delta.extra-files", str(extra)]
+           "--psi.conservative", "0.01", "--delta.pad-short", "--delta.tie-head", "--scenarios.workers", "2",
+           "--delta.extra-files", str(extra)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads((run_dir / "config.json").read_text())["delta"]["pad_short"] is True
@@ -585,3 +587,51 @@ def test_a_plan_folder_recorded_before_beam_roots_is_stale_under_the_new_default
     run(force=True)
     assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == ["gcbc_k3.json"]
     assert json.loads((tmp_path / "config.json").read_text())["beam"]["roots"] is None
+
+
+def test_scenarios_evaluated_in_two_worker_processes_equal_one_process(tmp_path):
+    """Beam search guided by Playbook+GCBC (it draws from torch's RNG through Delta and the proposals) on 3
+    scenarios: two spawned worker processes, each with its own env and a pickled copy of the playbook, Psi, Delta
+    and GCBC, give every outcome and play of a one-process evaluation at the same thread count; another evaluation
+    seed gives other plays, so the equality is not that of a policy that draws nothing."""
+    import pickle
+
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.modules.policy import PlayBC
+    from torchrl_playbook.objectives.psi import Psi, PsiConfig
+    from torchrl_playbook.pipeline import SelectorPolicy
+    from torchrl_playbook.planning import PsiGreedy, evaluate_scenarios, make_scenarios
+    from torchrl_playbook.planning.beam import BeamConfig, BeamSearchPlanner
+    from torchrl_playbook.planning.delta import Delta, DeltaConfig
+    from torchrl_playbook.planning.scenarios import evaluation_seed
+
+    torch.manual_seed(0)
+    scenarios = make_scenarios(1, 3, progress=False)
+    D, N = scenarios.scenarios[0].goal.shape[-1], 4
+    pb = Playbook(PlaybookConfig(obs_dim=D, action_dim=7, horizon=2, num_plays=N, num_primitives=2)).eval()
+    psi = Psi(D, N, PsiConfig(hidden=16, depth=1), normalizer=pb.normalizer).eval()
+    copy = pickle.loads(pickle.dumps(psi))  # TorchRL's loss does not pickle: Psi rebuilds from its state
+    x, g = torch.randn(5, D), torch.randn(5, D)
+    assert torch.equal(copy.q_values(x, g), psi.q_values(x, g)) and not copy.training
+    delta = Delta.fit(torch.randn(200, D), N, DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=4)).eval()
+    gcbc = PlayBC(D, N, goal_dim=D, hidden=16, normalizer=pb.normalizer).eval()
+    beam = BeamSearchPlanner(delta, PsiGreedy(psi).q_values, BeamConfig(width=4, horizon=2, proposal="policy"),
+                             policy=gcbc.goal_logits)
+    make_policy = SelectorPolicy(pb, beam)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        def evaluate(name, seed, workers):
+            return evaluate_scenarios(make_policy, scenarios, budget_per_subtask=4, out=tmp_path / f"{name}.json",
+                                      progress=False, seed=seed, workers=workers, threads=1)
+
+        seed = evaluation_seed(0, "beam", 1)
+        one = evaluate("one", seed, 1)
+        two = evaluate("two", seed, 2)
+        other = evaluate("other", evaluation_seed(1, "beam", 1), 1)
+    finally:
+        torch.set_num_threads(threads)
+    assert two == one and len(one["results"]) == 3 and all(len(r["plays"]) == 4 for r in one["results"])
+    assert [r["plays"] for r in other["results"]] != [r["plays"] for r in one["results"]]
+    with pytest.raises(ValueError, match="workers > 1 needs an evaluation seed"):
+        evaluate_scenarios(make_policy, scenarios, budget_per_subtask=4, progress=False, workers=2)

@@ -285,12 +285,15 @@ class ScenarioConfig:
     """steps an episode may take per goal sub-task (the scripted expert needs 11-35)"""
     cache_dir: Optional[str] = None
     """where the scenarios are kept (default: the run folder's scenarios/); they depend on nothing but k and n"""
+    workers: int = 1
+    """processes the scenarios of an evaluation run in, each with its own env and ``--threads`` (default: this
+    process's threads shared among them); the outcomes equal one process's at that thread count"""
 
     def __post_init__(self):
         run_checks(self)
 
     def check(self) -> None:
-        positive(self, "scenarios", "budget_per_subtask")
+        positive(self, "scenarios", "budget_per_subtask", "workers")
         if not self.chains or any(not 1 <= k <= 4 for k in self.chains):
             raise FieldError(self, "chains", f"each chain length must be in 1..4, got {self.chains}")
 

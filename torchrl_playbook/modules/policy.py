@@ -61,6 +61,10 @@ class PlayBC(nn.Module):
             x.append(self.normalizer(goal) if self.normalizer is not None else goal)
         return self.net(torch.cat(x, -1))
 
+    def goal_logits(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """``self(observation, goal=goal)``: the ``policy(states, goals)`` the planners take as a proposal."""
+        return self(observation, goal=goal)
+
     def td_module(self, task: Optional[int] = None) -> TensorDictModule:
         """``observation`` (``task``, ``goal`` when conditioned on them) -> ``play_logits``.
 

@@ -104,6 +104,7 @@ class Psi(nn.Module):
                  normalizer: Optional[nn.Module] = None, play_weights: Optional[torch.Tensor] = None):
         super().__init__()
         cfg = cfg or PsiConfig()
+        self._init_args = (obs_dim, num_plays, cfg, normalizer, play_weights)
         self.num_plays, self.variant, self.conservative = num_plays, cfg.variant, cfg.conservative
         keys = ["observation", "goal"]
         self.value = TensorDictModule(_GoalNet(obs_dim, 1, cfg, normalizer), keys, ["state_value"])
@@ -131,6 +132,11 @@ class Psi(nn.Module):
                                 temperature=cfg.temperature)
         self.loss.make_value_estimator(gamma=cfg.gamma)
         self.updater = SoftUpdate(self.loss, tau=cfg.tau)
+
+    def __reduce__(self):
+        """Pickled as its constructor's arguments and its state (TorchRL's loss holds vmapped functions, which do
+        not pickle), so a trained Psi reaches the scenario evaluation's worker processes."""
+        return _rebuild_psi, (self._init_args, self.state_dict(), self.training)
 
     def prepare(self, batch: TensorDictBase) -> TensorDictBase:
         """The played play as the ``action`` IQL reads: one-hot, or the play's weight vector."""
@@ -192,3 +198,10 @@ class Psi(nn.Module):
     def distance_value(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """V(s, g): higher is nearer the goal."""
         return self.value.module(observation, goal).squeeze(-1)
+
+
+def _rebuild_psi(args: tuple, state: dict, training: bool) -> Psi:
+    with torch.random.fork_rng(devices=[]):  # the initial weights, overwritten below, draw nothing of the caller's
+        psi = Psi(*args)
+    psi.load_state_dict(state)
+    return psi.train(training)

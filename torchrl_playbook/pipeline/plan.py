@@ -113,6 +113,18 @@ def selector_policy(playbook: Playbook, selector, spec, replan_every=None):
                                 context=getattr(selector, "context", 0))
 
 
+class SelectorPolicy:
+    """``make_policy(env)`` for :func:`~torchrl_playbook.planning.evaluate_scenarios`: :func:`selector_policy`
+    with ``env``'s action spec. It pickles with its modules, so scenario evaluations can run in worker processes
+    (``--scenarios.workers``)."""
+
+    def __init__(self, playbook: Playbook, selector, replan_every=None):
+        self.playbook, self.selector, self.replan_every = playbook, selector, replan_every
+
+    def __call__(self, env):
+        return selector_policy(self.playbook, self.selector, env.action_spec, self.replan_every)
+
+
 # -- raw-action goal-conditioned baselines -------------------------------------------------------------------
 class _GoalConcat:
     """Relabelled transitions -> the baselines' view: ``observation`` := [state, goal] (also under ``next``)."""

@@ -201,9 +201,44 @@ def evaluation_seed(seed: int, name: str, k: int) -> int:
     return zlib.crc32(f"{seed}/{name}/{k}".encode())
 
 
+_WORKER: dict = {}
+"""an evaluation worker's env and policy (:func:`_worker_init`)"""
+
+
+def _worker_init(make_policy: Callable, obs_pad_to: Optional[int], threads: int) -> None:
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    torch.set_num_threads(threads)
+    env = scenario_env(obs_pad_to)
+    _WORKER.update(env=env, policy=make_policy(env))
+
+
+def _scenario_seed(seed: int, scenario: Scenario) -> int:
+    return zlib.crc32(f"{seed}/{scenario.seed}".encode())
+
+
+def _worker_run(job: tuple) -> dict:
+    scenario, budget_per_subtask, seed = job
+    torch.manual_seed(_scenario_seed(seed, scenario))
+    return run_scenario(_WORKER["policy"], _WORKER["env"], scenario, budget_per_subtask)
+
+
+def _run_in_workers(make_policy: Callable, todo: list, budget_per_subtask: int, obs_pad_to: Optional[int],
+                    seed: int, workers: int, threads: Optional[int]):
+    """Yield the outcomes of ``todo``'s scenarios in order, run by ``workers`` spawned processes (SAPIEN's renderer
+    is not fork-safe) of ``threads`` torch threads each, every one with its own env and ``make_policy(env)``."""
+    import multiprocessing as mp
+
+    threads = threads or max(1, torch.get_num_threads() // workers)
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=(make_policy, obs_pad_to, threads)
+                  ) as pool:
+        yield from pool.imap(_worker_run, [(s, budget_per_subtask, seed) for s in todo])
+
+
 def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
                        out: Optional[Path] = None, obs_pad_to: Optional[int] = None, progress: bool = True,
-                       name: str = "", seed: Optional[int] = None) -> dict:
+                       name: str = "", seed: Optional[int] = None, workers: int = 1,
+                       threads: Optional[int] = None) -> dict:
     """Run ``make_policy(env)`` on every scenario (one episode each); the summary (:func:`chain_metrics` plus every
     scenario's outcome) is cached as ``out`` (JSON).
 
@@ -217,7 +252,13 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
     on what ran before it in the process nor on how many scenarios come before it: a resumed or extended
     evaluation draws what an uninterrupted one would (torch's draws: numpy's and Python's generators are not
     seeded; no selector uses them). Without it the draws go on from the generator's state (restored from the
-    partial file on a resume)."""
+    partial file on a resume).
+
+    ``workers`` > 1 (which needs ``seed``) runs the scenarios in that many spawned processes, each with its own
+    env and ``make_policy(env)`` (so ``make_policy`` must pickle: :class:`~torchrl_playbook.pipeline.
+    SelectorPolicy`), at ``threads`` torch threads each (default: this process's threads shared among them).
+    Outcomes are kept in scenario order as they finish, and equal a one-process evaluation's at that thread count
+    (tested): a scenario's draws depend only on the seeds, its scene is built afresh."""
     seeds = [s.seed for s in scenarios.scenarios]
     results = []
     if out is not None and Path(out).exists():
@@ -246,23 +287,40 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
             logger.info("%s: resuming after %d of %d scenarios", partial, len(results), len(seeds))
     if 0 < from_json == len(results) < len(seeds):
         logger.info("%s: extending %d to %d scenarios", out, from_json, len(seeds))
+    if workers < 1:
+        raise ValueError(f"evaluate_scenarios: workers must be >= 1, got {workers}")
+    if workers > 1 and seed is None:
+        raise ValueError("evaluate_scenarios: workers > 1 needs an evaluation seed (a scenario's draws must not "
+                         "depend on which process runs it)")
     if len(results) < len(seeds):
-        env = scenario_env(obs_pad_to)
+        todo = scenarios.scenarios[len(results):]
+        bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", initial=len(results), unit="scenario",
+                       enabled=progress)
+        env = None
         try:
-            policy = make_policy(env)
-            bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", initial=len(results), unit="scenario",
-                           enabled=progress)
-            for s in scenarios.scenarios[len(results):]:
-                if seed is not None:
-                    torch.manual_seed(zlib.crc32(f"{seed}/{s.seed}".encode()))
-                results.append(run_scenario(policy, env, s, budget_per_subtask))
+            if workers > 1:
+                outcomes = _run_in_workers(make_policy, todo, budget_per_subtask, obs_pad_to, seed, workers, threads)
+            else:
+                env = scenario_env(obs_pad_to)
+                policy = make_policy(env)
+
+                def serial():
+                    for s in todo:
+                        if seed is not None:
+                            torch.manual_seed(_scenario_seed(seed, s))
+                        yield run_scenario(policy, env, s, budget_per_subtask)
+
+                outcomes = serial()
+            for outcome in outcomes:
+                results.append(outcome)
                 bar.update(1)
                 if partial is not None:
                     atomic_save(dict(k=scenarios.k, budget_per_subtask=budget_per_subtask,
                                      seeds=seeds[: len(results)], results=results, rng=rng_state()), partial)
             bar.close()
         finally:
-            env.close()
+            if env is not None:
+                env.close()
     summary = dict(chain_metrics(results, scenarios.k), k=scenarios.k, budget_per_subtask=budget_per_subtask,
                    results=results)
     if out is not None and len(results) > from_json and not keep_partial:
