@@ -45,8 +45,9 @@ def main(cfg: PlanConfig) -> dict:
         demos = load_data(cfg.data, run, cfg.playbook.horizon)
         delta_demos = None
         if planners and cfg.delta.extra_files:  # read now: a bad file fails before any training
-            delta_demos = load_data(dataclasses.replace(cfg.data, files=cfg.data.files + cfg.delta.extra_files), run,
-                                    cfg.playbook.horizon, buffer="delta_demos")
+            files = tuple(cfg.data.files) + tuple(cfg.delta.extra_files)  # lists when the config came from JSON
+            delta_demos = load_data(dataclasses.replace(cfg.data, files=files), run, cfg.playbook.horizon,
+                                    buffer="delta_demos")
             if delta_demos.tasks != demos.tasks or delta_demos.obs_dim != demos.obs_dim:
                 raise ValueError(f"--delta.extra-files {list(cfg.delta.extra_files)}: tasks {delta_demos.tasks} "
                                  f"with {delta_demos.obs_dim}-D states together, --data.files' alone "
