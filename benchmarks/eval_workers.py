@@ -8,7 +8,8 @@ processes changed; also whether every outcome and play is the same.
 Each row is one ``maniskill_plan`` run in a scratch folder holding copies of the folder's checkpoints (they resume
 as trained: nothing trains) and its recorded config, with ``--selectors`` the one timed, the first ``--scenarios``
 3-chains and ``--threads`` torch threads per process. Prints a table of the evaluation stage's wall time, and
-whether the outcomes equal the first row's and those the folder recorded (``eval/{selector}_k{chain}.json``).
+whether the outcomes equal the first row's and those the folder recorded (``eval/{selector}_k{chain}.json``; the
+latter only where the folder evaluated at ``--threads``, with the current code and its per-scenario seeding).
 """
 from __future__ import annotations
 
@@ -49,7 +50,9 @@ class WorkersConfig:
         run_checks(self)
 
     def check(self) -> None:
-        positive(self, "scenarios", "threads", "chain")
+        positive(self, "scenarios", "threads")
+        if not 1 <= self.chain <= 4:
+            raise FieldError(self, "chain", f"must be in 1..4, got {self.chain}")
         if not self.workers or min(self.workers) < 1:
             raise FieldError(self, "workers", f"each must be >= 1, got {self.workers}")
 

@@ -684,3 +684,49 @@ def test_planners_take_a_goal_conditioned_policy_as_proposal_and_prior():
     assert list(root.children) == [(0, 2)]
     with pytest.raises(ValueError, match="policy"):
         MCTSPlanner([PlanningSet(grid, dist)], one)
+
+
+def test_what_evaluation_workers_receive_survives_torch_save_and_load():
+    """An extended playbook and MCTS over two planning sets with Psi (continuous and discrete variants), in one
+    ``SelectorPolicy`` through torch.save / torch.load as the workers get it: the copies hold the same tensors and
+    group layout, Psi's values and policy agree, the copied Psi still reads the copied playbook's normalizer, the
+    search plans the same under the same seed, and rebuilding draws nothing from the caller's generator."""
+    import io
+
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.objectives.psi import Psi, PsiConfig
+    from torchrl_playbook.pipeline import SelectorPolicy
+    from torchrl_playbook.planning import PsiGreedy
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet
+
+    torch.manual_seed(0)
+    D = 6
+    pb = Playbook(PlaybookConfig(obs_dim=D, action_dim=2, horizon=2, num_plays=3, num_primitives=2, hidden=16,
+                                 primitive_hidden=8)).eval()
+    pb.extend(new_plays=2, new_primitives=1)
+    weights = pb.plays.weights_from_index(torch.arange(5)).detach()
+    psis = [Psi(D, 3, PsiConfig(hidden=16, depth=1), normalizer=pb.normalizer).eval(),
+            Psi(D, 5, PsiConfig(hidden=16, depth=1, variant="continuous"), normalizer=pb.normalizer,
+                play_weights=weights).eval()]
+    deltas = [Delta.fit(torch.randn(100, D), n, DeltaConfig(layers=1, heads=1, embed=8, bins=4, transitions=3)).eval()
+              for n in (3, 5)]
+    mcts = MCTSPlanner([PlanningSet(d, PsiGreedy(p).q_values) for d, p in zip(deltas, psis)],
+                       MCTSConfig(iterations=4, depth=2))
+    buffer = io.BytesIO()
+    torch.save(SelectorPolicy(pb, mcts), buffer)
+    rng = torch.get_rng_state()
+    copy = torch.load(io.BytesIO(buffer.getvalue()), weights_only=False)
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert copy.playbook.primitives.group_sizes == pb.primitives.group_sizes
+    assert all(torch.equal(a, b) for a, b in zip(copy.playbook.state_dict().values(), pb.state_dict().values()))
+    x, g = torch.randn(4, D), torch.randn(4, D)
+    for p, c in zip(psis, [s.q_values.__self__.psi for s in copy.selector.sets]):
+        assert torch.equal(c.q_values(x, g), p.q_values(x, g))
+        assert torch.equal(c.distance_value(x, g), p.distance_value(x, g)) and not c.training
+        assert c.value.module.normalizer is copy.playbook.normalizer
+    assert torch.equal(copy.selector.sets[0].q_values.__self__.psi.play_logits(x, g), psis[0].play_logits(x, g))
+    plans = []
+    for planner in (mcts, copy.selector):
+        torch.manual_seed(3)
+        plans.append(planner.plan(x[0], g[0])[0])
+    assert plans[0] == plans[1] and len(plans[0]) > 0

@@ -593,7 +593,8 @@ def test_scenarios_evaluated_in_two_worker_processes_equal_one_process(tmp_path)
     """Beam search guided by Playbook+GCBC (it draws from torch's RNG through Delta and the proposals) on 3
     scenarios: two spawned worker processes, each with its own env and a pickled copy of the playbook, Psi, Delta
     and GCBC, give every outcome and play of a one-process evaluation at the same thread count; another evaluation
-    seed gives other plays, so the equality is not that of a policy that draws nothing."""
+    seed gives other plays, so the equality is not that of a policy that draws nothing. torch's generator is left
+    as one process leaves it."""
     import pickle
 
     from torchrl_playbook.modules import Playbook, PlaybookConfig
@@ -622,16 +623,24 @@ def test_scenarios_evaluated_in_two_worker_processes_equal_one_process(tmp_path)
     torch.set_num_threads(1)
     try:
         def evaluate(name, seed, workers):
-            return evaluate_scenarios(make_policy, scenarios, budget_per_subtask=4, out=tmp_path / f"{name}.json",
-                                      progress=False, seed=seed, workers=workers, threads=1)
+            torch.manual_seed(workers)  # what the evaluation's last scenario overwrites
+            summary = evaluate_scenarios(make_policy, scenarios, budget_per_subtask=4, out=tmp_path / f"{name}.json",
+                                         progress=False, seed=seed, workers=workers, threads=1)
+            return summary, torch.get_rng_state()
 
         seed = evaluation_seed(0, "beam", 1)
-        one = evaluate("one", seed, 1)
-        two = evaluate("two", seed, 2)
-        other = evaluate("other", evaluation_seed(1, "beam", 1), 1)
+        (one, one_rng), (two, two_rng) = evaluate("one", seed, 1), evaluate("two", seed, 2)
+        other, _ = evaluate("other", evaluation_seed(1, "beam", 1), 1)
     finally:
         torch.set_num_threads(threads)
     assert two == one and len(one["results"]) == 3 and all(len(r["plays"]) == 4 for r in one["results"])
+    assert torch.equal(two_rng, one_rng)  # what a run draws after its evaluation (extend_play_table's next step)
     assert [r["plays"] for r in other["results"]] != [r["plays"] for r in one["results"]]
     with pytest.raises(ValueError, match="workers > 1 needs an evaluation seed"):
         evaluate_scenarios(make_policy, scenarios, budget_per_subtask=4, progress=False, workers=2)
+    # workers that cannot build their policy end the evaluation with an error, not an endless restart
+    from concurrent.futures.process import BrokenProcessPool
+
+    with pytest.raises(BrokenProcessPool):
+        evaluate_scenarios(SelectorPolicy(None, None), scenarios, budget_per_subtask=4, progress=False, seed=seed,
+                           workers=2, threads=1)

@@ -286,8 +286,9 @@ class ScenarioConfig:
     cache_dir: Optional[str] = None
     """where the scenarios are kept (default: the run folder's scenarios/); they depend on nothing but k and n"""
     workers: int = 1
-    """processes the scenarios of an evaluation run in, each with its own env and ``--threads`` (default: this
-    process's threads shared among them); the outcomes equal one process's at that thread count"""
+    """processes the scenarios of a selector's evaluation run in, each with its own env at ``--threads`` (default:
+    torch's count; with several workers on few cores pass ``--threads 1``); the outcomes equal one process's at
+    that thread count. The raw-action baselines of ``benchmarks/play_table.py`` evaluate in one process"""
 
     def __post_init__(self):
         run_checks(self)

@@ -135,8 +135,10 @@ class Psi(nn.Module):
 
     def __reduce__(self):
         """Pickled as its constructor's arguments and its state (TorchRL's loss holds vmapped functions, which do
-        not pickle), so a trained Psi reaches the scenario evaluation's worker processes."""
-        return _rebuild_psi, (self._init_args, self.state_dict(), self.training)
+        not pickle), so a trained Psi reaches the scenario evaluation's worker processes; rebuilt on its device,
+        in its training mode (a copy, ``copy.deepcopy`` too, rebuilds it the same way)."""
+        device = next(self.parameters()).device
+        return _rebuild_psi, (self._init_args, self.state_dict(), self.training, str(device))
 
     def prepare(self, batch: TensorDictBase) -> TensorDictBase:
         """The played play as the ``action`` IQL reads: one-hot, or the play's weight vector."""
@@ -200,8 +202,8 @@ class Psi(nn.Module):
         return self.value.module(observation, goal).squeeze(-1)
 
 
-def _rebuild_psi(args: tuple, state: dict, training: bool) -> Psi:
+def _rebuild_psi(args: tuple, state: dict, training: bool, device: str = "cpu") -> Psi:
     with torch.random.fork_rng(devices=[]):  # the initial weights, overwritten below, draw nothing of the caller's
-        psi = Psi(*args)
+        psi = Psi(*args).to(device)
     psi.load_state_dict(state)
     return psi.train(training)

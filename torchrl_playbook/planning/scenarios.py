@@ -18,7 +18,10 @@ is told no order, so sub-tasks are counted in any order, not as prefixes of the 
 """
 from __future__ import annotations
 
+import io
 import logging
+import multiprocessing as mp
+import os
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -202,37 +205,52 @@ def evaluation_seed(seed: int, name: str, k: int) -> int:
 
 
 _WORKER: dict = {}
-"""an evaluation worker's env and policy (:func:`_worker_init`)"""
+"""an evaluation worker's env, policy and scenarios (:func:`_worker_init`)"""
 
 
-def _worker_init(make_policy: Callable, obs_pad_to: Optional[int], threads: int) -> None:
+def _worker_init(payload: bytes, obs_pad_to: Optional[int], threads: int) -> None:
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     torch.set_num_threads(threads)
+    # the policy and scenarios come as torch.save bytes: a copy of their own, where tensors pickled directly would
+    # be moved into shared memory and hold a file descriptor each in this and the parent process
+    loaded = torch.load(io.BytesIO(payload), weights_only=False)
     env = scenario_env(obs_pad_to)
-    _WORKER.update(env=env, policy=make_policy(env))
+    _WORKER.update(env=env, policy=loaded["make_policy"](env), scenarios=loaded["scenarios"])
 
 
 def _scenario_seed(seed: int, scenario: Scenario) -> int:
     return zlib.crc32(f"{seed}/{scenario.seed}".encode())
 
 
-def _worker_run(job: tuple) -> dict:
-    scenario, budget_per_subtask, seed = job
+def _worker_run(job: tuple) -> tuple[dict, torch.Tensor]:
+    index, budget_per_subtask, seed = job
+    scenario = _WORKER["scenarios"][index]
     torch.manual_seed(_scenario_seed(seed, scenario))
-    return run_scenario(_WORKER["policy"], _WORKER["env"], scenario, budget_per_subtask)
+    outcome = run_scenario(_WORKER["policy"], _WORKER["env"], scenario, budget_per_subtask)
+    return outcome, torch.get_rng_state()
 
 
 def _run_in_workers(make_policy: Callable, todo: list, budget_per_subtask: int, obs_pad_to: Optional[int],
-                    seed: int, workers: int, threads: Optional[int]):
+                    seed: int, workers: int, threads: int):
     """Yield the outcomes of ``todo``'s scenarios in order, run by ``workers`` spawned processes (SAPIEN's renderer
-    is not fork-safe) of ``threads`` torch threads each, every one with its own env and ``make_policy(env)``."""
-    import multiprocessing as mp
+    is not fork-safe) of ``threads`` torch threads each, every one with its own env and ``make_policy(env)``; after
+    each, this process's torch generator is set to the state the scenario left, as one process would hold it.
 
-    threads = threads or max(1, torch.get_num_threads() // workers)
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=(make_policy, obs_pad_to, threads)
-                  ) as pool:
-        yield from pool.imap(_worker_run, [(s, budget_per_subtask, seed) for s in todo])
+    An executor rather than ``multiprocessing.Pool``: a worker that fails to start (its env, its policy) breaks it
+    with an error, where a pool would start replacements that fail the same way, forever."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    buffer = io.BytesIO()
+    torch.save(dict(make_policy=make_policy, scenarios=todo), buffer)
+    jobs = [(i, budget_per_subtask, seed) for i in range(len(todo))]
+    executor = ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init, initargs=(buffer.getvalue(), obs_pad_to, threads))
+    try:
+        for outcome, rng in executor.map(_worker_run, jobs):
+            torch.set_rng_state(rng)
+            yield outcome
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
 
 
 def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per_subtask: int,
@@ -255,10 +273,13 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
     partial file on a resume).
 
     ``workers`` > 1 (which needs ``seed``) runs the scenarios in that many spawned processes, each with its own
-    env and ``make_policy(env)`` (so ``make_policy`` must pickle: :class:`~torchrl_playbook.pipeline.
-    SelectorPolicy`), at ``threads`` torch threads each (default: this process's threads shared among them).
-    Outcomes are kept in scenario order as they finish, and equal a one-process evaluation's at that thread count
-    (tested): a scenario's draws depend only on the seeds, its scene is built afresh."""
+    env and ``make_policy(env)`` from a pickled copy (:class:`~torchrl_playbook.pipeline.SelectorPolicy` is such a
+    ``make_policy``), at ``threads`` torch threads each (default: this process's count; on few cores pass 1).
+    Outcomes are kept in scenario order, and they, the partial file and torch's generator afterwards equal a
+    one-process evaluation's at that thread count (tested): a scenario's draws depend only on the seeds, and its
+    scene is built afresh. Not carried into the workers: a planner's own ``generator`` (each worker's copy goes on
+    from the same state), exploration types and other process-wide settings of this process. Spawned workers
+    import the calling script again, so a script calling this with workers needs ``if __name__ == "__main__":``."""
     seeds = [s.seed for s in scenarios.scenarios]
     results = []
     if out is not None and Path(out).exists():
@@ -296,9 +317,14 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
         todo = scenarios.scenarios[len(results):]
         bar = Progress(len(seeds), f"{name or 'policy'} k={scenarios.k}", initial=len(results), unit="scenario",
                        enabled=progress)
-        env = None
+        env = outcomes = None
         try:
             if workers > 1:
+                threads = threads or torch.get_num_threads()
+                if workers * threads > (os.cpu_count() or 1):
+                    logger.warning("%d evaluation workers x %d threads on %d cores: pass threads=1 (--threads 1)",
+                                   workers, threads, os.cpu_count())
+                # workers even for one scenario left: it runs at the workers' threads, as the ones before it did
                 outcomes = _run_in_workers(make_policy, todo, budget_per_subtask, obs_pad_to, seed, workers, threads)
             else:
                 env = scenario_env(obs_pad_to)
@@ -319,6 +345,8 @@ def evaluate_scenarios(make_policy: Callable, scenarios: ScenarioSet, budget_per
                                      seeds=seeds[: len(results)], results=results, rng=rng_state()), partial)
             bar.close()
         finally:
+            if outcomes is not None:
+                outcomes.close()  # ends the workers now, not when the generator is collected
             if env is not None:
                 env.close()
     summary = dict(chain_metrics(results, scenarios.k), k=scenarios.k, budget_per_subtask=budget_per_subtask,
