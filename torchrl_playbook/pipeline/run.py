@@ -29,9 +29,9 @@ logger = logging.getLogger(__name__)
 NOT_RESULTS = ("run.run_dir", "run.force", "run.progress", "run.compile", "logger", "selectors", "scenarios.workers")
 """Config fields a run folder may resume under changed, at any depth of the recorded config: how a run is shown or
 stored, which selectors a planning run evaluates (it changes no stage of another), how many processes evaluate
-the scenarios (at the same threads the outcomes do not depend on it), and ``run.compile``, a speed switch. Compiling changes the
-playbook's losses by float rounding (tested within tolerance), so a run resumed with
-it flipped is no longer bit-exact. Threads are compared: they regroup the float sums of every stage."""
+the scenarios (at the same threads the outcomes do not depend on it), and ``run.compile``, a speed switch.
+Compiling changes the playbook's losses by float rounding (tested within tolerance), so a run resumed with it
+flipped is no longer bit-exact. Threads are compared: they regroup the float sums of every stage."""
 
 
 @dataclass
