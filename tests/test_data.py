@@ -375,3 +375,16 @@ def test_shipped_data_replays_in_maniskill(task, tmp_path):
                           str(tmp_path / f"{task}.h5"), "--count", "20"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "Replayed 20 episodes, 20/20=100.00%" in out.stdout + out.stderr, (out.stdout + out.stderr)[-500:]
+
+
+def test_collection_whose_workers_cannot_build_their_env_stops_with_an_error(tmp_path, monkeypatch):
+    """A worker that fails to start ends the collection with an error naming the task, where a worker pool would
+    restart it forever. The failure is real: SAPIEN, pointed at a Vulkan driver that does not exist (the workers
+    inherit the environment), cannot build the scene."""
+    from torchrl_playbook.data.collect import collect
+
+    monkeypatch.setenv("VK_ICD_FILENAMES", str(tmp_path / "no_driver.json"))
+    out = tmp_path / "demos.h5"
+    with pytest.raises(RuntimeError, match="PushCube-v1 collection worker stopped"):
+        collect("PushCube-v1", 2, out, workers=2, seed=3)
+    assert not out.exists() and (tmp_path / "demos.h5.parts").is_dir()  # the parts folder is kept for a resume

@@ -25,6 +25,8 @@ import shutil
 import sys
 import time
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -210,19 +212,29 @@ def collect(
     workers = workers or max(1, (os.cpu_count() or 1))
     t0, resumed = time.time(), len(done)
     bar = Progress(episodes, f"{task} demos", initial=min(kept(), episodes), unit="ep")
-    ctx = mp.get_context("spawn")  # SAPIEN's renderer is not fork-safe
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(task, exact)) as pool:
+    # SAPIEN's renderer is not fork-safe. An executor rather than multiprocessing.Pool: a worker that cannot build
+    # its env (or dies) breaks it with an error, where a pool starts replacements that fail the same way, forever.
+    executor = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                   initargs=(task, exact))
+    try:
         next_attempt = max(done) + 1 if done else 0
         while kept() < episodes:
             rate = max(0.2, kept() / max(1, len(done))) if done else 0.9
             n = int((episodes - kept()) / rate * 1.05) + workers
-            jobs = [(a, seed + a, str(parts), max_steps, hold_steps, subtasks)
-                    for a in range(next_attempt, next_attempt + n)]
+            futures = [executor.submit(_worker_attempt, (a, seed + a, str(parts), max_steps, hold_steps, subtasks))
+                       for a in range(next_attempt, next_attempt + n)]
             next_attempt += n
-            for attempt, meta in pool.imap_unordered(_worker_attempt, jobs, chunksize=4):
+            for future in as_completed(futures):
+                attempt, meta = future.result()
                 done[attempt] = meta
                 bar.set_postfix(attempt_success=f"{np.mean([m['success'] for m in done.values()]):.2f}")
                 bar.set(min(kept(), episodes))
+    except BrokenProcessPool as err:
+        raise RuntimeError(f"a {task} collection worker stopped: it could not build its env (its error is printed "
+                           f"above) or it crashed; the {len(done)} attempts finished are kept in {parts}, and the "
+                           "same command resumes them") from err
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
     bar.close()
     elapsed = time.time() - t0
 
