@@ -13,6 +13,8 @@ raw actions with a trajectory transformer trained on the same data and scores th
 GC-IQL, trained as the ``gc_iql`` column's). Writes ``OUT/table2.md`` and ``OUT/table2.png``: after training, over
 every finished cell of the folder (a call with ``--seeds 2 --methods gc_cql`` adds its cells to the table); with
 ``--report-only``, over the ``--methods`` and ``--seeds`` given.
+``--plan.scenarios.workers N`` evaluates every column's scenarios in N processes (give each one thread with
+``--threads 1`` on few cores).
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import PlanConfig, RunConfig, TTTrainConfig, cli, replace
 from torchrl_playbook.io import read_json
 from torchrl_playbook.pipeline import (
-    build_playbook, gc_baseline_policy, load_data, open_run, train_gc_baseline, train_trajectory_model, tt_iql_policy,
+    BaselinePolicy, TTIQLPolicy, build_playbook, load_data, open_run, train_gc_baseline, train_trajectory_model,
 )
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.scenarios import evaluation_seed
@@ -99,14 +101,14 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
         baseline = train_gc_baseline(BASELINES[m], cfg.baseline, demos, run, match_params=match)
         if m == "tt_iql":
             model = train_trajectory_model(cfg.tt, demos, run)
-            make_policy = lambda env: tt_iql_policy(model, baseline, cfg.tt.plan)  # noqa: E731
+            make_policy = TTIQLPolicy(model, baseline, cfg.tt.plan)
         else:
-            make_policy = lambda env: gc_baseline_policy(baseline, demos, env.action_spec)  # noqa: E731
+            make_policy = BaselinePolicy(baseline, demos)
         for k, scenarios in sets.items():
             evaluate_scenarios(make_policy, scenarios,
                                sc.budget_per_subtask, out=run.dir / "eval" / f"{m}_k{k}.json",
                                obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m,
-                               seed=evaluation_seed(seed, m, k))
+                               seed=evaluation_seed(seed, m, k), workers=sc.workers, threads=cfg.threads)
 
 
 def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:

@@ -7,17 +7,18 @@
    (``checkpoints/gcbc.pt``);
 3. :func:`selector_policy`: the playbook acting with one of them, a TorchRL policy reading ``observation`` and
    ``goal``, for :func:`torchrl_playbook.planning.evaluate_scenarios` or a collector;
-4. :func:`train_gc_baseline` / :func:`gc_baseline_policy`: the raw-action goal-conditioned baselines (GCBC,
+4. :func:`train_gc_baseline` / :class:`BaselinePolicy`: the raw-action goal-conditioned baselines (GCBC,
    GC-IQL, GC-CQL from TorchRL's ``BCLoss``, ``IQLLoss``, ``CQLLoss``) on goal-relabelled transitions: the goal is
    concatenated to the state, the reward is 1 where the next state is the goal;
 5. :func:`train_trajectory_model` / :func:`tt_iql_policy`: TT+IQL, a trajectory transformer over raw actions
-   planned with beam search and scored by GC-IQL's value (:func:`gc_iql_value`).
+   planned with beam search and scored by GC-IQL's value (:class:`GoalValue`); :class:`TTIQLPolicy`
+   pickles it for evaluation workers.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
-from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -179,13 +180,21 @@ class GoalConditionedActor(TensorDictModuleBase):
         return tensordict
 
 
-def gc_baseline_policy(baseline: Baseline, demos: Demonstrations, spec) -> GoalConditionedActor:
-    """The trained actor of a :func:`train_gc_baseline` baseline, rebuilt with ``spec`` (an env's action spec)."""
-    view = _goal_view(demos)
-    actor = make_actor(view.obs_dim, demos.action_dim, baseline.hidden, baseline.cfg.depth, spec, view.obs_loc,
-                       view.obs_scale, tanh=baseline.tanh)
-    actor.load_state_dict(baseline.actor.state_dict())
-    return GoalConditionedActor(actor.eval())
+class BaselinePolicy:
+    """``make_policy(env)`` of a trained :func:`train_gc_baseline` baseline: its actor rebuilt with ``env``'s
+    action spec. It holds the actor's weights and sizes only (not TorchRL's loss, whose functional parameters do
+    not pickle), so scenario evaluations can run in worker processes."""
+
+    def __init__(self, baseline: Baseline, demos: Demonstrations):
+        view = _goal_view(demos)
+        self.sizes = (view.obs_dim, demos.action_dim, baseline.hidden, baseline.cfg.depth)
+        self.obs_loc, self.obs_scale, self.tanh = view.obs_loc, view.obs_scale, baseline.tanh
+        self.state = {k: v.detach().clone() for k, v in baseline.actor.state_dict().items()}
+
+    def __call__(self, env) -> GoalConditionedActor:
+        actor = make_actor(*self.sizes, env.action_spec, self.obs_loc, self.obs_scale, tanh=self.tanh)
+        actor.load_state_dict(self.state)
+        return GoalConditionedActor(actor.eval())
 
 
 # what each stage of recipes/maniskill_plan.py leaves in its run folder, and what a changed field makes stale
@@ -269,21 +278,24 @@ def _train_transformer(name: str, model, loss_fn, sample, cfg, run: Run):
     return model.eval()
 
 
-def gc_iql_value(baseline: Baseline) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-    """V(s, g) of a trained GC-IQL baseline (:func:`train_gc_baseline` with ``iql``), as ``value(states [B, D],
-    goals [B, D]) -> [B]``. The loss trains its own copy of the value network's parameters (TorchRL's functional
-    losses), so those are loaded into the network for each call."""
-    loss = baseline.loss
-    if not hasattr(loss, "value_network_params"):
-        raise ValueError(f"{type(loss).__name__} has no value network: TT+IQL needs the iql baseline")
+class GoalValue(torch.nn.Module):
+    """V(s, g) of a trained GC-IQL baseline as ``value(states [B, D], goals [B, D]) -> [B]``: a copy of the value
+    network holding the parameters the loss trained (TorchRL's functional losses train their own copy, not the
+    network's). A plain module, it pickles (evaluation workers), where the loss does not."""
+
+    def __init__(self, baseline: Baseline):
+        super().__init__()
+        loss = baseline.loss
+        if not hasattr(loss, "value_network_params"):
+            raise ValueError(f"{type(loss).__name__} has no value network: TT+IQL needs the iql baseline")
+        with loss.value_network_params.to_module(loss.value_network):
+            self.net = copy.deepcopy(loss.value_network)
+        self.net.requires_grad_(False)
 
     @torch.no_grad()
-    def value(states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         td = TensorDict(observation=torch.cat([states, goals], -1), batch_size=states.shape[:1])
-        with loss.value_network_params.to_module(loss.value_network):
-            return loss.value_network(td).get("state_value").squeeze(-1)
-
-    return value
+        return self.net(td).get("state_value").squeeze(-1)
 
 
 def train_trajectory_model(cfg: TTTrainConfig, demos: Demonstrations, run: Run):
@@ -302,8 +314,20 @@ def train_trajectory_model(cfg: TTTrainConfig, demos: Demonstrations, run: Run):
     return _train_transformer("tt", model, loss_fn, rb.sample, cfg, run)
 
 
-def tt_iql_policy(model, baseline: Baseline, cfg: TTPlanConfig):
+def tt_iql_policy(model, baseline: Baseline | GoalValue, cfg: TTPlanConfig):
     """The TT+IQL policy (``observation``, ``goal`` -> ``action``), with ``make_tensordict_primer()``."""
     from torchrl_playbook.planning.trajectory import TTBeamPlanner, TTPolicy
 
-    return TTPolicy(TTBeamPlanner(model, gc_iql_value(baseline), cfg))
+    value = baseline if isinstance(baseline, GoalValue) else GoalValue(baseline)
+    return TTPolicy(TTBeamPlanner(model, value, cfg))
+
+
+class TTIQLPolicy:
+    """``make_policy(env)`` of TT+IQL (:func:`tt_iql_policy`) that pickles: the transformer, GC-IQL's value as a
+    :class:`GoalValue` and the planning settings, so scenario evaluations can run in worker processes."""
+
+    def __init__(self, model, baseline: Baseline, cfg: TTPlanConfig):
+        self.model, self.value, self.cfg = model, GoalValue(baseline), cfg
+
+    def __call__(self, env):
+        return tt_iql_policy(self.model, self.value, self.cfg)

@@ -91,7 +91,7 @@ class TrajectoryModel(Delta):
 
 class TTBeamPlanner(nn.Module):
     """Beam search over raw actions with a :class:`TrajectoryModel`; ``value(states [B, D], goals [B, D]) -> [B]``
-    scores the imagined states (GC-IQL's V: :func:`torchrl_playbook.pipeline.gc_iql_value`)."""
+    scores the imagined states (GC-IQL's V: :class:`torchrl_playbook.pipeline.plan.GoalValue`)."""
 
     def __init__(self, model: TrajectoryModel, value: Callable, cfg: Optional[TTPlanConfig] = None, generator=None):
         super().__init__()
