@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -377,6 +378,33 @@ def test_shipped_data_replays_in_maniskill(task, tmp_path):
     assert "Replayed 20 episodes, 20/20=100.00%" in out.stdout + out.stderr, (out.stdout + out.stderr)[-500:]
 
 
+@pytest.mark.slow
+def test_exact_collection_resumed_over_a_gap_equals_an_uninterrupted_one(tmp_path):
+    """A run killed while attempt 0 was still running leaves attempt 1 (and 2) on disk; the resumed run runs
+    attempt 0 first, so its file is the uninterrupted run's, where resuming after the last attempt would have
+    skipped attempt 0 and shifted every episode."""
+    from torchrl_playbook.data import collect as collect_module
+    from torchrl_playbook.envs.maniskill import max_episode_steps
+
+    seed, task = 1000006, "PushCube-v1"
+    whole = tmp_path / "whole.h5"
+    collect_module.collect(task, 3, whole, workers=1, seed=seed, exact=True)
+    resumed = tmp_path / "resumed.h5"
+    parts = Path(str(resumed) + ".parts")
+    parts.mkdir()
+    collect_module._worker_init(task, True)  # what the killed run's worker wrote, in this process
+    try:
+        for attempt in (1, 2):
+            collect_module._worker_attempt((attempt, seed + attempt, str(parts), max_episode_steps(task), 5, None))
+    finally:
+        collect_module._WORKER.pop("env").close()
+    stats = collect_module.collect(task, 3, resumed, workers=1, seed=seed, exact=True)
+    assert stats["resumed_attempts"] == 2
+    for a, b in zip(iter_episodes(whole), iter_episodes(resumed), strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+
+
+@pytest.mark.timeout(300)  # the failure this guards against is a hang
 def test_collection_whose_workers_cannot_build_their_env_stops_with_an_error(tmp_path, monkeypatch):
     """A worker that fails to start ends the collection with an error naming the task, where a worker pool would
     restart it forever. The failure is real: SAPIEN, pointed at a Vulkan driver that does not exist (the workers
@@ -387,4 +415,4 @@ def test_collection_whose_workers_cannot_build_their_env_stops_with_an_error(tmp
     out = tmp_path / "demos.h5"
     with pytest.raises(RuntimeError, match="PushCube-v1 collection worker stopped"):
         collect("PushCube-v1", 2, out, workers=2, seed=3)
-    assert not out.exists() and (tmp_path / "demos.h5.parts").is_dir()  # the parts folder is kept for a resume
+    assert not out.exists() and (tmp_path / "demos.h5.parts" / "config.json").exists()  # kept for a resume

@@ -648,10 +648,11 @@ def test_scenarios_evaluated_in_two_worker_processes_equal_one_process(tmp_path)
 
 def test_raw_action_baselines_evaluate_in_worker_processes(tmp_path):
     """benchmarks/play_table.py's raw-action columns in evaluation workers: GC-IQL's value as a plain module
-    (:class:`GoalValue`) reads the parameters TorchRL's loss trains, not the network's own; TT+IQL's and a GC
-    baseline's ``make_policy`` survive pickling and act the same; a GC baseline's evaluation in two worker
-    processes equals one process's. The baselines are untrained, their loss parameters moved as training would."""
-    import pickle
+    (:class:`GoalValue`) gives the values of the parameters the loss trains; a GC baseline's ``make_policy`` acts
+    as the trained actor, and TT+IQL's, after the ``torch.save`` / ``torch.load`` round trip the workers receive
+    it through, as the original; TT+IQL's evaluation in two worker processes equals one process's. The baselines
+    are untrained, their parameters moved in place as training moves them."""
+    import io
     from types import SimpleNamespace
 
     from tensordict import TensorDict
@@ -659,55 +660,60 @@ def test_raw_action_baselines_evaluate_in_worker_processes(tmp_path):
     from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
     from torchrl_playbook.data import load_demonstrations
     from torchrl_playbook.pipeline import BaselinePolicy, GoalValue, TTIQLPolicy
-    from torchrl_playbook.pipeline.plan import _goal_view
+    from torchrl_playbook.pipeline.plan import GoalConditionedActor, _goal_view
     from torchrl_playbook.planning import evaluate_scenarios, make_scenarios
     from torchrl_playbook.planning.delta import DeltaConfig
     from torchrl_playbook.planning.scenarios import evaluation_seed
     from torchrl_playbook.planning.trajectory import TrajectoryModel, TTPlanConfig
 
+    def round_trip(obj):  # how evaluate_scenarios sends make_policy to its workers
+        buffer = io.BytesIO()
+        torch.save(obj, buffer)
+        buffer.seek(0)
+        return torch.load(buffer, weights_only=False)
+
     torch.manual_seed(0)
     root = Path(__file__).resolve().parents[1]
     demos = load_demonstrations(root / "datasets" / "PlayTable-v1.h5", scratch_dir=tmp_path / "rb")
-    view, D = _goal_view(demos), demos.obs_dim
-    iql = make_baseline("iql", BaselineConfig(hidden=16, depth=1), view, action_spec(demos.action_dim))
-    with torch.no_grad():
-        for p in iql.loss.value_network_params.values(True, True):
-            p.add_(torch.randn_like(p))
+    view, D, spec = _goal_view(demos), demos.obs_dim, action_spec(demos.action_dim)
+    iql = make_baseline("iql", BaselineConfig(hidden=16, depth=1), view, spec)
+    bc = make_baseline("bc", BaselineConfig(hidden=16, depth=1), view, spec)
     s, g = torch.randn(6, D), torch.randn(6, D)
     td = TensorDict(observation=torch.cat([s, g], -1), batch_size=[6])
     with iql.loss.value_network_params.to_module(iql.loss.value_network):
+        before = iql.loss.value_network(td.clone()).get("state_value").squeeze(-1)
+    with torch.no_grad():
+        for p in iql.loss.value_network_params.values(True, True):
+            p.add_(torch.randn_like(p))
+        for p in bc.actor.parameters():
+            p.add_(torch.randn_like(p))
+    with iql.loss.value_network_params.to_module(iql.loss.value_network):
         trained = iql.loss.value_network(td.clone()).get("state_value").squeeze(-1)
     value = GoalValue(iql)
-    assert torch.allclose(value(s, g), trained)
-    assert not torch.allclose(make_baseline("iql", BaselineConfig(hidden=16, depth=1), view,
-                                            action_spec(demos.action_dim)).loss.value_network(td.clone())
-                              .get("state_value").squeeze(-1), trained)  # a fresh network's values differ
-    assert torch.equal(pickle.loads(pickle.dumps(value))(s, g), value(s, g))
+    assert torch.allclose(value(s, g), trained) and not torch.allclose(trained, before)
+    assert torch.equal(round_trip(value)(s, g), value(s, g))
 
-    scenarios = make_scenarios(1, 2, progress=False)
-    env = SimpleNamespace(action_spec=action_spec(demos.action_dim))
+    env = SimpleNamespace(action_spec=spec)
+    obs = TensorDict(observation=s[:1], goal=g[:1], batch_size=[1])
+    make_policy = BaselinePolicy(bc, demos)
+    acted = GoalConditionedActor(bc.actor.eval())(obs.clone())["action"]
+    assert torch.equal(round_trip(make_policy)(env)(obs.clone())["action"], acted)
+    assert torch.equal(make_policy(env)(obs.clone())["action"], acted)
+
     model = TrajectoryModel.fit(torch.randn(200, D), torch.rand(200, 7) * 2 - 1,
                                 DeltaConfig(layers=1, heads=1, embed=16, bins=4, transitions=4)).eval()
     tt = TTIQLPolicy(model, iql, TTPlanConfig(width=4, expansion=2, horizon=3, replan_every=3))
-    obs = TensorDict(observation=s[:1], goal=g[:1], batch_size=[1])
     torch.manual_seed(1)
-    acted = tt(env)(obs.clone())["action"]
+    planned = tt(env)(obs.clone())["action"]
     torch.manual_seed(1)
-    assert torch.equal(pickle.loads(pickle.dumps(tt))(env)(obs.clone())["action"], acted)
-
-    bc = make_baseline("bc", BaselineConfig(hidden=16, depth=1), view, action_spec(demos.action_dim))
-    with torch.no_grad():
-        for p in bc.actor.parameters():
-            p.add_(torch.randn_like(p))
-    make_policy = BaselinePolicy(bc, demos)
-    assert torch.equal(pickle.loads(pickle.dumps(make_policy))(env)(obs.clone())["action"],
-                       make_policy(env)(obs.clone())["action"])
+    assert torch.equal(round_trip(tt)(env)(obs.clone())["action"], planned)
+    scenarios = make_scenarios(1, 2, progress=False)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        seed = evaluation_seed(0, "gc_bc", 1)
-        one, two = (evaluate_scenarios(make_policy, scenarios, budget_per_subtask=4, progress=False, seed=seed,
-                                       workers=w, threads=1, obs_pad_to=D) for w in (1, 2))
+        seed = evaluation_seed(0, "tt_iql", 1)
+        one, two = (evaluate_scenarios(tt, scenarios, budget_per_subtask=4, progress=False, seed=seed, workers=w,
+                                       threads=1, obs_pad_to=D) for w in (1, 2))
     finally:
         torch.set_num_threads(threads)
     assert two == one and len(one["results"]) == 2

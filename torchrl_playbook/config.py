@@ -288,7 +288,7 @@ class ScenarioConfig:
     workers: int = 1
     """processes the scenarios of a selector's evaluation run in, each with its own env at ``--threads`` (default:
     torch's count; with several workers on few cores pass ``--threads 1``); the outcomes equal one process's at
-    that thread count. The raw-action baselines of ``benchmarks/play_table.py`` evaluate in one process"""
+    that thread count"""
 
     def __post_init__(self):
         run_checks(self)

@@ -25,7 +25,7 @@ import shutil
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,40 +208,58 @@ def collect(
             done[int(path.stem.split("_")[1])] = _read_part(path)[1]
         except Exception:  # a part cut short by a crash before os.replace cannot exist; be safe anyway
             path.unlink()
-    kept = lambda: sum(1 for m in done.values() if m["success"] or keep_failed)  # noqa: E731
+    ok = lambda meta: meta["success"] or keep_failed  # noqa: E731
     workers = workers or max(1, (os.cpu_count() or 1))
     t0, resumed = time.time(), len(done)
-    bar = Progress(episodes, f"{task} demos", initial=min(kept(), episodes), unit="ep")
+
+    def settled() -> tuple[int, int]:
+        """(p, kept): attempts 0..p-1 are all done, kept of them are kept. The file is the first ``episodes`` kept
+        attempts in attempt order, so it is complete once the gap-free prefix holds them: a later attempt that
+        finished first cannot stand in for an earlier one still running (or lost to a kill)."""
+        p = n = 0
+        while p in done and n < episodes:
+            n += ok(done[p])
+            p += 1
+        return p, n
+
+    bar = Progress(episodes, f"{task} demos", initial=settled()[1], unit="ep")
     # SAPIEN's renderer is not fork-safe. An executor rather than multiprocessing.Pool: a worker that cannot build
     # its env (or dies) breaks it with an error, where a pool starts replacements that fail the same way, forever.
+    # At most 2 attempts per worker are in flight, so an interrupt or the end waits for few episodes.
     executor = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
                                    initargs=(task, exact))
+    running: dict = {}
     try:
-        next_attempt = max(done) + 1 if done else 0
-        while kept() < episodes:
-            rate = max(0.2, kept() / max(1, len(done))) if done else 0.9
-            n = int((episodes - kept()) / rate * 1.05) + workers
-            futures = [executor.submit(_worker_attempt, (a, seed + a, str(parts), max_steps, hold_steps, subtasks))
-                       for a in range(next_attempt, next_attempt + n)]
-            next_attempt += n
-            for future in as_completed(futures):
+        while True:
+            attempt, n = settled()
+            if n >= episodes:
+                break
+            # the earliest attempts neither done nor running: the gaps a kill left first, then new ones
+            while len(running) < 2 * workers:
+                while attempt in done or attempt in running.values():
+                    attempt += 1
+                running[executor.submit(_worker_attempt, (attempt, seed + attempt, str(parts), max_steps,
+                                                          hold_steps, subtasks))] = attempt
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                del running[future]
                 attempt, meta = future.result()
                 done[attempt] = meta
-                bar.set_postfix(attempt_success=f"{np.mean([m['success'] for m in done.values()]):.2f}")
-                bar.set(min(kept(), episodes))
+            bar.set_postfix(attempt_success=f"{np.mean([m['success'] for m in done.values()]):.2f}")
+            bar.set(min(sum(ok(m) for m in done.values()), episodes))
     except BrokenProcessPool as err:
         raise RuntimeError(f"a {task} collection worker stopped: it could not build its env (its error is printed "
-                           f"above) or it crashed; the {len(done)} attempts finished are kept in {parts}, and the "
-                           "same command resumes them") from err
+                           f"above) or it crashed; the attempts finished are kept in {parts}, and the same command "
+                           "resumes them") from err
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
     bar.close()
     elapsed = time.time() - t0
 
-    # merge the first `episodes` kept attempts, in attempt order
-    chosen = [a for a in sorted(done) if done[a]["success"] or keep_failed][:episodes]
+    # merge the first `episodes` kept attempts, in attempt order (all attempts before the last are done)
+    chosen = [a for a in sorted(done) if ok(done[a])][:episodes]
     last = chosen[-1]
-    attempted = [a for a in sorted(done) if a <= last]
+    attempted = list(range(last + 1))
     episodes_meta = []
     with atomic_path(out) as tmp, create_file(tmp) as h5:
         for i, a in enumerate(chosen):

@@ -13,8 +13,8 @@ from torchrl_playbook.pipeline.plan import (
 from torchrl_playbook.pipeline.run import Run, make_logger, open_run
 
 __all__ = [
-    "BaselinePolicy", "GoalValue", "Run", "SelectorPolicy", "TTIQLPolicy", "baseline_policy", "build_playbook", "convert",
-    "load_data", "load_plan_folder", "load_playbook_bc", "make_logger", "open_run", "playbook_bc_policy",
+    "BaselinePolicy", "GoalValue", "Run", "SelectorPolicy", "TTIQLPolicy", "baseline_policy", "build_playbook",
+    "convert", "load_data", "load_plan_folder", "load_playbook_bc", "make_logger", "open_run", "playbook_bc_policy",
     "remove_stale_outputs", "save_playbook_bc", "selector_policy", "train_baseline", "train_delta",
     "train_gc_baseline", "train_gcbc", "train_play_bc", "train_playbook", "train_psi", "train_trajectory_model",
     "tt_iql_policy",

@@ -182,8 +182,8 @@ class GoalConditionedActor(TensorDictModuleBase):
 
 class BaselinePolicy:
     """``make_policy(env)`` of a trained :func:`train_gc_baseline` baseline: its actor rebuilt with ``env``'s
-    action spec. It holds the actor's weights and sizes only (not TorchRL's loss, whose functional parameters do
-    not pickle), so scenario evaluations can run in worker processes."""
+    action spec. It holds what rebuilding needs (the actor's weights, sizes, normalization), not TorchRL's loss,
+    which does not pickle, so scenario evaluations can run in worker processes."""
 
     def __init__(self, baseline: Baseline, demos: Demonstrations):
         view = _goal_view(demos)
@@ -280,8 +280,9 @@ def _train_transformer(name: str, model, loss_fn, sample, cfg, run: Run):
 
 class GoalValue(torch.nn.Module):
     """V(s, g) of a trained GC-IQL baseline as ``value(states [B, D], goals [B, D]) -> [B]``: a copy of the value
-    network holding the parameters the loss trained (TorchRL's functional losses train their own copy, not the
-    network's). A plain module, it pickles (evaluation workers), where the loss does not."""
+    network holding the parameters the loss trained (``value_network_params``, which the loss reads; put into the
+    network before copying, so the copy holds them whether or not a TorchRL version shares them with the network).
+    A plain module, it pickles (evaluation workers), where the loss does not."""
 
     def __init__(self, baseline: Baseline):
         super().__init__()
@@ -290,7 +291,7 @@ class GoalValue(torch.nn.Module):
             raise ValueError(f"{type(loss).__name__} has no value network: TT+IQL needs the iql baseline")
         with loss.value_network_params.to_module(loss.value_network):
             self.net = copy.deepcopy(loss.value_network)
-        self.net.requires_grad_(False)
+        self.net.requires_grad_(False).eval()
 
     @torch.no_grad()
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -326,8 +327,9 @@ class TTIQLPolicy:
     """``make_policy(env)`` of TT+IQL (:func:`tt_iql_policy`) that pickles: the transformer, GC-IQL's value as a
     :class:`GoalValue` and the planning settings, so scenario evaluations can run in worker processes."""
 
-    def __init__(self, model, baseline: Baseline, cfg: TTPlanConfig):
-        self.model, self.value, self.cfg = model, GoalValue(baseline), cfg
+    def __init__(self, model, baseline: Baseline | GoalValue, cfg: TTPlanConfig):
+        self.model, self.cfg = model, cfg
+        self.value = baseline if isinstance(baseline, GoalValue) else GoalValue(baseline)
 
     def __call__(self, env):
         return tt_iql_policy(self.model, self.value, self.cfg)
