@@ -5,6 +5,7 @@ frozen) and adding its own planning set {Delta_i, Psi_i}; MCTS over every planni
     python recipes/extend_play_table.py                     # base: push_a, pull_b, stack_c; step 1: + press_button
     python recipes/extend_play_table.py --steps push_a,pull_b push_a,pull_b,stack_c push_a,pull_b,stack_c,press_button
     python recipes/extend_play_table.py --preset smoke      # minutes, end to end
+    python recipes/extend_play_table.py --preset anchored   # old sub-tasks' windows kept on their plays (unmeasured here)
 
 Data: step i's play data (``{data_dir}/PlayTable-v1_{a+b+...}.h5``) is play over its sub-tasks only
 (``python -m torchrl_playbook.data.collect --task PlayTable-v1 --subtasks ...``, ManiSkill seeds from 10**6 i),
@@ -34,7 +35,7 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import (
-    DataConfig, DeltaTrainConfig, ExtensionConfig, LoggerConfig, PlaybookTrainConfig, PsiTrainConfig, RunConfig,
+    ANCHORED_EXTENSION, DataConfig, DeltaTrainConfig, ExtensionConfig, LoggerConfig, PlaybookTrainConfig, PsiTrainConfig, RunConfig,
     ScenarioConfig, _Flat,
 )
 from torchrl_playbook.data import TrajectoryFileError, read_metadata
@@ -113,6 +114,7 @@ class ExtendPlanConfig:
 
 PRESETS = {
     "default": dict(),
+    "anchored": dict(extension=ANCHORED_EXTENSION),
     "smoke": dict(episodes=(12, 6), data_dir="demos/play_table_continual_smoke", playbook=dict(steps=40, batch_size=32, reseed_every=20),
                   extension=dict(steps=30, batch_size=32, new_plays=2, new_primitives=1, keep_old=0.2),
                   psi=dict(steps=30, batch_size=32), delta=dict(steps=10, batch_size=4, model=dict(transitions=2)),

@@ -28,7 +28,8 @@ import torch
 
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import (
-    DataConfig, EvalConfig, ExtensionConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig, RunConfig, _Flat,
+    ANCHORED_EXTENSION, DataConfig, EvalConfig, ExtensionConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig,
+    RunConfig, _Flat,
 )
 from torchrl_playbook.data import TrajectoryFileError
 from torchrl_playbook.evaluation import evaluate_task
@@ -80,13 +81,9 @@ class ExtendConfig:
             raise FieldError(self, "isolate_tasks", "isolated steps need extension.new_primitives >= 1")
 
 
-# The three options that keep old tasks' windows on their own plays through every step (docs/continual.md). The
-# default stays the paper's extension, which every measured table ran; this is the measured improvement, one flag.
-ANCHORED = dict(anchor_old=1.0, mean_distance=True, kept_on_old_plays=True)
-
 PRESETS = {
     "default": dict(),
-    "anchored": dict(extension=ANCHORED),
+    "anchored": dict(extension=ANCHORED_EXTENSION),
     "smoke": dict(playbook=dict(steps=40, batch_size=32, reseed_every=20),
                   extension=dict(steps=30, batch_size=32, new_plays=2, new_primitives=1, keep_old=0.2),
                   play_bc=dict(steps=30, batch_size=64), eval=dict(episodes=2, max_episode_steps=8, video=False),

@@ -294,21 +294,26 @@ def test_kept_windows_on_old_plays_give_the_new_plays_no_gradient(tmp_path, push
     assert (gap[:, :8].min(-1).values < 1e-4).all()
 
 
-def test_the_anchored_preset_turns_on_the_three_options_and_flags_still_win():
-    """``--preset anchored`` of recipes/extend_playbook.py is the three options together; the default stays the
-    paper's extension (every option off), and a flag after the preset overrides it."""
+@pytest.mark.parametrize("name, config", [("extend_playbook", "ExtendConfig"),
+                                          ("extend_play_table", "ExtendPlanConfig")])
+def test_the_anchored_preset_turns_on_the_three_options_and_flags_still_win(name, config):
+    """``--preset anchored`` of both extension recipes is the three options together and keeps the recipe's own
+    step settings (the play table's 15,000 steps); the default stays the paper's extension (every option off),
+    and a flag after the preset overrides it."""
     import importlib.util
 
     from torchrl_playbook.config import cli
 
-    spec = importlib.util.spec_from_file_location("extend_playbook", ROOT / "recipes" / "extend_playbook.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
     recipe = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = recipe  # its dataclasses look their module up
     spec.loader.exec_module(recipe)
-    default = cli(recipe.ExtendConfig, recipe.PRESETS, argv=[]).extension
+    cls = getattr(recipe, config)
+    default = cli(cls, recipe.PRESETS, argv=[]).extension
     assert (default.anchor_old, default.mean_distance, default.kept_on_old_plays) == (0.0, False, False)
-    anchored = cli(recipe.ExtendConfig, recipe.PRESETS, argv=["--preset", "anchored"]).extension
+    anchored = cli(cls, recipe.PRESETS, argv=["--preset", "anchored"]).extension
     assert (anchored.anchor_old, anchored.mean_distance, anchored.kept_on_old_plays) == (1.0, True, True)
     assert anchored.steps == default.steps and anchored.new_plays == default.new_plays
-    weaker = cli(recipe.ExtendConfig, recipe.PRESETS, argv=["--preset", "anchored", "--extension.anchor-old", "10"])
+    assert default.steps == (15000 if name == "extend_play_table" else 5000)
+    weaker = cli(cls, recipe.PRESETS, argv=["--preset", "anchored", "--extension.anchor-old", "10"])
     assert weaker.extension.anchor_old == 10.0 and weaker.extension.kept_on_old_plays

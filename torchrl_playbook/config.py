@@ -348,6 +348,12 @@ class TTTrainConfig(DeltaTrainConfig):
                              f"{self.plan.horizon + 1}, got {self.model.transitions}")
 
 
+ANCHORED_EXTENSION = dict(anchor_old=1.0, mean_distance=True, kept_on_old_plays=True)
+"""The three :class:`ExtensionConfig` options that keep old tasks' windows on their own plays through every step
+(docs/continual.md), the extension recipes' ``--preset anchored``. The default stays the paper's extension, which
+every measured table ran."""
+
+
 @dataclass
 class ExtensionConfig:
     """One continual play learning step (sec. 4, Table 13 of the paper: 4 plays and 2 primitives per step)."""
