@@ -212,15 +212,20 @@ def collect(
     workers = workers or max(1, (os.cpu_count() or 1))
     t0, resumed = time.time(), len(done)
 
+    prefix = [0, 0]  # settled()'s answer so far: ``done`` only grows, so the gap-free prefix only lengthens
+
     def settled() -> tuple[int, int]:
         """(p, kept): attempts 0..p-1 are all done, kept of them are kept. The file is the first ``episodes`` kept
         attempts in attempt order, so it is complete once the gap-free prefix holds them: a later attempt that
         finished first cannot stand in for an earlier one still running (or lost to a kill)."""
-        p = n = 0
+        p, n = prefix
         while p in done and n < episodes:
             n += ok(done[p])
             p += 1
+        prefix[:] = p, n
         return p, n
+
+    kept, succeeded = sum(map(ok, done.values())), sum(m["success"] for m in done.values())
 
     bar = Progress(episodes, f"{task} demos", initial=settled()[1], unit="ep")
     # SAPIEN's renderer is not fork-safe. An executor rather than multiprocessing.Pool: a worker that cannot build
@@ -235,9 +240,11 @@ def collect(
             if n >= episodes:
                 break
             # the earliest attempts neither done nor running: the gaps a kill left first, then new ones
+            in_flight = set(running.values())
             while len(running) < 2 * workers:
-                while attempt in done or attempt in running.values():
+                while attempt in done or attempt in in_flight:
                     attempt += 1
+                in_flight.add(attempt)
                 running[executor.submit(_worker_attempt, (attempt, seed + attempt, str(parts), max_steps,
                                                           hold_steps, subtasks))] = attempt
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
@@ -245,8 +252,9 @@ def collect(
                 del running[future]
                 attempt, meta = future.result()
                 done[attempt] = meta
-            bar.set_postfix(attempt_success=f"{np.mean([m['success'] for m in done.values()]):.2f}")
-            bar.set(min(sum(ok(m) for m in done.values()), episodes))
+                kept, succeeded = kept + ok(meta), succeeded + meta["success"]
+            bar.set_postfix(attempt_success=f"{succeeded / len(done):.2f}")
+            bar.set(min(kept, episodes))
     except BrokenProcessPool as err:
         raise RuntimeError(f"a {task} collection worker stopped: it could not build its env (its error is printed "
                            f"above) or it crashed; the attempts finished are kept in {parts}, and the same command "
