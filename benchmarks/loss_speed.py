@@ -73,6 +73,9 @@ class LossSpeedConfig:
     first steps, which compile, are among the warm-up)"""
     profile: bool = False
     """after timing, print torch.profiler's top operators over 10 more steps of each method"""
+    playbook: PlaybookTrainConfig = dataclasses.field(default_factory=PlaybookTrainConfig)
+    """the playbook timed (and the width of bc_pairs), e.g. ``--playbook.primitive-hidden 32 --playbook.ib-negatives 8``
+    for a smaller model"""
     breakdown: bool = False
     """after timing, time each part of the playbook's step alone (forward and backward of every loss term on one
     batch, the primitives alone, Adam's step) beside bc_pairs' whole step, in ms and as a share of BC's step"""
@@ -83,7 +86,7 @@ def main(argv=None) -> None:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     tmp = Path(tempfile.mkdtemp(prefix="loss_speed_"))
-    pcfg = PlaybookTrainConfig()
+    pcfg = cfg.playbook
     demos = load_data(DataConfig(files=(cfg.data,), max_episodes_per_file=cfg.max_episodes), Run(tmp),
                       horizon=pcfg.horizon)
     spec = action_spec(demos.action_dim)
