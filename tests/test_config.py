@@ -39,6 +39,9 @@ def test_presets_apply_under_the_flags():
     assert cfg.playbook.model.num_plays == 8  # the flag wins
     assert cfg.playbook.model.num_primitives == 16 and cfg.playbook.loss.c3 == 0.1  # the rest stays default
     assert cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=[]) == PlaybookBCConfig()
+    narrow = cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=["--preset", "narrow", "--playbook.steps", "30000"])
+    assert narrow.playbook.model.primitive_hidden == 32 and narrow.playbook.loss.ib_negatives == 8
+    assert narrow.playbook.steps == 30000 and narrow.playbook.model.hidden == PlaybookBCConfig().playbook.model.hidden
 
 
 def test_progress_logs_lines_off_a_terminal(caplog, capsys):
