@@ -477,9 +477,8 @@ PLAYBOOK_BC_PRESETS = {
                                 model=dict(horizon=10, num_plays=32, num_primitives=16, state_latent_dim=64,
                                            action_latent_dim=32)),
                   play_bc=dict(steps=50_000)),
-    # primitives half as wide and 8 IB negatives: a step at 1.47x a same-width BC's against the default's 2.39x (one
-    # thread, beside one busy process); success within the seed spread of the default's on Table 18
-    # (results/README.md#a-narrower-playbook-at-15x-a-bc-step)
+    # primitives half as wide and 8 IB negatives: a step near 1.5x a same-width BC's, success within the seed spread
+    # of the default's on Table 18 (measured: results/README.md#a-narrower-playbook-at-15x-a-bc-step)
     "narrow": dict(playbook=dict(model=dict(primitive_hidden=32), loss=dict(ib_negatives=8))),
     # a minute-long end-to-end run, for smoke tests
     "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), play_bc=dict(steps=50, batch_size=64),
