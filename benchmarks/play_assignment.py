@@ -1,10 +1,12 @@
 """Which step's plays each task's windows are assigned to by a grown playbook, under four play distances.
 
     python benchmarks/play_assignment.py --run-dir results/continual/runs/extend4_seed0_isolayout --step 3
+    python benchmarks/play_assignment.py --run-dir results/play_table/runs/anchored300_seed0 --step 1
 
-Rebuilds the playbook of a ``recipes/extend_playbook.py`` run after ``--step`` (its config and
-``checkpoints/step{k}.pt``), embeds ``--windows`` random H-step windows of every task learned so far, and prints
-the share of each task's windows nearest to the base plays and to each step's plays under:
+Rebuilds the playbook of a ``recipes/extend_playbook.py`` or ``recipes/extend_play_table.py`` run after
+``--step`` (its config and ``checkpoints/step{k}.pt``), embeds ``--windows`` random H-step windows of every task
+learned so far (on the play table: of every step's play data so far, one row per step), and prints the share of
+each row's windows nearest to the base plays and to each step's plays under:
 
 - ``sum``: the squared distance over the primitives a play weighs, summed (:meth:`PlaySet.nearest` by default);
 - ``mean``: the same divided by that number of primitives (``nearest`` with ``--extension.mean-distance``);
@@ -30,7 +32,8 @@ from torchrl_playbook.config import cli
 from torchrl_playbook.data import load_demonstrations
 from torchrl_playbook.data.trajectories import scan
 from torchrl_playbook.modules.plays import _support_sq_distance
-from torchrl_playbook.pipeline.extend import load_grown_playbook
+from torchrl_playbook.envs.play_table import step_subtasks
+from torchrl_playbook.pipeline.extend import load_grown_playbook, read_play_table_data
 
 
 @dataclass
@@ -38,7 +41,7 @@ class AssignmentConfig:
     """An extension run and the step to read."""
 
     run_dir: str = "results/continual/runs/extend4_seed0_isolayout"
-    """a recipes/extend_playbook.py run folder"""
+    """a recipes/extend_playbook.py or recipes/extend_play_table.py run folder"""
     step: int = 1
     """the extension step whose checkpoint to read (1..k)"""
     windows: int = 2000
@@ -50,11 +53,13 @@ class AssignmentConfig:
 
     def check(self) -> None:
         run = Path(self.run_dir)
-        if not (run / "config.json").is_file():
-            raise FieldError(self, "run_dir", f"no config.json in {run}: not a recipes/extend_playbook.py run folder")
-        tasks = json.loads((run / "config.json").read_text())["tasks"]
+        config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
+        if not {"tasks", "steps"} & set(config):
+            raise FieldError(self, "run_dir", f"no extension run's config.json in {run}: not a "
+                             "recipes/extend_playbook.py or recipes/extend_play_table.py run folder")
+        tasks = config.get("tasks") or config["steps"]
         if not 1 <= self.step < len(tasks):
-            raise FieldError(self, "step", f"must be in 1..{len(tasks) - 1} for the run's {len(tasks)} tasks")
+            raise FieldError(self, "step", f"must be in 1..{len(tasks) - 1} for the run's {len(tasks)} steps")
         if not (run / "checkpoints" / f"step{self.step}.pt").is_file():
             raise FieldError(self, "step", f"no checkpoints/step{self.step}.pt in {run}: the step has not run")
 
@@ -73,13 +78,18 @@ def main(cfg: AssignmentConfig) -> None:
     torch.manual_seed(cfg.seed)
     run = Path(cfg.run_dir)
     rc = json.loads((run / "config.json").read_text())
-    tasks = rc["tasks"]
-    files = [Path(rc["data_dir"]) / f"{t}.h5" for t in tasks]
-    pad = max(scan(f)[2] for f in files)  # states padded to the widest task's, as the recipe does
-    H = rc["playbook"]["model"]["horizon"]
     with tempfile.TemporaryDirectory() as tmp:
-        demos = [load_demonstrations([f], obs_pad_to=pad, action_dim=7, min_length=H, drop_short=True,
-                                     scratch_dir=Path(tmp) / t) for f, t in zip(files, tasks)]
+        if "tasks" in rc:
+            tasks = rc["tasks"]
+            files = [Path(rc["data_dir"]) / f"{t}.h5" for t in tasks]
+            pad = max(scan(f)[2] for f in files)  # states padded to the widest task's, as the recipe does
+            H = rc["playbook"]["model"]["horizon"]
+            demos = [load_demonstrations([f], obs_pad_to=pad, action_dim=7, min_length=H, drop_short=True,
+                                         scratch_dir=Path(tmp) / t) for f, t in zip(files, tasks)]
+        else:  # the play table: a row per step's play data, named by its sub-tasks
+            rc, _, demos = read_play_table_data(run, Path(tmp))
+            tasks = [f"step {i} data ({'+'.join(step_subtasks(s))})" for i, s in enumerate(rc["steps"])]
+            H = rc["playbook"]["model"]["horizon"]
         before, _ = load_grown_playbook(run, cfg.step - 1, demos)
         pb, sizes = load_grown_playbook(run, cfg.step, demos)
         plays, P, S = pb.plays, pb.plays.plays, pb.plays.support

@@ -453,6 +453,15 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
             if line.startswith("| ") and line.split(" | ")[0][2:] in SUBTASKS]
     assert {r[0] for r in rows} == goals and all(len(r) == 3 for r in rows)  # one column per step's Psi
     assert all(np.isfinite(float(x)) for r in rows for x in r[1:])
+    # which step's plays each step's play data is put on by the grown playbook (benchmarks/play_assignment.py)
+    import play_assignment
+
+    play_assignment.main(play_assignment.AssignmentConfig(run_dir=str(run_dir), step=1, windows=40))
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| step ")]
+    assert [r[0] for r in rows] == ["| step 0 data (push_a+pull_b)", "| step 1 data (push_a+press_button)"]
+    for row in rows:  # four distances, each splitting the windows between the base plays and step 1's
+        for cell in row[1:5]:
+            assert len(cell.split(" / ")) == 2 and abs(sum(float(x) for x in cell.split(" / ")) - 1) < 0.01, row
     # where MCTS's first play comes from, per critic (benchmarks/set_choice.py)
     import set_choice
 

@@ -81,10 +81,10 @@ def load_grown_playbook(run_dir: Path, step: int, demos: list[Demonstrations]) -
     return pb.eval(), sizes
 
 
-def read_play_table_run(run_dir: Path, scratch: Path) -> tuple[dict, list[Path], list[Demonstrations], list[dict]]:
-    """A ``recipes/extend_play_table.py`` run folder for a benchmark: its recorded config, every step's play file, their
-    demonstrations (buffers under ``scratch``, so nothing is written to the run) and the cached 1-chain scenarios.
-    Raises SystemExit naming ``--run-dir`` when the folder holds no such run."""
+def read_play_table_data(run_dir: Path, scratch: Path) -> tuple[dict, list[Path], list[Demonstrations]]:
+    """A ``recipes/extend_play_table.py`` run folder for a benchmark: its recorded config, every step's play file and
+    their demonstrations (buffers under ``scratch``, so nothing is written to the run). Raises SystemExit naming
+    ``--run-dir`` when the folder holds no such run."""
     from torchrl_playbook.envs.play_table import step_file
     from torchrl_playbook.pipeline.playbook_bc import load_data
 
@@ -97,8 +97,14 @@ def read_play_table_run(run_dir: Path, scratch: Path) -> tuple[dict, list[Path],
     scratch_run = Run(dir=Path(scratch))
     demos = [load_data(DataConfig(files=(str(f),)), scratch_run, H, buffer=f"demos_step{i}")
              for i, f in enumerate(files)]
+    return config, files, demos
+
+
+def read_play_table_run(run_dir: Path, scratch: Path) -> tuple[dict, list[Path], list[Demonstrations], list[dict]]:
+    """:func:`read_play_table_data` and the run's cached 1-chain scenarios."""
+    config, files, demos = read_play_table_data(run_dir, scratch)
     scen = config["scenarios"]
-    cache = Path(scen["cache_dir"] or run_dir / "scenarios")  # where the recipe put them
+    cache = Path(scen["cache_dir"] or Path(run_dir) / "scenarios")  # where the recipe put them
     scenarios = torch.load(cache / f"k1_n{scen['scenarios']}.pt", weights_only=True)["scenarios"]
     return config, files, demos, scenarios
 
