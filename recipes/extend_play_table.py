@@ -5,7 +5,7 @@ frozen) and adding its own planning set {Delta_i, Psi_i}; MCTS over every planni
     python recipes/extend_play_table.py                     # base: push_a, pull_b, stack_c; step 1: + press_button
     python recipes/extend_play_table.py --steps push_a,pull_b push_a,pull_b,stack_c push_a,pull_b,stack_c,press_button
     python recipes/extend_play_table.py --preset smoke      # minutes, end to end
-    python recipes/extend_play_table.py --preset anchored   # old sub-tasks' windows kept on their plays (unmeasured here)
+    python recipes/extend_play_table.py --preset anchored   # the kept old windows held on their plays (docs/continual.md)
 
 Data: step i's play data (``{data_dir}/PlayTable-v1_{a+b+...}.h5``) is play over its sub-tasks only
 (``python -m torchrl_playbook.data.collect --task PlayTable-v1 --subtasks ...``, ManiSkill seeds from 10**6 i),
