@@ -34,7 +34,7 @@ from typing import Optional
 
 import torch
 
-from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli
+from torchrl_playbook.config import DataConfig, PlaybookTrainConfig, cli, main_job_playbook
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,6 +59,9 @@ class PipelineSpeedConfig:
     """envs acted for by one forward, B, in the acting part's batched measurement"""
     sizes: tuple[str, ...] = ("32x16", "64x32", "128x64", "256x128")
     """N x M of the scaling part"""
+    playbook: PlaybookTrainConfig = dataclasses.field(default_factory=main_job_playbook)
+    """the playbook of the data, acting and scaling parts (the main job's; ``--playbook.primitive-hidden 64
+    --playbook.ib-negatives 32`` for the wider sizes of the tables before it)"""
 
 
 def _demos(cfg: PipelineSpeedConfig, pcfg: PlaybookTrainConfig):
@@ -95,7 +98,7 @@ def update_ms(pcfg: PlaybookTrainConfig, demos, steps: int) -> float:
 
 
 def data_part(cfg: PipelineSpeedConfig) -> None:
-    pcfg = PlaybookTrainConfig()
+    pcfg = cfg.playbook
     demos = _demos(cfg, pcfg)
     rb = demos.window_buffer(pcfg.horizon, pcfg.batch_size)
     sample_ms = _per_call_ms(rb.sample, cfg.steps)
@@ -155,13 +158,13 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
     from torchrl.envs import TransformedEnv
 
     from torchrl_playbook.envs import ManiSkillEnv
-    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.modules import Playbook
     from torchrl_playbook.modules.mcp import product_composite
     from torchrl_playbook.modules.policy import PlayBC
     from torchrl_playbook.pipeline import playbook_bc_policy
 
     base = ManiSkillEnv("PushCube-v1")
-    pb = Playbook(dataclasses.replace(PlaybookConfig(), obs_dim=base.obs_dim, action_dim=7)).eval()
+    pb = Playbook(dataclasses.replace(cfg.playbook.model, obs_dim=base.obs_dim, action_dim=7)).eval()
     bc = PlayBC(base.obs_dim, pb.plays.num_plays, normalizer=pb.normalizer).eval()
     policy = playbook_bc_policy(pb, bc, 0, base.action_spec)
     env = TransformedEnv(base, policy.make_tensordict_primer())
@@ -202,8 +205,8 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
 
 def scaling_one(size: str, cfg: PipelineSpeedConfig) -> dict:
     N, M = (int(x) for x in size.split("x"))
-    pcfg = PlaybookTrainConfig()
-    pcfg = dataclasses.replace(pcfg, model=dataclasses.replace(pcfg.model, num_plays=N, num_primitives=M))
+    pcfg = dataclasses.replace(cfg.playbook, model=dataclasses.replace(cfg.playbook.model, num_plays=N,
+                                                                       num_primitives=M))
     demos = _demos(cfg, pcfg)
     from load_memory import rss_kib  # benchmarks/, beside this script
 

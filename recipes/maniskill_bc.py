@@ -3,7 +3,7 @@ data, train play BC per task and evaluate in ManiSkill on the CPU.
 
     python recipes/maniskill_bc.py                      # shipped PushCube-v1 + LiftPegUpright-v1 data
     python recipes/maniskill_bc.py --preset paper       # Table 18 settings (3e5 steps; long)
-    python recipes/maniskill_bc.py --preset narrow      # narrower primitives, 8 IB negatives: a step ~1.5x BC's
+    python recipes/maniskill_bc.py --preset wide        # the older tables' sizes: primitives 64 wide, 32 IB negatives
     python recipes/maniskill_bc.py --playbook.steps 2000 --eval.episodes 20 --logger.backend wandb
     python recipes/maniskill_bc.py --data.files my_task.h5 --run-dir runs/mine   # your own demonstrations
 

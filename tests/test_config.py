@@ -39,9 +39,15 @@ def test_presets_apply_under_the_flags():
     assert cfg.playbook.model.num_plays == 8  # the flag wins
     assert cfg.playbook.model.num_primitives == 16 and cfg.playbook.loss.c3 == 0.1  # the rest stays default
     assert cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=[]) == PlaybookBCConfig()
+    main = PlaybookBCConfig().playbook  # the main job's narrow model, not the library's wider defaults
+    assert main.model.primitive_hidden == 32 and main.loss.ib_negatives == 8
+    assert PlaybookConfig().primitive_hidden == 64 and PlaybookLossConfig().ib_negatives == 32
     narrow = cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=["--preset", "narrow", "--playbook.steps", "30000"])
-    assert narrow.playbook.model.primitive_hidden == 32 and narrow.playbook.loss.ib_negatives == 8
-    assert narrow.playbook.steps == 30000 and narrow.playbook.model.hidden == PlaybookBCConfig().playbook.model.hidden
+    assert narrow.playbook == dataclasses.replace(main, steps=30000)
+    wide = cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=["--preset", "wide"]).playbook
+    assert wide == dataclasses.replace(main, model=PlaybookConfig(), loss=PlaybookLossConfig())
+    paper = cli(PlaybookBCConfig, PLAYBOOK_BC_PRESETS, argv=["--preset", "paper"]).playbook
+    assert paper.model.primitive_hidden == 64 and paper.loss.ib_negatives == 32  # unchanged by the main job's switch
 
 
 def test_progress_logs_lines_off_a_terminal(caplog, capsys):

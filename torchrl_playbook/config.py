@@ -187,12 +187,21 @@ class RunConfig:
 
 MAIN_JOB_STEPS = 16_000
 """The main job's playbook steps (and Table 18's, every method): what keeps ``recipes/maniskill_bc.py`` within
-15 minutes on 2 CPU cores with a margin (18,000 took 910 s). The learning curve still rises at 30,000 steps
+15 minutes on 2 CPU cores with a margin (the wide model: 876 s, 18,000 took 910 s; the narrow: 817 s). The
+learning curve still rises at 30,000 steps
 (results/README.md#learning-curve-of-the-main-job), so the time, not a plateau, sets it."""
 
 
+MAIN_JOB_PRIMITIVE_HIDDEN, MAIN_JOB_IB_NEGATIVES = 32, 8
+"""The main job's (and Table 18's) narrow model: primitives half as wide and 8 IB negatives, a step near 1.5x a
+same-width BC's instead of 2.4x. Chosen on validation episodes by a rule fixed beforehand
+(results/README.md#both-models-at-one-commit-and-on-validation-episodes); ``--preset wide`` gives the sizes every
+table before it was trained at (``PlaybookConfig``'s and ``PlaybookLossConfig``'s own defaults)."""
+
+
 def main_job_playbook() -> PlaybookTrainConfig:
-    return PlaybookTrainConfig(steps=MAIN_JOB_STEPS)
+    return PlaybookTrainConfig(model=PlaybookConfig(primitive_hidden=MAIN_JOB_PRIMITIVE_HIDDEN),
+                               loss=PlaybookLossConfig(ib_negatives=MAIN_JOB_IB_NEGATIVES), steps=MAIN_JOB_STEPS)
 
 
 @dataclass
@@ -475,11 +484,14 @@ PLAYBOOK_BC_PRESETS = {
     # Table 18's settings (Tables 9/18 of the paper): H 10, batch 128, lr 3e-4, 3e5 steps, N 32 / M 16.
     "paper": dict(playbook=dict(steps=300_000, batch_size=128, lr=3e-4,
                                 model=dict(horizon=10, num_plays=32, num_primitives=16, state_latent_dim=64,
-                                           action_latent_dim=32)),
+                                           action_latent_dim=32, primitive_hidden=64),
+                                loss=dict(ib_negatives=32)),
                   play_bc=dict(steps=50_000)),
-    # primitives half as wide and 8 IB negatives: a step near 1.5x a same-width BC's, success within the seed spread
-    # of the default's on Table 18 (measured: results/README.md#a-narrower-playbook-at-15x-a-bc-step)
-    "narrow": dict(playbook=dict(model=dict(primitive_hidden=32), loss=dict(ib_negatives=8))),
+    # the sizes of every table before the main job became narrow: primitives 64 wide, 32 IB negatives
+    "wide": dict(playbook=dict(model=dict(primitive_hidden=64), loss=dict(ib_negatives=32))),
+    # the default since it was chosen (kept so older commands still name it)
+    "narrow": dict(playbook=dict(model=dict(primitive_hidden=MAIN_JOB_PRIMITIVE_HIDDEN),
+                                 loss=dict(ib_negatives=MAIN_JOB_IB_NEGATIVES))),
     # a minute-long end-to-end run, for smoke tests
     "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), play_bc=dict(steps=50, batch_size=64),
                   eval=dict(episodes=2, max_episode_steps=12, video_size=64),
