@@ -1,6 +1,8 @@
 """BC, CQL and IQL from TorchRL on our buffers; the shared evaluation; the Table-18 writer and its resume."""
 import csv
+import dataclasses
 import json
+import logging
 
 import pytest
 import torch
@@ -200,6 +202,25 @@ def test_run_folder_refuses_another_config(tmp_path):
     assert not (run_dir / "checkpoints" / "playbook.pt").exists()  # another model: trained anew
 
 
+def test_table18_refuses_cells_under_another_config(tmp_path, caplog):
+    """A folder's cells share one config: a later run with other playbook sizes or another matched width is
+    refused naming the field; cells older than the record are let through with a warning."""
+    cfg = table18.Table18Config(out=str(tmp_path))
+    table18.guard_cells(cfg, tmp_path, 490_547)
+    table18.guard_cells(cfg, tmp_path, 490_547)  # the same config: accepted
+    wide = dataclasses.replace(cfg, playbook=dataclasses.replace(
+        cfg.playbook, model=dataclasses.replace(cfg.playbook.model, primitive_hidden=64)))
+    with pytest.raises(ConfigMismatchError, match="primitive_hidden"):
+        table18.guard_cells(wide, tmp_path, 490_547)
+    with pytest.raises(ConfigMismatchError, match="match_params"):
+        table18.guard_cells(cfg, tmp_path, 565_811)
+    legacy = tmp_path / "legacy"
+    table18.write_cell(table18.cell_path(legacy, "bc", "PushCube-v1", 0), dict(success_once=0.5))
+    with caplog.at_level(logging.WARNING):
+        table18.guard_cells(wide, legacy, 565_811)
+    assert "predate" in caplog.text and not (legacy / "cells_config.json").exists()
+
+
 @pytest.mark.slow
 def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     """`table18.py --quick` (shrunk further: one task, a few dozen steps, 2 episodes) trains and evaluates all four methods on the
@@ -228,6 +249,9 @@ def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setattr(table18, "train_baseline", boom)
     table18.main(argv)
     table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).unlink()
+    with pytest.raises(SystemExit) as e:  # the missing cell under other playbook sizes would mix two models
+        table18.main(argv + ["--playbook.primitive-hidden", "16"])
+    assert e.value.code == 2
     table18.main(argv + ["--report-only"])  # the missing cell is left out, not recomputed
     row = (tmp_path / "table18.md").read_text().splitlines()[2]
     assert row.count("(n=1)") == 3 and row.startswith("| PushCube-v1 | – |")

@@ -39,7 +39,7 @@ from torchrl_playbook.config import (
 )
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.data import TrajectoryFileError
-from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, read_json, write_json
+from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, check_config, read_json, write_json
 from torchrl_playbook.pipeline import (
     Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
@@ -52,6 +52,7 @@ PAPER = {  # Table 18 of the paper: mean ± std over 3 seeds x 100 episodes
     "LiftPegUpright-v1": dict(bc="0.30 ± 0.12", cql="0.16 ± 0.03", iql="0.19 ± 0.04", playbook_bc="0.46 ± 0.08"),
 }
 ALL_METHODS = ("bc", "cql", "iql", "playbook_bc")
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -200,6 +201,27 @@ def playbook_param_count(cfg: Table18Config) -> int:
     return sum(p.numel() for p in build_playbook(cfg.playbook, demos).parameters())
 
 
+def cells_config(cfg: Table18Config, match_params: int) -> dict:
+    """What every cell of an ``--out`` folder is trained under, recorded as ``OUT/cells_config.json``: cells added
+    later (another method, seed or task) must share it, or one table would mix models (the playbook's sizes, the
+    baselines' width matched to it, the training lengths, the episodes)."""
+    return dict(playbook=dataclasses.asdict(cfg.playbook), play_bc=dataclasses.asdict(cfg.play_bc),
+                baseline=dataclasses.asdict(cfg.baseline), match_params=match_params, episodes=cfg.episodes,
+                max_episodes_per_file=cfg.max_episodes_per_file)
+
+
+def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
+    """Refuse (:class:`ConfigMismatchError`, naming the fields) to add cells to a folder whose cells were trained
+    under another :func:`cells_config`; record it in a new folder. A folder whose cells predate the record is
+    not checked (a warning says so)."""
+    path = out / "cells_config.json"
+    if not path.exists() and finished_cells(out):
+        logger.warning("%s: its cells predate cells_config.json; new cells are not checked against them", out)
+        return
+    check_config(path, cells_config(cfg, match_params), hint=f"pick another --out, or give the flags {out}'s "
+                 "cells were trained with (its cells_config.json)")
+
+
 def finished_cells(out: Path) -> dict:
     """{(method, task, seed): cell} for every finished cell in ``OUT/cells``."""
     rows = {}
@@ -322,6 +344,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     match = playbook_param_count(cfg)
     jobs = [] if cfg.report_only else cell_jobs(cfg, out)
     try:
+        if jobs:
+            guard_cells(cfg, out, match)
         if cfg.ray and jobs:
             from torchrl_playbook.benchmarking.sweep import run_on_tune
 
