@@ -484,11 +484,12 @@ PLAYBOOK_BC_PRESETS = {
     # Table 18's settings (Tables 9/18 of the paper): H 10, batch 128, lr 3e-4, 3e5 steps, N 32 / M 16.
     "paper": dict(playbook=dict(steps=300_000, batch_size=128, lr=3e-4,
                                 model=dict(horizon=10, num_plays=32, num_primitives=16, state_latent_dim=64,
-                                           action_latent_dim=32, primitive_hidden=64),
-                                loss=dict(ib_negatives=32)),
+                                           action_latent_dim=32, primitive_hidden=PlaybookConfig().primitive_hidden),
+                                loss=dict(ib_negatives=PlaybookLossConfig().ib_negatives)),
                   play_bc=dict(steps=50_000)),
     # the sizes of every table before the main job became narrow: primitives 64 wide, 32 IB negatives
-    "wide": dict(playbook=dict(model=dict(primitive_hidden=64), loss=dict(ib_negatives=32))),
+    "wide": dict(playbook=dict(model=dict(primitive_hidden=PlaybookConfig().primitive_hidden),
+                               loss=dict(ib_negatives=PlaybookLossConfig().ib_negatives))),
     # the default since it was chosen (kept so older commands still name it)
     "narrow": dict(playbook=dict(model=dict(primitive_hidden=MAIN_JOB_PRIMITIVE_HIDDEN),
                                  loss=dict(ib_negatives=MAIN_JOB_IB_NEGATIVES))),
