@@ -251,6 +251,62 @@ def test_the_anchor_keeps_old_windows_off_the_new_primitives(tmp_path, push_demo
 
 
 
+def test_explained_windows_follow_the_old_playbooks_nll_and_reach_the_batches(tmp_path, push_demos):
+    """``--extension.anchor-explained``: every window's NLL under the playbook before the step, looked up by its
+    storage index, is the loss's own per-window NLL of a sampled batch; the share flagged follows the quantile
+    of the kept windows' NLL; the sampler marks exactly the flagged windows and every kept row."""
+    from torchrl_playbook.objectives import PlaybookLoss
+    from torchrl_playbook.pipeline.extend import explained_windows, window_nlls
+
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    nll = window_nlls(pb, demos)
+    lengths = demos.episode_lengths
+    assert int(nll.isfinite().sum()) == int((lengths - 3).clamp_min(0).sum())  # H = 4: every whole window once
+    batch = demos.window_buffer(4, 32).sample()
+    pb.eval()
+    assert torch.allclose(nll[batch["index"]], PlaybookLoss(pb, c3=0.0, c4=0.0).window_nll(batch), atol=1e-5)
+    assert not torch.allclose(nll[batch["index"]], nll[batch["index"].flip(0)])  # windows differ
+    small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=2), run, 4, buffer="small")
+    shares = {q: explained_windows(pb, demos, [small], q)[1]["share"] for q in (0.0, 0.5, 1.0)}
+    assert 0.0 < shares[0.0] < shares[0.5] < shares[1.0] and shares[0.5] < 0.9
+    flags, _ = explained_windows(pb, demos, [small], 0.5)
+    sampler = MixedSampler([demos, small], 4, 64, flags)
+    out = sampler.sample()
+    first = sampler.first_rows
+    assert torch.equal(out["kept"][:first], flags[out["index"][:first]]) and out["kept"][first:].all()
+    assert 0 < int(out["kept"][:first].sum()) < first
+    assert not MixedSampler([demos, small], 4, 64).sample()["kept"][:first].any()
+
+
+def test_explained_windows_get_the_kept_rows_treatment(tmp_path, push_demos):
+    """A step's own windows flagged as explained are quantized among the old plays and anchored, as kept rows:
+    trained so (quantile 1 of the kept episode's NLL: most windows of the step's data, which repeats the base's
+    task), the step's windows move off the step's new primitives; with the kept rows alone (1 of 6 episodes, the
+    step's own windows free), the same step drives them up."""
+    from torchrl_playbook.objectives import PlaybookLoss
+    from torchrl_playbook.objectives.playbook import KeptRows
+
+    result = {}
+    for explained in (None, 1.0):
+        run, cfg, demos, pb = _setup(tmp_path / str(explained), push_demos)
+        small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4, buffer="small")
+        probe = MixedSampler([demos], 4, 64).sample()
+        n_old = pb.plays.num_plays
+        ext = ExtensionConfig(new_plays=2, new_primitives=2, steps=60, batch_size=16, lr=3e-3, anchor_old=1.0,
+                              kept_on_old_plays=True, anchor_explained=explained)
+        torch.manual_seed(1)
+        train_extension(ext, pb, demos, [small], run, "step1", PlaybookLossConfig())
+        with torch.no_grad():
+            w, *_ = pb.embedding(pb.normalizer(probe["observation"]), probe["action"])
+        result[explained] = w[:, -2:].mean().item()
+        if explained is not None:  # a flagged row among the new data's rows is kept to the old plays
+            batch = probe.clone()
+            batch.set("kept", torch.arange(64) % 2 == 0)
+            enc = PlaybookLoss(pb, c3=0.0, c4=0.0, kept=KeptRows(64, old_plays=n_old)).encode(batch)
+            assert (enc["index"][::2] < n_old).all()
+    assert result[1.0] < 0.4 < 0.5 < result[None], result  # every window starts at 0.5 there
+
+
 def test_kept_windows_on_old_plays_give_the_new_plays_no_gradient(tmp_path, push_demos):
     """``KeptRows.old_plays`` (``--extension.kept-on-old-plays``): kept rows are quantized among the plays before
     the step, so a batch of kept rows alone sends the step's new plays no gradient; without it, the isolated new

@@ -42,6 +42,18 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
     assert "n=1" in (tmp_path / "sweep.md").read_text()
     with pytest.raises(ValueError, match="was run with other flags"):  # the same --out under other fixed flags
         sweep.main([a if a != "eval.episodes=1" else "eval.episodes=2" for a in argv])
+    # the finished trials' flags still give the config they recorded; then a recipe default is made to differ from
+    # a record (the record edited, as a default changed since the trial ran would leave it): a new trial beside
+    # them is refused, naming the field, before anything runs
+    cfg = sweep.SweepConfig(grid=("play-bc.steps=20,40",), seeds=(0,), fixed=tuple(argv[5:9]), out=str(tmp_path))
+    sweep.check_defaults_unchanged(sweep.trials(cfg), cfg, tmp_path)
+    path = tmp_path / "trials" / trials[1] / "config.json"
+    record = json.loads(path.read_text())
+    record["playbook"]["model"]["primitive_hidden"] += 1
+    path.write_text(json.dumps(record))
+    with pytest.raises(ValueError, match="primitive.hidden.*--fixed"):
+        sweep.main([*argv[:3], "0", "1", *argv[4:]])
+    assert not any("seed=1" in p.name for p in (tmp_path / "trials").iterdir())
 
 
 @pytest.mark.slow

@@ -406,6 +406,11 @@ class ExtensionConfig:
     mean_distance: bool = False
     """once some plays are isolated, the nearest play by the squared distance per primitive it weighs rather than
     its sum (a sum over an isolated play's few primitives makes it nearest to most windows of every task)"""
+    anchor_explained: Optional[float] = None
+    """treat the step's own windows that the playbook before the step already explains as kept old rows (the
+    anchor term, and with ``kept_on_old_plays`` quantization among the old plays): those whose action NLL under
+    their nearest old play is at most this quantile of the kept old windows' NLL, e.g. 0.5 (the median); for a
+    step whose data repeats earlier sub-tasks (the play table's). None: the kept rows only"""
 
     def __post_init__(self):
         run_checks(self)
@@ -422,6 +427,11 @@ class ExtensionConfig:
         check_range(self, "keep_old", 0, 1, lo_open=True)
         if self.base_input_clip is not None:
             check_range(self, "base_input_clip", 0, lo_open=True)
+        if self.anchor_explained is not None:
+            check_range(self, "anchor_explained", 0, 1)
+            if not self.anchor_old and not self.kept_on_old_plays:
+                raise FieldError(self, "anchor_explained", "gives the step's explained windows the kept rows' "
+                                 "treatment: needs anchor_old > 0 or kept_on_old_plays")
         if self.isolate and not self.new_primitives:
             raise FieldError(self, "isolate", "isolated plays compose only the step's new primitives: needs "
                              "new_primitives >= 1, got 0")

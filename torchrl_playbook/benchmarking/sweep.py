@@ -10,7 +10,8 @@ over the cores (two torch processes at the default thread count on two cores slo
 Trials are scheduled by Ray Tune (local Ray on ``--cpus`` cores unless ``--address`` names a cluster; a GPU share
 per trial with ``--gpus-per-trial``). A finished trial (``trials/NAME/trial.json``) is never rerun; an unfinished
 one resumes from its checkpoints, since each trial's run folder resumes; so a killed sweep resumes when started
-again. Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
+again. New trials beside finished ones are refused when the finished trials' flags now give another config than
+they recorded (a recipe default changed since): the fields are named, to be given in ``--fixed``. Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
 grid point) and ``OUT/sweep_<axis>.png`` per swept axis. Each trial logs through the recipe's TorchRL logger
 (``--fixed logger.backend=wandb``: one wandb run per trial, offline by default).
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 import logging
 import os
 import subprocess
@@ -30,7 +32,7 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.config import ROOT, cli
-from torchrl_playbook.io import read_json, write_json
+from torchrl_playbook.io import ConfigMismatchError, compare_config, read_json, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -116,6 +118,37 @@ def finished(trial: dict, cfg: SweepConfig, out: Path) -> bool:
     return True
 
 
+def resolved_config(trial: dict, cfg: SweepConfig, out: Path) -> dict:
+    """The config the recipe reads from ``trial``'s flags today (``--print-config``: parsed, nothing run), and the
+    defaults it reads older records with."""
+    cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(out / "trials" / trial["name"]),
+           *trial_args(trial, cfg), "--print-config"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if done.returncode != 0:
+        raise ValueError(f"{cfg.recipe} refuses trial {trial['name']}'s flags: {done.stderr.strip()[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def check_defaults_unchanged(done: Sequence[dict], cfg: SweepConfig, out: Path) -> None:
+    """Refuse to add trials beside finished ones whose command now gives another config (a recipe default changed
+    since they ran: the same flags would train something else). The newest finished trial is checked, by its
+    recorded ``config.json`` against what its flags give today."""
+    recorded = [(t, out / "trials" / t["name"] / "config.json") for t in done]
+    recorded = [(t, p) for t, p in recorded if p.exists()]
+    if not recorded:
+        return
+    trial, path = max(recorded, key=lambda tp: tp[1].stat().st_mtime)
+    now = resolved_config(trial, cfg, out)
+    from torchrl_playbook.pipeline.run import NOT_RESULTS
+
+    try:
+        compare_config(path, now["config"], ignore=NOT_RESULTS, defaults=now["defaults"],
+                       hint=f"the same flags now give another config than when {out}'s trials ran: give the "
+                            "changed fields' old values in --fixed (e.g. --fixed preset=wide), or pick another --out")
+    except ConfigMismatchError as e:
+        raise ValueError(str(e)) from None
+
+
 def run_trial(trial: dict, cfg: SweepConfig, out: Path) -> dict:
     """One recipe run; returns (and writes to ``trial.json``) its evaluation summary per task."""
     run_dir = out / "trials" / trial["name"]
@@ -167,9 +200,11 @@ def run_on_tune(jobs: Sequence[dict], run_job: Callable[[dict], dict], storage: 
 def run_sweep(cfg: SweepConfig) -> list[dict]:
     """Run the trials that are not finished on Ray Tune; returns every finished trial's result."""
     out = Path(cfg.out).resolve()
-    todo = [t for t in trials(cfg) if not finished(t, cfg, out)]
+    done = [t for t in trials(cfg) if finished(t, cfg, out)]
+    todo = [t for t in trials(cfg) if t not in done]
     logger.info("%d trials, %d to run", len(trials(cfg)), len(todo))
     if todo:
+        check_defaults_unchanged(done, cfg, out)
         def job(trial):
             result = run_trial(trial, cfg, out)
             return {f"{task}/success_once": r["success_once"] for task, r in result["tasks"].items()}

@@ -11,6 +11,7 @@ shaped for the playbook::
     ("window", "observation") [B, H, D]  s_{t:t+H}
     ("next", "observation") [B, D]  s_{t+H}
     episode, task, step_count  [B]
+    index                [B]        the storage index of s_t (sampled windows)
 
 and :meth:`Demonstrations.step_buffer` gives single transitions for the offline-RL baselines.
 Step keys in the storage: ``observation``, ``action``, ``("next", "observation" | "reward" | "done" |
@@ -90,8 +91,12 @@ def windows(batch: TensorDictBase, horizon: int) -> TensorDictBase:
     seq = batch.reshape(-1, horizon)
     if not (seq["episode"] == seq["episode"][:, :1]).all():
         raise RuntimeError("a sampled window crosses an episode boundary")  # guards the sampler contract
+    extra = {}
+    if "index" in seq.keys():  # the first step's storage index (a 1-D storage's come as [B * H, 1])
+        extra["index"] = seq["index"][:, 0].reshape(seq.shape[0])
     return TensorDict(
         {
+            **extra,
             "observation": seq["observation"][:, 0],
             "action": seq["action"],
             ("window", "observation"): seq["observation"],

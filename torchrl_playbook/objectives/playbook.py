@@ -11,6 +11,7 @@ Per window (s_t, a_{t:t+H}, s_{t+H}) with raw weights w, nearest play w_hat = B[
 * ``loss_vae``        c4 * (reconstruction + beta_vae * KL) of the state VAE on s_t and s_{t+H}.
 * ``loss_anchor``     (only with ``kept``) weight * ||w - w_ref||^2 on the batch's kept old rows, w_ref being a frozen
   reference's raw play vector zero-padded to w's width (:class:`KeptRows`).
+  :meth:`PlaybookLoss.window_nll` gives the first term per window, without gradient.
 
 Ablations (sec 6.5): ``alpha`` is ``ib_beta=0`` (no KL penalty), ``beta`` is ``c3=0`` (no IB), ``gamma`` and
 ``delta`` are switches of :class:`~torchrl_playbook.modules.PlaybookConfig`.
@@ -62,8 +63,11 @@ class PlaybookLossConfig:
 
 @dataclass
 class KeptRows:
-    """How :class:`PlaybookLoss` treats the batch's rows ``[rows_from:]``, the kept old data of a continual-learning
-    step (:func:`~torchrl_playbook.pipeline.extend.train_extension`).
+    """How :class:`PlaybookLoss` treats the batch's kept rows in a continual-learning step
+    (:func:`~torchrl_playbook.pipeline.extend.train_extension`): the rows where the batch's boolean ``"kept"`` entry
+    is True (:class:`~torchrl_playbook.pipeline.extend.MixedSampler` writes it: the kept old data, and with
+    ``--extension.anchor-explained`` the step's own windows the playbook before the step already explains), or
+    rows ``[rows_from:]`` of a batch without that entry.
 
     With ``reference`` and ``weight`` > 0, the anchor term ``loss_anchor``: ``weight`` times the squared distance
     between those rows' raw play vector w and ``reference(observation, action)`` (the raw observations and
@@ -77,6 +81,13 @@ class KeptRows:
     reference: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None
     weight: float = 0.0
     old_plays: Optional[int] = None
+
+    def mask(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """[B] True on the batch's kept rows."""
+        if "kept" in tensordict.keys():
+            return tensordict.get("kept").bool()
+        rows = torch.arange(tensordict.shape[0], device=tensordict.device)
+        return rows >= self.rows_from
 
 
 class PlaybookLoss(LossModule):
@@ -141,14 +152,14 @@ class PlaybookLoss(LossModule):
         w, z, z_loc, z_scale = pb.embedding(obs, tensordict.get(self.tensor_keys.action))
         limit = None
         if self.kept is not None and self.kept.old_plays is not None:
+            kept = self.kept.mask(tensordict).to(w.device)
             limit = torch.full(w.shape[:-1], pb.plays.num_plays, dtype=torch.long, device=w.device)
-            limit[self.kept.rows_from:] = self.kept.old_plays
+            limit[kept] = self.kept.old_plays
         w_st, index, play = pb.plays(w, limit)
         if limit is not None:
             # a kept row acts with a frozen old play, so its NLL is constant: the straight-through gradient it
             # would send into w (large on the new primitives, whose precision is high) only moves old windows
-            r = self.kept.rows_from
-            w_st = torch.cat([w_st[:r], play[r:].detach()])
+            w_st = torch.where(kept.unsqueeze(-1), play.detach(), w_st)
         return dict(obs=obs, w=w, w_st=w_st, index=index, play=play, z=z, z_loc=z_loc, z_scale=z_scale)
 
     def nll_loss(self, tensordict: TensorDictBase, enc: dict) -> tuple[torch.Tensor, dict]:
@@ -165,6 +176,17 @@ class PlaybookLoss(LossModule):
                         batch_size=[B, H])
         log_prob = self.actor.get_dist(td).log_prob(actions)  # [B, H]
         return -log_prob.mean(), td.get("scale", None)
+
+    @torch.no_grad()
+    def window_nll(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """[B] each window's -log pi(a_{t:t+H} | s_{t:t+H}, nearest play), averaged over its steps, without
+        gradient, in the playbook's current mode (eval: the action encoder's mean)."""
+        enc = self.encode(tensordict)
+        actions = tensordict.get(self.tensor_keys.action)
+        B, H = actions.shape[:2]
+        td = TensorDict(observation=tensordict.get(self.tensor_keys.window_observation),
+                        play_weights=enc["w_st"].unsqueeze(1).expand(B, H, -1), batch_size=[B, H])
+        return -self.actor.get_dist(td).log_prob(actions).mean(-1)
 
     def vq_losses(self, enc: dict) -> tuple[torch.Tensor, torch.Tensor]:
         w, play = enc["w"], enc["play"]
@@ -223,7 +245,9 @@ class PlaybookLoss(LossModule):
     def anchor_loss(self, tensordict: TensorDictBase, enc: dict) -> torch.Tensor:
         """The anchor term's distance (before its weight, :class:`KeptRows`), on w as :meth:`encode` gave it."""
         a, keys = self.kept, self.tensor_keys
-        rows = slice(a.rows_from, None)
+        rows = a.mask(tensordict).to(enc["w"].device)
+        if not rows.any():
+            return enc["w"].new_zeros(())
         w = enc["w"][rows]
         with torch.no_grad():
             ref = a.reference(tensordict.get(keys.observation)[rows], tensordict.get(keys.action)[rows])
@@ -262,7 +286,9 @@ class PlaybookLoss(LossModule):
         of its new rows only: kept rows cannot choose a new play); returns how many."""
         pb = self.playbook
         if self.kept is not None and self.kept.old_plays is not None:
-            tensordict = tensordict[: self.kept.rows_from]
+            tensordict = tensordict[~self.kept.mask(tensordict)]
+            if not tensordict.shape[0]:
+                return 0
         w, *_ = pb.embedding(pb.normalizer(tensordict.get(self.tensor_keys.observation)),
                              tensordict.get(self.tensor_keys.action))
         return pb.plays.reseed_dead(w)

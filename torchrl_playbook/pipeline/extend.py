@@ -22,7 +22,8 @@ from torch import nn
 
 from torchrl_playbook.config import DataConfig, ExtensionConfig, PlaybookConfig, PlaybookTrainConfig, replace
 from torchrl_playbook.data import Demonstrations
-from torchrl_playbook.data.buffer import observation_moments
+from torchrl_playbook.data.buffer import observation_moments, windows
+from torchrl_playbook.io import write_json
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
@@ -35,9 +36,14 @@ from torchrl_playbook.training import OfflineTrainer
 class MixedSampler:
     """Batches of H-step windows from several demonstration sets, each set's share of a batch proportional to its
     number of steps (the new task's data and the kept old shares, sampled as one dataset), and at least one row
-    for every set after the first (a kept share below one row per batch would otherwise never be sampled)."""
+    for every set after the first (a kept share below one row per batch would otherwise never be sampled).
 
-    def __init__(self, demos: list[Demonstrations], horizon: int, batch_size: int):
+    Each batch carries ``"kept"`` ([B] bool, read by :class:`KeptRows`): True on the rows of every set after the
+    first, and on the first set's windows whose start is True in ``explained`` ([num_steps] of ``demos[0]``,
+    :func:`explained_windows`) when given."""
+
+    def __init__(self, demos: list[Demonstrations], horizon: int, batch_size: int,
+                 explained: torch.Tensor | None = None):
         if batch_size < len(demos):
             raise ValueError(f"batch_size {batch_size} cannot hold a row of each of the {len(demos)} sets")
         steps = torch.tensor([float(d.num_steps) for d in demos])
@@ -46,9 +52,53 @@ class MixedSampler:
         counts[0] += batch_size - int(counts.sum())
         self.parts = [(d.window_buffer(horizon, int(c)), int(c)) for d, c in zip(demos, counts) if c > 0]
         self.first_rows = int(counts[0])  # a batch's rows [:first_rows] come from demos[0]
+        self.explained = explained
 
     def sample(self):
-        return torch.cat([rb.sample() for rb, _ in self.parts])
+        batches = [rb.sample() for rb, _ in self.parts]
+        for i, b in enumerate(batches):
+            if i == 0 and self.first_rows:  # the new data's rows
+                flag = torch.zeros(b.shape, dtype=torch.bool) if self.explained is None else self.explained[b["index"]]
+            else:
+                flag = torch.ones(b.shape, dtype=torch.bool)
+            b.set("kept", flag)
+        return torch.cat(batches)
+
+
+def window_nlls(playbook: Playbook, demos: Demonstrations, chunk: int = 4096) -> torch.Tensor:
+    """[num_steps] the action NLL of the H-step window starting at each stored step under its nearest play
+    (:meth:`PlaybookLoss.window_nll`, the playbook in eval mode); inf where no whole window starts."""
+    H, n = playbook.horizon, demos.num_steps
+    data = demos.storage[:n]
+    episode = data["episode"]
+    starts = torch.arange(max(n - H + 1, 0))
+    starts = starts[episode[starts + H - 1] == episode[starts]]
+    loss = PlaybookLoss(playbook, c3=0.0, c4=0.0)
+    out = torch.full((n,), float("inf"))
+    was_training = playbook.training
+    playbook.eval()
+    try:
+        for part in starts.split(chunk):
+            steps = (part.unsqueeze(1) + torch.arange(H)).reshape(-1)
+            out[part] = loss.window_nll(windows(data[steps], H))
+    finally:
+        playbook.train(was_training)
+    return out
+
+
+def explained_windows(playbook: Playbook, new: Demonstrations, kept: list[Demonstrations], quantile: float
+                      ) -> tuple[torch.Tensor, dict]:
+    """Which of ``new``'s windows the (not yet extended) ``playbook`` already explains: [num_steps] True where the
+    window starting there has an action NLL under its nearest play at most the ``quantile`` of the ``kept``
+    windows' NLL (the windows of old data it was trained on); and the figures (threshold, share flagged)."""
+    if not kept:
+        raise ValueError("anchor_explained compares the step's windows with the kept old windows: no kept data")
+    old = torch.cat([window_nlls(playbook, d) for d in kept])
+    threshold = float(torch.quantile(old[old.isfinite()], quantile))
+    nll = window_nlls(playbook, new)
+    flags = nll <= threshold
+    return flags, dict(quantile=quantile, threshold=threshold, share=float(flags.sum() / nll.isfinite().sum()),
+                       windows=int(nll.isfinite().sum()))
 
 
 def step_extension(cfg: ExtensionConfig, task: str, isolate_tasks) -> ExtensionConfig:
@@ -138,6 +188,12 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     plus the ``kept`` old data (with ``cfg.own_statistics``, the growth standardizes states with the pooled
     statistics of that data). Resumes from ``checkpoints/{name}.pt``; returned in eval mode."""
     path = run.dir / "checkpoints" / f"{name}.pt"
+    explained = None
+    if cfg.anchor_explained is not None:  # judged by the playbook before the step, so before extend
+        explained, figures = explained_windows(playbook, new, kept, cfg.anchor_explained)
+        write_json(figures, run.dir / "checkpoints" / f"{name}_explained.json")
+        print(f"{name}: {figures['share']:.2f} of the step's {figures['windows']} windows explained by the playbook "
+              f"before it (NLL <= {figures['threshold']:.3f}, the kept windows' {cfg.anchor_explained} quantile)")
     stats = observation_moments([new, *kept]) if cfg.own_statistics else None
     before = PlayVectorOf(playbook) if cfg.anchor_old and kept else None
     old_plays = playbook.plays.num_plays
@@ -147,8 +203,8 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
         playbook.plays.mean_distance.fill_(True)
     if finetune:
         params = [p for p in playbook.parameters() if p.requires_grad]
-    sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size)
-    rows = None  # rows [first_rows:] of a batch are the kept old windows
+    sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size, explained)
+    rows = None  # a batch's "kept" rows: the kept old windows (and the explained ones)
     if kept and (before is not None or cfg.kept_on_old_plays):
         rows = KeptRows(sampler.first_rows, before, cfg.anchor_old,
                         old_plays if cfg.kept_on_old_plays else None)

@@ -158,14 +158,22 @@ def run_recipe(config_type, presets: Optional[dict], main: Callable, description
                describe: Callable[[dict], str]) -> None:
     """A recipe's command line: read its config (``--preset`` and flags), run ``main(config)`` with logging set
     up, print ``describe(result)``. Bad input (a run folder of another config, a missing or unreadable data file)
-    ends with one line naming it and exit status 2, before any long work."""
+    ends with one line naming it and exit status 2, before any long work. With ``--print-config``, only print the
+    config the flags give, as JSON (``{"config": ..., "defaults": ...}``, the record a run folder's
+    ``config.json`` holds and the defaults an older record is read with), and exit: how ``benchmarks/sweep.py``
+    checks that a finished trial's command still means its config."""
+    import json
     import sys
 
     from torchrl_playbook.config import cli
     from torchrl_playbook.data import TrajectoryFileError
     from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError
 
-    config = cli(config_type, presets, description=description)
+    argv = sys.argv[1:]
+    config = cli(config_type, presets, argv=[a for a in argv if a != "--print-config"], description=description)
+    if "--print-config" in argv:
+        print(json.dumps(dict(config=to_dict(config), defaults=_defaults(config))))
+        return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     try:
