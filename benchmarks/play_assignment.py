@@ -16,24 +16,31 @@ each row's windows nearest to the base plays and to each step's plays under:
 
 Also printed per task: how far the step moved the windows' raw play vector w on the primitives that existed before
 it (mean absolute change against the playbook after step k-1, or the base playbook) and the mean of w on the
-step's new primitives, where every older play is exactly 0. Trains nothing.
+step's new primitives, where every older play is exactly 0. On the play table each step's row is followed by
+one row per sub-task its windows are doing (the first of the episode's sub-tasks, in its order, not yet done at
+the window's first step, from the file's per-step sub-task flags), and where the run used
+``--extension.anchor-explained``, the share of the step's own windows it flagged as explained. Trains nothing.
 """
 from __future__ import annotations
 
 import json
+import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
+import numpy as np
 import torch
 
 from torchrl_playbook.checks import FieldError, run_checks
-from torchrl_playbook.config import cli
+from torchrl_playbook.config import DataConfig, cli
 from torchrl_playbook.data import load_demonstrations
 from torchrl_playbook.data.trajectories import scan
 from torchrl_playbook.modules.plays import _support_sq_distance
-from torchrl_playbook.envs.play_table import step_subtasks
-from torchrl_playbook.pipeline.extend import load_grown_playbook, read_play_table_data
+from torchrl_playbook.envs.play_table import SUBTASKS, step_subtasks
+from torchrl_playbook.pipeline import Run, load_data
+from torchrl_playbook.pipeline.extend import explained_windows, load_grown_playbook, read_play_table_data
 
 
 @dataclass
@@ -74,6 +81,24 @@ def own_support(plays) -> torch.Tensor:
     return own
 
 
+def window_subtasks(demos, batch) -> list[str]:
+    """The sub-task each play-table window of ``batch`` is doing: the first of its episode's sub-tasks (in the
+    order of the episode's ``strategy``) not yet done before the window's first step; "none left" after the last."""
+    strategies = demos.episode_field("strategy")
+    first_done = {}  # stored episode -> {sub-task: first step after which it holds}
+    out = []
+    for ep, t in zip(batch["episode"].tolist(), batch["step_count"].tolist()):
+        if ep not in first_done:
+            f, traj = demos.episode_sources[ep].tolist()
+            with h5py.File(demos.files[f], "r") as h5:
+                flags = np.asarray(h5[f"traj_{traj}"]["subtasks"])
+            first_done[ep] = {s: (int(flags[:, j].argmax()) if flags[:, j].any() else 10**9)
+                              for j, s in enumerate(SUBTASKS)}
+        order = strategies[ep].split(">")
+        out.append(next((s for s in order if first_done[ep][s] >= t), "none left"))
+    return out
+
+
 def main(cfg: AssignmentConfig) -> None:
     torch.manual_seed(cfg.seed)
     run = Path(cfg.run_dir)
@@ -87,7 +112,7 @@ def main(cfg: AssignmentConfig) -> None:
             demos = [load_demonstrations([f], obs_pad_to=pad, action_dim=7, min_length=H, drop_short=True,
                                          scratch_dir=Path(tmp) / t) for f, t in zip(files, tasks)]
         else:  # the play table: a row per step's play data, named by its sub-tasks
-            rc, _, demos = read_play_table_data(run, Path(tmp))
+            rc, files, demos = read_play_table_data(run, Path(tmp))
             tasks = [f"step {i} data ({'+'.join(step_subtasks(s))})" for i, s in enumerate(rc["steps"])]
             H = rc["playbook"]["model"]["horizon"]
         before, _ = load_grown_playbook(run, cfg.step - 1, demos)
@@ -98,23 +123,43 @@ def main(cfg: AssignmentConfig) -> None:
         labels = ["base"] + [f"step {k}" for k in range(1, len(sizes))]
         m_before = before.plays.num_primitives
         print(f"{run} after step {cfg.step}; shares of each task's windows on {' / '.join(labels)}\n")
-        print("| task | sum | mean | own | own-mean | mean abs change of w on old primitives | mean w on new |")
-        print("|---|---|---|---|---|---|---|")
+        explained = None
+        quantile = rc["extension"].get("anchor_explained")
+        if quantile is not None and "tasks" not in rc:  # the step's flags, as train_extension drew them
+            keep = rc["extension"]["keep_old"]
+            scratch = Run(dir=Path(tmp))
+            n = [max(1, math.ceil(keep * d.num_episodes)) for d in demos[:cfg.step]]
+            kept = [load_data(DataConfig(files=(str(f),), max_episodes_per_file=n[j]), scratch, H,
+                              buffer=f"kept_step{j}") for j, f in enumerate(files[:cfg.step])]
+            explained, _ = explained_windows(before, demos[cfg.step], kept, quantile)
+        print("| task | sum | mean | own | own-mean | mean abs change of w on old primitives | mean w on new |"
+              + (" explained |" if explained is not None else ""))
+        print("|---|---|---|---|---|---|---|" + ("---|" if explained is not None else ""))
         e_before, e_now = before.embedding_module(), pb.embedding_module()
-        for t, d in zip(tasks[: cfg.step + 1], demos):
+        for k, (t, d) in enumerate(zip(tasks[: cfg.step + 1], demos)):
             batch = d.window_buffer(H, cfg.windows).sample()
             with torch.no_grad():
                 w = e_now(batch.select(*e_now.in_keys).clone())["play_raw"]
                 w0 = e_before(batch.select(*e_before.in_keys).clone())["play_raw"]
             d_sum = _support_sq_distance(w, P, S)
             d_own = _support_sq_distance(w, P, own)
-            cells = []
-            for dist in (d_sum, d_sum / S.sum(-1), d_own, d_own / own.sum(-1)):
-                hist = torch.bincount(dist.argmin(-1), minlength=len(P)).float()
-                hist /= hist.sum()
-                cells.append(" / ".join(f"{float(hist[a:b].sum()):.2f}" for a, b in edges))
-            moved = (w[..., :m_before] - w0).abs().mean()
-            print(f"| {t} | " + " | ".join(cells) + f" | {moved:.3f} | {w[..., m_before:].mean():.3f} |")
+            groups = [(t, torch.ones(len(w), dtype=torch.bool))]
+            if "tasks" not in rc:
+                doing = np.array(window_subtasks(d, batch))
+                groups += [(f"... of which {s} ({(doing == s).mean():.2f})", torch.from_numpy(doing == s))
+                           for s in (*SUBTASKS, "none left") if (doing == s).any()]
+            for name, rows in groups:
+                cells = []
+                for dist in (d_sum, d_sum / S.sum(-1), d_own, d_own / own.sum(-1)):
+                    hist = torch.bincount(dist[rows].argmin(-1), minlength=len(P)).float()
+                    hist /= hist.sum()
+                    cells.append(" / ".join(f"{float(hist[a:b].sum()):.2f}" for a, b in edges))
+                moved = (w[rows][..., :m_before] - w0[rows]).abs().mean()
+                extra = ""
+                if explained is not None:
+                    extra = f" {explained[batch['index']][rows].float().mean():.2f} |" if k == cfg.step else " – |"
+                print(f"| {name} | " + " | ".join(cells) + f" | {moved:.3f} | {w[rows][..., m_before:].mean():.3f} |"
+                      + extra)
 
 
 if __name__ == "__main__":

@@ -457,11 +457,18 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
     import play_assignment
 
     play_assignment.main(play_assignment.AssignmentConfig(run_dir=str(run_dir), step=1, windows=40))
-    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| step ")]
+    lines = capsys.readouterr().out.splitlines()
+    rows = [line.split(" | ") for line in lines if line.startswith("| step ")]
     assert [r[0] for r in rows] == ["| step 0 data (push_a+pull_b)", "| step 1 data (push_a+press_button)"]
     for row in rows:  # four distances, each splitting the windows between the base plays and step 1's
         for cell in row[1:5]:
             assert len(cell.split(" / ")) == 2 and abs(sum(float(x) for x in cell.split(" / ")) - 1) < 0.01, row
+    # each step's row split by the sub-task its windows are doing: that step's sub-tasks, shares summing to 1
+    blocks = "\n".join(lines).split("| step ")[1:]
+    for block, names in zip(blocks, ({"push_a", "pull_b"}, {"push_a", "press_button"})):
+        parts = [line.split(" | ")[0][len("| ... of which "):] for line in block.splitlines() if "of which" in line]
+        doing = {p.split(" (")[0]: float(p.split(" (")[1].rstrip(")")) for p in parts}
+        assert set(doing) <= names | {"none left"} and abs(sum(doing.values()) - 1) < 0.02, block
     # where MCTS's first play comes from, per critic (benchmarks/set_choice.py)
     import set_choice
 
@@ -490,6 +497,16 @@ def test_extend_play_table_recipe_smoke_and_resume(tmp_path, capsys):
     (run_dir / "checkpoints" / "delta_step1.pt").unlink()
     with pytest.raises(FileNotFoundError, match="delta_step1.pt"):
         set_choice.main(["--run-dir", str(run_dir)])
+    # the step's own windows the base explains given the kept rows' treatment (--extension.anchor-explained): the
+    # step retrained from the same base; play_assignment gives the share flagged, of step 1's windows only
+    explained = subprocess.run(cmd + ["--extension.anchor-explained", "0.5", "--extension.kept-on-old-plays",
+                                      "--evaluate", "last", "--force"], capture_output=True, text=True, timeout=900)
+    assert explained.returncode == 0, explained.stderr[-3000:]
+    figures = json.loads((run_dir / "checkpoints" / "step1_explained.json").read_text())
+    assert 0 < figures["share"] < 1 and figures["windows"] > 0 and figures["quantile"] == 0.5
+    play_assignment.main(play_assignment.AssignmentConfig(run_dir=str(run_dir), step=1, windows=40))
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| step ")]
+    assert rows[0][-1] == "– |" and 0 <= float(rows[1][-1].rstrip(" |")) <= 1
 
 
 def test_extend_play_table_force_removes_what_a_change_makes_stale(tmp_path):
