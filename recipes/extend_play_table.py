@@ -152,7 +152,8 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     if heads & {"playbook", "steps", "episodes", "data_dir", "seed", "run"}:
         patterns.append("checkpoints")
     if "extension" in heads:
-        patterns += ["checkpoints/step*.pt", "checkpoints/psi_step[1-9]*.pt", "checkpoints/delta_step[1-9]*.pt"]
+        patterns += ["checkpoints/step*.pt", "checkpoints/step*_explained.json", "checkpoints/psi_step[1-9]*.pt",
+                     "checkpoints/delta_step[1-9]*.pt"]
     patterns += [f"checkpoints/{h}_step*.pt" for h in ("psi", "delta") if h in heads]
     return remove_matching(run_dir, patterns)
 

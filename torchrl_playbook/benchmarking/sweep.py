@@ -11,7 +11,8 @@ Trials are scheduled by Ray Tune (local Ray on ``--cpus`` cores unless ``--addre
 per trial with ``--gpus-per-trial``). A finished trial (``trials/NAME/trial.json``) is never rerun; an unfinished
 one resumes from its checkpoints, since each trial's run folder resumes; so a killed sweep resumes when started
 again. New trials beside finished ones are refused when the finished trials' flags now give another config than
-they recorded (a recipe default changed since): the fields are named, to be given in ``--fixed``. Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
+they recorded (a recipe default changed since): the fields are named (their old values in ``--fixed`` of another
+``--out`` train those trials' config). Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
 grid point) and ``OUT/sweep_<axis>.png`` per swept axis. Each trial logs through the recipe's TorchRL logger
 (``--fixed logger.backend=wandb``: one wandb run per trial, offline by default).
 """
@@ -123,10 +124,14 @@ def resolved_config(trial: dict, cfg: SweepConfig, out: Path) -> dict:
     defaults it reads older records with."""
     cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(out / "trials" / trial["name"]),
            *trial_args(trial, cfg), "--print-config"]
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    if done.returncode != 0:
-        raise ValueError(f"{cfg.recipe} refuses trial {trial['name']}'s flags: {done.stderr.strip()[-2000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    from torchrl_playbook.pipeline.run import PRINT_CONFIG_PREFIX
+
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    lines = [line for line in done.stdout.splitlines() if line.startswith(PRINT_CONFIG_PREFIX)]
+    if done.returncode != 0 or not lines:
+        raise ValueError(f"{cfg.recipe} --print-config on trial {trial['name']}'s flags gave no config (a recipe "
+                         f"run through run_recipe prints one): {done.stderr.strip()[-2000:]}")
+    return json.loads(lines[-1][len(PRINT_CONFIG_PREFIX):])
 
 
 def check_defaults_unchanged(done: Sequence[dict], cfg: SweepConfig, out: Path) -> None:
@@ -143,8 +148,9 @@ def check_defaults_unchanged(done: Sequence[dict], cfg: SweepConfig, out: Path) 
 
     try:
         compare_config(path, now["config"], ignore=NOT_RESULTS, defaults=now["defaults"],
-                       hint=f"the same flags now give another config than when {out}'s trials ran: give the "
-                            "changed fields' old values in --fixed (e.g. --fixed preset=wide), or pick another --out")
+                       hint=f"the same flags now give another config than when {out}'s trials ran; pick another "
+                            "--out, with the changed fields' old values in --fixed (e.g. --fixed preset=wide) to "
+                            "train the config of these trials")
     except ConfigMismatchError as e:
         raise ValueError(str(e)) from None
 

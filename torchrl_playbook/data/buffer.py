@@ -121,10 +121,11 @@ class WindowReplayBuffer(TensorDictReplayBuffer):
 
     def sample(self, batch_size: Optional[int] = None, return_info: bool = False):
         steps = None if batch_size is None else batch_size * self.horizon
-        out = super().sample(steps, return_info=return_info)
-        if return_info:
-            return windows(out[0], self.horizon), out[1]
-        return windows(out, self.horizon)
+        out, info = super().sample(steps, return_info=True)
+        if "index" not in out.keys() and isinstance(info.get("index"), torch.Tensor):
+            out.set("index", info["index"].reshape(out.shape[0], -1))  # where TorchRL stops writing it in
+        out = windows(out, self.horizon)
+        return (out, info) if return_info else out
 
 
 @dataclass

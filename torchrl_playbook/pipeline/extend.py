@@ -52,6 +52,9 @@ class MixedSampler:
         counts[0] += batch_size - int(counts.sum())
         self.parts = [(d.window_buffer(horizon, int(c)), int(c)) for d, c in zip(demos, counts) if c > 0]
         self.first_rows = int(counts[0])  # a batch's rows [:first_rows] come from demos[0]
+        if explained is not None and explained.shape != (demos[0].num_steps,):
+            raise ValueError(f"explained holds {tuple(explained.shape)} flags, not one per stored step of the first "
+                             f"set ({demos[0].num_steps})")
         self.explained = explained
 
     def sample(self):
@@ -94,8 +97,11 @@ def explained_windows(playbook: Playbook, new: Demonstrations, kept: list[Demons
     if not kept:
         raise ValueError("anchor_explained compares the step's windows with the kept old windows: no kept data")
     old = torch.cat([window_nlls(playbook, d) for d in kept])
-    threshold = float(torch.quantile(old[old.isfinite()], quantile))
     nll = window_nlls(playbook, new)
+    if not old.isfinite().any() or not nll.isfinite().any():
+        raise ValueError(f"anchor_explained: no whole {playbook.horizon}-step window in the "
+                         f"{'kept' if not old.isfinite().any() else 'new'} data")
+    threshold = float(torch.quantile(old[old.isfinite()], quantile))
     flags = nll <= threshold
     return flags, dict(quantile=quantile, threshold=threshold, share=float(flags.sum() / nll.isfinite().sum()),
                        windows=int(nll.isfinite().sum()))

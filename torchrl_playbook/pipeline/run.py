@@ -154,6 +154,10 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     return Run(dir=run_dir, logger=log, progress=run.progress, compile=run.compile, config_record=pending)
 
 
+PRINT_CONFIG_PREFIX = "config: "
+"""what starts the line ``--print-config`` prints"""
+
+
 def run_recipe(config_type, presets: Optional[dict], main: Callable, description: str,
                describe: Callable[[dict], str]) -> None:
     """A recipe's command line: read its config (``--preset`` and flags), run ``main(config)`` with logging set
@@ -172,7 +176,7 @@ def run_recipe(config_type, presets: Optional[dict], main: Callable, description
     argv = sys.argv[1:]
     config = cli(config_type, presets, argv=[a for a in argv if a != "--print-config"], description=description)
     if "--print-config" in argv:
-        print(json.dumps(dict(config=to_dict(config), defaults=_defaults(config))))
+        print(PRINT_CONFIG_PREFIX + json.dumps(dict(config=to_dict(config), defaults=_defaults(config))))
         return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
