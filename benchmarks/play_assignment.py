@@ -24,7 +24,6 @@ the window's first step, from the file's per-step sub-task flags), and where the
 from __future__ import annotations
 
 import json
-import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +39,9 @@ from torchrl_playbook.data.trajectories import scan
 from torchrl_playbook.modules.plays import _support_sq_distance
 from torchrl_playbook.envs.play_table import SUBTASKS, step_subtasks
 from torchrl_playbook.pipeline import Run, load_data
-from torchrl_playbook.pipeline.extend import explained_windows, load_grown_playbook, read_play_table_data
+from torchrl_playbook.pipeline.extend import (
+    explained_windows, kept_episodes, load_grown_playbook, read_play_table_data,
+)
 
 
 @dataclass
@@ -126,11 +127,10 @@ def main(cfg: AssignmentConfig) -> None:
         explained = None
         quantile = rc["extension"].get("anchor_explained")
         if quantile is not None and "tasks" not in rc:  # the step's flags, as train_extension drew them
-            keep = rc["extension"]["keep_old"]
-            scratch = Run(dir=Path(tmp))
-            n = [max(1, math.ceil(keep * d.num_episodes)) for d in demos[:cfg.step]]
-            kept = [load_data(DataConfig(files=(str(f),), max_episodes_per_file=n[j]), scratch, H,
-                              buffer=f"kept_step{j}") for j, f in enumerate(files[:cfg.step])]
+            keep, scratch = rc["extension"]["keep_old"], Run(dir=Path(tmp))
+            kept = [load_data(DataConfig(files=(str(f),), max_episodes_per_file=kept_episodes(keep, d.num_episodes)),
+                              scratch, H, buffer=f"kept_step{j}")
+                    for j, (f, d) in enumerate(zip(files, demos[:cfg.step]))]
             explained, _ = explained_windows(before, demos[cfg.step], kept, quantile)
         print("| task | sum | mean | own | own-mean | mean abs change of w on old primitives | mean w on new |"
               + (" explained |" if explained is not None else ""))

@@ -25,7 +25,6 @@ Resumes every stage in the same ``--run-dir``.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,7 +41,7 @@ from torchrl_playbook.data import TrajectoryFileError, read_metadata
 from torchrl_playbook.envs.play_table import SUBTASKS, step_file, step_subtasks
 from torchrl_playbook.io import write_json
 from torchrl_playbook.pipeline import SelectorPolicy, convert, load_data, open_run, train_playbook, train_psi
-from torchrl_playbook.pipeline.extend import train_extension
+from torchrl_playbook.pipeline.extend import kept_episodes, train_extension
 from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
 from torchrl_playbook.pipeline.run import remove_matching, run_recipe
 from torchrl_playbook.planning import PsiGreedy, continual_chain_table, evaluate_scenarios, make_scenarios
@@ -177,7 +176,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
     sets, rows, plays = [], [], []
     for i in range(len(cfg.steps)):
         if i:
-            kept = [load_data(data(f, max(1, math.ceil(cfg.extension.keep_old * d.num_episodes))), run, H,
+            kept = [load_data(data(f, kept_episodes(cfg.extension.keep_old, d.num_episodes)), run, H,
                               buffer=f"kept_step{j}_at{i}") for j, (f, d) in enumerate(zip(files[:i], demos[:i]))]
             with run.stage(f"extend_{i}"):
                 train_extension(cfg.extension, playbook, demos[i], kept, run, f"step{i}", cfg.playbook.loss)

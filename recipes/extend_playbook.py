@@ -17,7 +17,6 @@ conversion of each task's data, per step). Resumes every stage in the same ``--r
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +35,7 @@ from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.io import atomic_save, write_json
 from torchrl_playbook.pipeline import convert, load_data, open_run, train_play_bc, train_playbook
 from torchrl_playbook.pipeline.extend import (
-    MixedSampler, PaddedSelector, distill_embedding, step_extension, train_extension,
+    MixedSampler, PaddedSelector, distill_embedding, kept_episodes, step_extension, train_extension,
 )
 from torchrl_playbook.modules.playbook import Normalizer
 from torchrl_playbook.modules.policy import make_playbook_policy
@@ -118,8 +117,7 @@ def main(cfg: ExtendConfig) -> dict:
         if step:
             kept = []
             for f, d, t in zip(files[:step], demos[:step], cfg.tasks):
-                n = max(1, math.ceil(cfg.extension.keep_old * d.num_episodes))
-                kept.append(load_data(data(f, n), run, cfg.playbook.horizon, buffer=f"kept_{t}_step{step}"))
+                kept.append(load_data(data(f, kept_episodes(cfg.extension.keep_old, d.num_episodes)), run, cfg.playbook.horizon, buffer=f"kept_{t}_step{step}"))
             ext = step_extension(cfg.extension, task, cfg.isolate_tasks)
             with run.stage(f"extend_{step}"):
                 train_extension(ext, playbook, demos[step], kept, run, f"step{step}", cfg.playbook.loss,

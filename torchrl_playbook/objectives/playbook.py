@@ -171,22 +171,24 @@ class PlaybookLoss(LossModule):
     def _window_nll(self, window_observation: torch.Tensor, play_weights: torch.Tensor, actions: torch.Tensor
                     ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         """-log pi(a_{t:t+H} | s_{t:t+H}, play) averaged over the windows' steps, and the composite's scale."""
+        log_prob, scale = self._window_log_prob(window_observation, play_weights, actions)
+        return -log_prob.mean(), scale
+
+    def _window_log_prob(self, window_observation: torch.Tensor, play_weights: torch.Tensor, actions: torch.Tensor
+                         ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """log pi(a_{t+k} | s_{t+k}, play) per window and step, [B, H], and the composite's scale."""
         B, H = actions.shape[:2]  # [B, H, A]
         td = TensorDict(observation=window_observation, play_weights=play_weights.unsqueeze(1).expand(B, H, -1),
                         batch_size=[B, H])
-        log_prob = self.actor.get_dist(td).log_prob(actions)  # [B, H]
-        return -log_prob.mean(), td.get("scale", None)
+        return self.actor.get_dist(td).log_prob(actions), td.get("scale", None)
 
     @torch.no_grad()
     def window_nll(self, tensordict: TensorDictBase) -> torch.Tensor:
         """[B] each window's -log pi(a_{t:t+H} | s_{t:t+H}, nearest play), averaged over its steps, without
         gradient, in the playbook's current mode (eval: the action encoder's mean)."""
-        enc = self.encode(tensordict)
-        actions = tensordict.get(self.tensor_keys.action)
-        B, H = actions.shape[:2]
-        td = TensorDict(observation=tensordict.get(self.tensor_keys.window_observation),
-                        play_weights=enc["w_st"].unsqueeze(1).expand(B, H, -1), batch_size=[B, H])
-        return -self.actor.get_dist(td).log_prob(actions).mean(-1)
+        log_prob, _ = self._window_log_prob(tensordict.get(self.tensor_keys.window_observation),
+                                            self.encode(tensordict)["w_st"], tensordict.get(self.tensor_keys.action))
+        return -log_prob.mean(-1)
 
     def vq_losses(self, enc: dict) -> tuple[torch.Tensor, torch.Tensor]:
         w, play = enc["w"], enc["play"]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -105,6 +106,12 @@ def explained_windows(playbook: Playbook, new: Demonstrations, kept: list[Demons
     flags = nll <= threshold
     return flags, dict(quantile=quantile, threshold=threshold, share=float(flags.sum() / nll.isfinite().sum()),
                        windows=int(nll.isfinite().sum()))
+
+
+def kept_episodes(keep_old: float, num_episodes: int) -> int:
+    """Episodes kept of an earlier step's ``num_episodes`` for later steps (``ExtensionConfig.keep_old``): at
+    least one."""
+    return max(1, math.ceil(keep_old * num_episodes))
 
 
 def step_extension(cfg: ExtensionConfig, task: str, isolate_tasks) -> ExtensionConfig:
