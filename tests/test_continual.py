@@ -278,6 +278,25 @@ def test_explained_windows_follow_the_old_playbooks_nll_and_reach_the_batches(tm
     assert not MixedSampler([demos, small], 4, 64).sample()["kept"][:first].any()
 
 
+def test_a_resumed_step_reads_its_explained_flags(tmp_path, push_demos, monkeypatch):
+    """The flags are judged once per step and saved with their quantile; a resumed step reads them, another
+    quantile judges again."""
+    from torchrl_playbook.pipeline import extend
+
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=2), run, 4, buffer="small")
+    folder = tmp_path / "checkpoints"
+    flags = extend._explained_flags(0.5, pb, demos, [small], folder, "step1")
+    assert torch.equal(flags, extend.explained_windows(pb, demos, [small], 0.5)[0])
+    assert json.loads((folder / "step1_explained.json").read_text())["quantile"] == 0.5
+    judged = []
+    real = extend.explained_windows
+    monkeypatch.setattr(extend, "explained_windows", lambda *a: judged.append(a[-1]) or real(*a))
+    assert torch.equal(extend._explained_flags(0.5, pb, demos, [small], folder, "step1"), flags) and not judged
+    other = extend._explained_flags(0.9, pb, demos, [small], folder, "step1")
+    assert judged == [0.9] and int(other.sum()) > int(flags.sum())
+
+
 def test_explained_windows_get_the_kept_rows_treatment(tmp_path, push_demos):
     """A step's own windows flagged as explained are quantized among the old plays and anchored, as kept rows:
     trained so (quantile 1 of the kept episode's NLL: most windows of the step's data, which repeats the base's

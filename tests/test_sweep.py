@@ -51,7 +51,7 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
     record = json.loads(path.read_text())
     record["playbook"]["model"]["primitive_hidden"] += 1
     path.write_text(json.dumps(record))
-    with pytest.raises(ValueError, match="primitive.hidden.*another --out"):
+    with pytest.raises(ValueError, match=r"--playbook\.primitive-hidden: \d+ -> \d+.*another --out"):
         sweep.main([*argv[:3], "0", "1", *argv[4:]])
     assert not any("seed=1" in p.name for p in (tmp_path / "trials").iterdir())
 

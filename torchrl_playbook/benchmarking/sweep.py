@@ -120,8 +120,8 @@ def finished(trial: dict, cfg: SweepConfig, out: Path) -> bool:
 
 
 def resolved_config(trial: dict, cfg: SweepConfig, out: Path) -> dict:
-    """The config the recipe reads from ``trial``'s flags today (``--print-config``: parsed, nothing run), and the
-    defaults it reads older records with."""
+    """The config the recipe reads from ``trial``'s flags today (``--print-config``: parsed, nothing run), the
+    defaults it reads older records with, and each field's flag."""
     cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(out / "trials" / trial["name"]),
            *trial_args(trial, cfg), "--print-config"]
     from torchrl_playbook.pipeline.run import PRINT_CONFIG_PREFIX
@@ -147,10 +147,12 @@ def check_defaults_unchanged(done: Sequence[dict], cfg: SweepConfig, out: Path) 
     from torchrl_playbook.pipeline.run import NOT_RESULTS
 
     try:
+        flags = now.get("flags", {})
         compare_config(path, now["config"], ignore=NOT_RESULTS, defaults=now["defaults"],
+                       name_of=lambda field: flags.get(field, field),
                        hint=f"the same flags now give another config than when {out}'s trials ran; pick another "
-                            "--out, with the changed fields' old values in --fixed (e.g. --fixed preset=wide) to "
-                            "train the config of these trials")
+                            "--out, with the changed flags' old values in --fixed (e.g. --fixed preset=wide, or "
+                            "--fixed playbook.steps=10000) to train the config of these trials")
     except ConfigMismatchError as e:
         raise ValueError(str(e)) from None
 

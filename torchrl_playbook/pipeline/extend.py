@@ -108,6 +108,25 @@ def explained_windows(playbook: Playbook, new: Demonstrations, kept: list[Demons
                        windows=int(nll.isfinite().sum()))
 
 
+def _explained_flags(quantile: float, playbook: Playbook, new: Demonstrations, kept: list[Demonstrations],
+                     folder: Path, name: str) -> torch.Tensor:
+    """:func:`explained_windows`' flags, kept in ``{name}_explained.pt`` (figures in ``{name}_explained.json``) so a
+    resumed step reads them instead of judging every window again; recomputed when the quantile or the data's
+    size differ from the saved ones."""
+    path = folder / f"{name}_explained.pt"
+    if path.exists():
+        saved = torch.load(path, weights_only=True)
+        if saved["quantile"] == quantile and saved["flags"].shape == (new.num_steps,):
+            return saved["flags"]
+    flags, figures = explained_windows(playbook, new, kept, quantile)
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save(dict(quantile=quantile, flags=flags), path)
+    write_json(figures, folder / f"{name}_explained.json")
+    print(f"{name}: {figures['share']:.2f} of the step's {figures['windows']} windows explained by the playbook "
+          f"before it (NLL <= {figures['threshold']:.3f}, the kept windows' {quantile} quantile)")
+    return flags
+
+
 def kept_episodes(keep_old: float, num_episodes: int) -> int:
     """Episodes kept of an earlier step's ``num_episodes`` for later steps (``ExtensionConfig.keep_old``): at
     least one."""
@@ -203,10 +222,7 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
     path = run.dir / "checkpoints" / f"{name}.pt"
     explained = None
     if cfg.anchor_explained is not None:  # judged by the playbook before the step, so before extend
-        explained, figures = explained_windows(playbook, new, kept, cfg.anchor_explained)
-        write_json(figures, run.dir / "checkpoints" / f"{name}_explained.json")
-        print(f"{name}: {figures['share']:.2f} of the step's {figures['windows']} windows explained by the playbook "
-              f"before it (NLL <= {figures['threshold']:.3f}, the kept windows' {cfg.anchor_explained} quantile)")
+        explained = _explained_flags(cfg.anchor_explained, playbook, new, kept, run.dir / "checkpoints", name)
     stats = observation_moments([new, *kept]) if cfg.own_statistics else None
     before = PlayVectorOf(playbook) if cfg.anchor_old and kept else None
     old_plays = playbook.plays.num_plays

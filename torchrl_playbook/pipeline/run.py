@@ -176,7 +176,9 @@ def run_recipe(config_type, presets: Optional[dict], main: Callable, description
     argv = sys.argv[1:]
     config = cli(config_type, presets, argv=[a for a in argv if a != "--print-config"], description=description)
     if "--print-config" in argv:
-        print(PRINT_CONFIG_PREFIX + json.dumps(dict(config=to_dict(config), defaults=_defaults(config))))
+        record = to_dict(config)
+        flags = {field: flag_name(config, field) for field in flatten(record)}
+        print(PRINT_CONFIG_PREFIX + json.dumps(dict(config=record, defaults=_defaults(config), flags=flags)))
         return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
