@@ -16,8 +16,9 @@ Planning set i is Psi and Delta trained on step i's data converted by the playbo
 exists then; the plays of earlier steps are frozen, so the earlier sets stay valid). After every step the
 sub-task chain scenarios are evaluated with MCTS over all sets so far (``mcts``) and, from step 1 on, over the
 newest set alone (``mcts_newest``: what mixing the sets adds); ``--mcts.critic last`` or ``gain`` values the
-leaves otherwise and ``--mcts.normalize`` normalizes the values in the search (the evaluations are named by both,
-so every variant's stay in one folder); ``--evaluate last`` evaluates the final model only (Table 4).
+leaves otherwise, ``--mcts.normalize`` normalizes the values in the search and ``--mcts.goal-support`` searches a
+set only toward goals in its data's state range (the evaluations are named by all three, so every variant's stay
+in one folder); ``--evaluate last`` evaluates the final model only (Table 4).
 ``results.md``: Table 3's layout (rows: init, step 1..; columns: the sub-tasks, success on the 1-chains; a
 sub-task in no data learned so far is marked) and the average length of every chain length, then Figure 6's
 question (the share of old and new plays MCTS acts with, per goal sub-task); ``results.png`` draws both.
@@ -143,7 +144,8 @@ def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict
     settings, and the evaluations always, unless only the chain lengths, the scenarios' folder or number or
     ``evaluate`` changed (an evaluation is kept per chain length, and extended or cut to the number asked for)."""
     # evaluations are named by the search (search_suffix) and ``evaluate`` only skips some: a change stales none
-    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize", "evaluate")]
+    changed = [f for f in changed if f not in (*KEEPS_EVALUATIONS, "mcts.critic", "mcts.normalize", "mcts.goal_support",
+                                         "evaluate")]
     if not changed:
         return []
     heads = {f.split(".")[0] for f in changed}
@@ -185,7 +187,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
             state_play = convert(playbook, demos[i], run, name=f"state_play_step{i}")
             psi = train_psi(cfg.psi, state_play, playbook, run, name=f"psi_step{i}")
             delta = train_delta(cfg.delta, state_play, run, playbook, name=f"delta_step{i}")
-        sets.append(PlanningSet(delta, PsiGreedy(psi).q_values))
+        low, high = state_play.state_range()
+        sets.append(PlanningSet(delta, PsiGreedy(psi).q_values, state_low=low, state_high=high))
         planners = {"mcts": MCTSPlanner(list(sets), cfg.mcts)}
         if i:
             planners["mcts_newest"] = MCTSPlanner([sets[-1]], cfg.mcts)
@@ -211,7 +214,9 @@ def main(cfg: ExtendPlanConfig) -> dict:
                                                   for (n, k), s in row.items()}])
     notes = ([f"MCTS over several sets values its leaves by `--mcts.critic {cfg.mcts.critic}`"]
              if cfg.mcts.critic != "own" else []) + (
-        ["every MCTS search min-max normalizes its values (`--mcts.normalize`)"] if cfg.mcts.normalize else [])
+        ["every MCTS search min-max normalizes its values (`--mcts.normalize`)"] if cfg.mcts.normalize else []) + (
+        [f"MCTS over several sets searches a set only toward goals in its data's state range "
+         f"(`--mcts.goal-support {cfg.mcts.goal_support:g}`)"] if cfg.mcts.goal_support is not None else [])
     if notes:
         table += "\n\n" + "; ".join(notes) + "."
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}

@@ -466,6 +466,39 @@ def test_mcts_last_and_gain_critics_stop_an_overrating_set_from_winning_the_sear
         MCTSConfig(critic="newest")
 
 
+def test_mcts_goal_support_keeps_a_set_off_goals_its_data_never_reached():
+    """Set 0's data stays on the row y = 0, and its Psi over-rates every goal (as a Psi extrapolating to a goal
+    its data never reached may); set 1's data covers the grid. Over both sets the over-rating set takes the plan;
+    with ``goal_support`` a goal off the row is searched over set 1 alone, which reaches it, while a goal on the
+    row keeps both sets in the search. The supporting sets follow each box, widened by the share asked for."""
+    from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet, search_suffix
+
+    start = torch.tensor([0.0, 0.0])
+    dist = lambda s, g: -(s - g).abs().sum(-1, keepdim=True)  # noqa: E731
+    along_x = _GridDelta([[1, 0], [2, 0]])
+    every = _GridDelta([[1, 0], [2, 0], [0, 1], [0, 2]])
+    q_flat = lambda s, g: torch.ones(len(s), 2)  # noqa: E731
+    q_every = lambda s, g: torch.cat([dist(s + m.float(), g) for m in every.moves], -1)  # noqa: E731
+    row = dict(state_low=torch.tensor([0.0, 0.0]), state_high=torch.tensor([5.0, 0.0]))
+    grid = dict(state_low=torch.tensor([0.0, 0.0]), state_high=torch.tensor([5.0, 5.0]))
+    sets = [PlanningSet(along_x, q_flat, 0, **row), PlanningSet(every, q_every, 0, **grid)]
+    off_row = torch.tensor([0.0, 4.0])
+    steps, _ = MCTSPlanner(sets, MCTSConfig(iterations=40, depth=3)).plan(start, off_row)
+    assert all(i == 0 for i, _ in steps)  # the over-rating set wins without the support
+    gated = MCTSPlanner(sets, MCTSConfig(iterations=40, depth=3, goal_support=0.05))
+    steps, states = gated.plan(start, off_row)
+    assert all(i == 1 for i, _ in steps) and min(float((s - off_row).abs().sum()) for s in states) <= 1
+    assert gated.supporting_sets(torch.tensor([3.0, 0.0])) == [0, 1]
+    assert gated.supporting_sets(torch.tensor([3.0, 0.2])) == [0, 1]  # inside the row's box widened by 5% of 5
+    assert gated.supporting_sets(torch.tensor([3.0, 0.3])) == [1]
+    assert gated.supporting_sets(torch.tensor([9.0, 9.0])) == [0, 1]  # in no box: every set
+    assert search_suffix(gated.cfg, 2) == "_support0.05" and search_suffix(gated.cfg, 1) == ""
+    with pytest.raises(ValueError, match="state range"):
+        MCTSPlanner([PlanningSet(along_x, q_flat, 0), sets[1]], MCTSConfig(goal_support=0.05))
+    with pytest.raises(ValueError, match="goal_support"):
+        MCTSConfig(goal_support=-1.0)
+
+
 def test_mcts_normalized_values_choose_the_set_that_nears_the_goal():
     """Both Psis honest but their values packed into 0.96 +- 0.008 (as Psi's max Q on the play table): UCB's
     exploration term dwarfs them and the root splits its visits evenly between a set that can reach the goal and

@@ -119,6 +119,9 @@ def test_convert_two_tasks_matches_raw_windows_and_default_batch(tmp_path, batch
     assert torch.equal(b["next", "observation"], exp["next_obs"])
     assert b["play_index"].tolist() == exp["play_index"].tolist()
     assert len(set(exp["play_index"].tolist())) > 1  # the play check is not trivially satisfied
+    low, high = full.state_range()  # over the raw windows' first and last states
+    states = torch.cat([exp["observation"], exp["next_obs"]])
+    assert torch.equal(low, states.min(0).values) and torch.equal(high, states.max(0).values)
     if stride is None:  # H = 4, lengths 9,12,4,7 | 10,5,8: 2+3+1+1 | 2+1+2 windows
         assert exp["task"].tolist() == [0] * 7 + [1] * 5
 

@@ -32,6 +32,13 @@ class StatePlayData:
     stride: Optional[int] = None
     """steps between window starts (None: the horizon)"""
 
+    def state_range(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-dimension (low, high) [D] over every window's first and last state: the states a goal-conditioned
+        model trained on this data saw (its relabeled goals among them)."""
+        data = self.storage[: self.num_windows]
+        states = torch.cat([data["observation"], data["next", "observation"]])
+        return states.min(0).values, states.max(0).values
+
     def buffer(self, batch_size: int, task: Optional[int] = None) -> TensorDictReplayBuffer:
         """Uniformly sampled (state, play) pairs; with ``task``, only that task's (copied to memory: it is small)."""
         if task is None:

@@ -14,7 +14,11 @@ the set that learned it wins the search on equal terms; one judge puts every set
 Psi sees, which a Psi rating every state alike (as one may rate a goal it never saw) puts near zero. With
 ``normalize=True`` the values enter UCB and PUCT min-max normalized over those seen in the search so far
 (MuZero's), so that values packed into a narrow range (Psi's max Q lies in 0.95-0.98 on the play table) weigh
-against the exploration terms by their spread, not their scale. After ``iterations`` searches the plan follows,
+against the exploration terms by their spread, not their scale. With ``goal_support`` a set is searched only
+toward goals inside the box of the states its Psi was trained on (each dimension's range, widened by that share
+of the range over every set's states): a Psi's value for a goal its data never reached is extrapolation (the
+base's Psi rates a pressed button as near as any goal it saw), which no later set's value can outbid when the
+values differ by less than UCB's exploration term. A goal inside no set's box is searched over every set. After ``iterations`` searches the plan follows,
 from the root, the child of highest mean value; its first play is executed (as a global play index: set i's
 plays are numbered from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
@@ -52,6 +56,9 @@ class MCTSConfig:
     its plays including every earlier step's); or the own set's less its value at the root ("gain")"""
     normalize: bool = False
     """min-max normalize the values inside the search (UCB over sets, PUCT over plays), as MuZero does"""
+    goal_support: Optional[float] = None
+    """search a set only toward goals inside its Psi's data box (a planning set's ``state_low`` / ``state_high``),
+    widened by this share of the range over every set (e.g. 0.05); None: every set toward every goal (App. E)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -64,28 +71,36 @@ class MCTSConfig:
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
         if self.critic not in ("own", "last", "gain"):
             raise FieldError(self, "critic", f"must be 'own', 'last' or 'gain', got {self.critic!r}")
+        if self.goal_support is not None and not self.goal_support >= 0:
+            raise FieldError(self, "goal_support", f"must be >= 0 (or None), got {self.goal_support!r}")
 
 
 CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
 
 
 def search_suffix(cfg: MCTSConfig, sets: int) -> str:
-    """The suffix that names an evaluation by its search: ``critic`` (over several sets; over one the critics search
-    alike) and ``normalize`` (which weighs a single set's values against PUCT's prior too); "" for the paper's."""
-    return (CRITIC_SUFFIX[cfg.critic] if sets > 1 else "") + ("_norm" if cfg.normalize else "")
+    """The suffix that names an evaluation by its search: ``critic`` and ``goal_support`` (over several sets; over
+    one they search alike) and ``normalize`` (which weighs a single set's values against PUCT's prior too); "" for
+    the paper's."""
+    support = f"_support{cfg.goal_support:g}" if cfg.goal_support is not None and sets > 1 else ""
+    return (CRITIC_SUFFIX[cfg.critic] if sets > 1 else "") + support + ("_norm" if cfg.normalize else "")
 
 
 @dataclass
 class PlanningSet:
     """One {Delta, Psi} pair: ``q_values(states, goals) -> [B, N_i]`` over its own plays, numbered from ``offset``
     in the playbook; ``policy(states, goals) -> [B, N_i]`` logits, the prior of ``MCTSConfig.prior = "policy"``;
-    ``state_value(states, goals) -> [B]``, Psi_i's V, the leaf value of ``MCTSConfig.value = "v"``."""
+    ``state_value(states, goals) -> [B]``, Psi_i's V, the leaf value of ``MCTSConfig.value = "v"``;
+    ``state_low`` / ``state_high`` [D], the per-dimension range of the states Psi_i was trained on (its goals'
+    support), for ``MCTSConfig.goal_support``."""
 
     delta: object
     q_values: Callable
     offset: int = 0
     policy: Optional[Callable] = None
     state_value: Optional[Callable] = None
+    state_low: Optional[torch.Tensor] = None
+    state_high: Optional[torch.Tensor] = None
 
 
 @dataclass
@@ -118,6 +133,21 @@ class MCTSPlanner(nn.Module):
         if self.cfg.critic == "last" and self.sets[-1].offset != 0:
             raise ValueError("mcts.critic = 'last' needs the last planning set over every play, numbered from 0 "
                              f"(its offset is {self.sets[-1].offset})")
+        if self.cfg.goal_support is not None and any(s.state_low is None or s.state_high is None for s in self.sets):
+            raise ValueError("mcts.goal_support needs every planning set's state range (state_low=, state_high=)")
+        self._searched = list(range(len(self.sets)))  # the sets a search considers (goal_support)
+
+    def supporting_sets(self, goal: torch.Tensor) -> list[int]:
+        """The sets searched toward ``goal`` [D]: with ``goal_support``, those whose state box (widened by that share
+        of the range over every set) holds the goal, or every set when none does; else every set."""
+        every = list(range(len(self.sets)))
+        if self.cfg.goal_support is None or len(self.sets) == 1:
+            return every
+        low = torch.stack([s.state_low for s in self.sets]).to(goal)
+        high = torch.stack([s.state_high for s in self.sets]).to(goal)
+        margin = self.cfg.goal_support * (high.max(0).values - low.min(0).values)
+        inside = ((goal >= low - margin) & (goal <= high + margin)).all(-1)
+        return [i for i in every if inside[i]] or every
 
     def _prior(self, node: _Node, i: int, goal: torch.Tensor) -> torch.Tensor:
         if i not in node.priors:
@@ -138,11 +168,11 @@ class MCTSPlanner(nn.Module):
         return _Node(delta.decode_state(tok)[0])
 
     def _choose_set(self, node: _Node) -> int:
-        untried = [i for i in range(len(self.sets)) if node.set_visits.get(i, 0) == 0]
+        untried = [i for i in self._searched if node.set_visits.get(i, 0) == 0]
         if untried:
             return untried[0]
         total = sum(node.set_visits.values())
-        return max(range(len(self.sets)), key=lambda i: self._scaled(node.set_values[i] / node.set_visits[i])
+        return max(self._searched, key=lambda i: self._scaled(node.set_values[i] / node.set_visits[i])
                    + math.sqrt(2 * math.log(total) / node.set_visits[i]))
 
     def _scaled(self, value):
@@ -172,6 +202,7 @@ class MCTSPlanner(nn.Module):
     def search(self, state: torch.Tensor, goal: torch.Tensor) -> _Node:
         root, root_values = _Node(state), {}
         self._bounds = [math.inf, -math.inf]  # of the values backed up in this search
+        self._searched = self.supporting_sets(goal)
         for _ in range(self.cfg.iterations):
             node, path, sets = root, [root], []
             for _ in range(self.cfg.depth):
