@@ -18,9 +18,10 @@ against the exploration terms by their spread, not their scale. With ``goal_supp
 toward goals inside the box of the states its Psi was trained on (each dimension's range, widened by that share
 of the range over every set's states): a Psi's value for a goal its data never reached is extrapolation (the
 base's Psi rates a pressed button as near as any goal it saw), which no later set's value can outbid when the
-values differ by less than UCB's exploration term. A goal inside no set's box is searched over every set. After ``iterations`` searches the plan follows,
-from the root, the child of highest mean value; its first play is executed (as a global play index: set i's
-plays are numbered from its ``offset``, the order :meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
+values differ by less than UCB's exploration term. A goal inside no set's box is searched over every set. After
+``iterations`` searches the plan follows, from the root, the child of highest mean value; its first play is
+executed (as a global play index: set i's plays are numbered from its ``offset``, the order
+:meth:`~torchrl_playbook.modules.Playbook.extend` gives them).
 """
 from __future__ import annotations
 
