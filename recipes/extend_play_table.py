@@ -26,6 +26,7 @@ Resumes every stage in the same ``--run-dir``.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -197,6 +198,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
             for name, planner in planners.items():
                 for k, scenarios in chains.items():
                     judged = search_suffix(cfg.mcts, len(planner.sets))
+                    # the goal support draws as the search without it: a goal every set supports replays exactly
+                    draws = search_suffix(dataclasses.replace(cfg.mcts, goal_support=None), len(planner.sets))
                     out = run.dir / "eval" / f"step{i}_{name}{judged}_k{k}.json"
                     cached = out.exists()
                     if not cached and cfg.evaluate == "last" and (i < len(cfg.steps) - 1 or name != "mcts"):
@@ -205,7 +208,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
                         SelectorPolicy(playbook, planner, cfg.replan_every), scenarios,
                         cfg.scenarios.budget_per_subtask, out=out, obs_pad_to=demos[0].obs_dim,
                         progress=run.progress, name=f"step {i} {name}",
-                        seed=evaluation_seed(cfg.seed, f"step{i}_{name}{judged}", k), workers=cfg.scenarios.workers,
+                        seed=evaluation_seed(cfg.seed, f"step{i}_{name}{draws}", k), workers=cfg.scenarios.workers,
                         threads=cfg.run.threads)
                     if not cached:
                         run.log(f"eval/step{i}/{name}/k{k}/avg_length", row[name, k]["avg_length"])
