@@ -18,14 +18,15 @@ On PlayTable-v1 (``recipes/extend_play_table.py`` runs, the joint reference ``re
     python benchmarks/continual_table.py --play-table results/play_table/runs/extend_seed0 \
         --joint results/play_table/runs/extend_seed0_joint --out results/play_table/table3
 
-reads the evaluations of the paper's search; ``--critic`` and ``--normalize`` read those the recipe ran with
-``--mcts.critic`` and ``--mcts.normalize`` instead.
+reads the evaluations of the paper's search; ``--critic``, ``--normalize`` and ``--goal-support`` read those the
+recipe ran with ``--mcts.critic``, ``--mcts.normalize`` and ``--mcts.goal-support`` instead.
 """
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -55,6 +56,8 @@ class Table3Config:
     """on PlayTable-v1, the search whose evaluations are read: ``--mcts.critic`` of the runs' evaluations"""
     normalize: bool = False
     """on PlayTable-v1, read the evaluations of ``--mcts.normalize``"""
+    goal_support: Optional[float] = None
+    """on PlayTable-v1, read the evaluations of ``--mcts.goal-support`` (MCTS over several sets)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -89,10 +92,10 @@ def step_rows(runs: list[Path], metric: str) -> dict[int, dict[str, list[float]]
 def play_table_report(cfg: Table3Config) -> str:
     """Table 3 on PlayTable-v1 (:func:`~torchrl_playbook.planning.continual_chain_table`) from the runs'
     ``eval/step{i}_{planner}{search}_k{k}.json`` and the joint runs' ``eval/mcts{search}_k{k}.json``, where
-    ``search`` names ``--critic`` and ``--normalize`` as the recipe does (the other searches' files are left out)."""
+    ``search`` names ``--critic``, ``--normalize`` and ``--goal-support`` as the recipe does (the other searches' files are left out)."""
     from torchrl_playbook.planning import continual_chain_table
 
-    mcts = MCTSConfig(critic=cfg.critic, normalize=cfg.normalize)
+    mcts = MCTSConfig(critic=cfg.critic, normalize=cfg.normalize, goal_support=cfg.goal_support)
     runs = [Path(r) for r in cfg.play_table]
     steps = json.loads((runs[0] / "config.json").read_text())["steps"]
     per_run = []

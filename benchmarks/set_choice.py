@@ -60,6 +60,7 @@ def main(argv=None) -> None:
     mcts = {k: v for k, v in config["mcts"].items() if k in MCTSConfig.__dataclass_fields__}
     mcts.update(normalize=cfg.normalize)
     mcts.pop("critic", None)
+    mcts.pop("goal_support", None)  # the sets here carry no state ranges: the searches of App. E
     g = torch.Generator().manual_seed(cfg.seed)
     by_task = defaultdict(list)
     for s in scenarios:

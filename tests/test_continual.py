@@ -295,6 +295,9 @@ def test_a_resumed_step_reads_its_explained_flags(tmp_path, push_demos, monkeypa
     assert torch.equal(extend._explained_flags(0.5, pb, demos, [small], folder, "step1"), flags) and not judged
     other = extend._explained_flags(0.9, pb, demos, [small], folder, "step1")
     assert judged == [0.9] and int(other.sum()) > int(flags.sum())
+    torch.save(dict(quantile=0.9, flags=other[:-1]), folder / "step1_explained.pt")  # saved for other data
+    assert torch.equal(extend._explained_flags(0.9, pb, demos, [small], folder, "step1"), other)
+    assert judged == [0.9, 0.9]
 
 
 def test_explained_windows_get_the_kept_rows_treatment(tmp_path, push_demos):

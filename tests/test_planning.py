@@ -492,11 +492,21 @@ def test_mcts_goal_support_keeps_a_set_off_goals_its_data_never_reached():
     assert gated.supporting_sets(torch.tensor([3.0, 0.2])) == [0, 1]  # inside the row's box widened by 5% of 5
     assert gated.supporting_sets(torch.tensor([3.0, 0.3])) == [1]
     assert gated.supporting_sets(torch.tensor([9.0, 9.0])) == [0, 1]  # in no box: every set
+    on_row = torch.tensor([3.0, 0.0])  # the same planner after an off-row goal: both sets again, as without it
+    assert set(gated.search(start, on_row).set_visits) == {0, 1}
+    torch.manual_seed(0)
+    plain = MCTSPlanner(sets, MCTSConfig(iterations=40, depth=3)).plan(start, on_row)
+    torch.manual_seed(0)
+    assert gated.plan(start, on_row)[0] == plain[0]
+    with pytest.raises(ValueError, match="shape"):
+        gated.supporting_sets(torch.zeros(3))
+    MCTSPlanner([PlanningSet(along_x, q_flat, 0)], MCTSConfig(goal_support=0.05))  # one set: no range needed
     assert search_suffix(gated.cfg, 2) == "_support0.05" and search_suffix(gated.cfg, 1) == ""
     with pytest.raises(ValueError, match="state range"):
         MCTSPlanner([PlanningSet(along_x, q_flat, 0), sets[1]], MCTSConfig(goal_support=0.05))
-    with pytest.raises(ValueError, match="goal_support"):
-        MCTSConfig(goal_support=-1.0)
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="goal.support"):
+            MCTSConfig(goal_support=bad)
 
 
 def test_mcts_normalized_values_choose_the_set_that_nears_the_goal():

@@ -11,7 +11,7 @@ Trials are scheduled by Ray Tune (local Ray on ``--cpus`` cores unless ``--addre
 per trial with ``--gpus-per-trial``). A finished trial (``trials/NAME/trial.json``) is never rerun; an unfinished
 one resumes from its checkpoints, since each trial's run folder resumes; so a killed sweep resumes when started
 again. New trials beside finished ones are refused when the finished trials' flags now give another config than
-they recorded (a recipe default changed since): the fields are named (their old values in ``--fixed`` of another
+they recorded (a recipe default changed since): their flags are named (their old values in ``--fixed`` of another
 ``--out`` train those trials' config). Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
 grid point) and ``OUT/sweep_<axis>.png`` per swept axis. Each trial logs through the recipe's TorchRL logger
 (``--fixed logger.backend=wandb``: one wandb run per trial, offline by default).

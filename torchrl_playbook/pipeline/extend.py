@@ -24,7 +24,7 @@ from torch import nn
 from torchrl_playbook.config import DataConfig, ExtensionConfig, PlaybookConfig, PlaybookTrainConfig, replace
 from torchrl_playbook.data import Demonstrations
 from torchrl_playbook.data.buffer import observation_moments, windows
-from torchrl_playbook.io import write_json
+from torchrl_playbook.io import atomic_save, write_json
 from torchrl_playbook.modules import Playbook
 from torchrl_playbook.modules.policy import PLAY_LOGITS
 from torchrl_playbook.objectives import PlaybookLoss
@@ -120,8 +120,8 @@ def _explained_flags(quantile: float, playbook: Playbook, new: Demonstrations, k
             return saved["flags"]
     flags, figures = explained_windows(playbook, new, kept, quantile)
     folder.mkdir(parents=True, exist_ok=True)
-    torch.save(dict(quantile=quantile, flags=flags), path)
-    write_json(figures, folder / f"{name}_explained.json")
+    write_json(figures, folder / f"{name}_explained.json")  # first: saved flags always have their figures
+    atomic_save(dict(quantile=quantile, flags=flags), path)
     print(f"{name}: {figures['share']:.2f} of the step's {figures['windows']} windows explained by the playbook "
           f"before it (NLL <= {figures['threshold']:.3f}, the kept windows' {quantile} quantile)")
     return flags

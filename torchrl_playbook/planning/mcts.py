@@ -72,8 +72,8 @@ class MCTSConfig:
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
         if self.critic not in ("own", "last", "gain"):
             raise FieldError(self, "critic", f"must be 'own', 'last' or 'gain', got {self.critic!r}")
-        if self.goal_support is not None and not self.goal_support >= 0:
-            raise FieldError(self, "goal_support", f"must be >= 0 (or None), got {self.goal_support!r}")
+        if self.goal_support is not None and not (0 <= self.goal_support < math.inf):
+            raise FieldError(self, "goal_support", f"must be finite and >= 0 (or None), got {self.goal_support!r}")
 
 
 CRITIC_SUFFIX = {"own": "", "last": "_lastpsi", "gain": "_gain"}
@@ -134,8 +134,10 @@ class MCTSPlanner(nn.Module):
         if self.cfg.critic == "last" and self.sets[-1].offset != 0:
             raise ValueError("mcts.critic = 'last' needs the last planning set over every play, numbered from 0 "
                              f"(its offset is {self.sets[-1].offset})")
-        if self.cfg.goal_support is not None and any(s.state_low is None or s.state_high is None for s in self.sets):
-            raise ValueError("mcts.goal_support needs every planning set's state range (state_low=, state_high=)")
+        if (self.cfg.goal_support is not None and len(self.sets) > 1
+                and any(s.state_low is None or s.state_high is None for s in self.sets)):
+            raise ValueError("mcts.goal_support over several planning sets needs every set's state range "
+                             "(state_low=, state_high=)")
         self._searched = list(range(len(self.sets)))  # the sets a search considers (goal_support)
 
     def supporting_sets(self, goal: torch.Tensor) -> list[int]:
@@ -146,6 +148,9 @@ class MCTSPlanner(nn.Module):
             return every
         low = torch.stack([s.state_low for s in self.sets]).to(goal)
         high = torch.stack([s.state_high for s in self.sets]).to(goal)
+        if goal.shape != low.shape[1:]:
+            raise ValueError(f"a goal of shape {tuple(goal.shape)} against planning sets' state ranges of "
+                             f"{tuple(low.shape[1:])}")
         margin = self.cfg.goal_support * (high.max(0).values - low.min(0).values)
         inside = ((goal >= low - margin) & (goal <= high + margin)).all(-1)
         return [i for i in every if inside[i]] or every
