@@ -7,7 +7,8 @@
   the windows a playbook update consumes per second (batch size / step time), both in this process.
 * ``acting``: per env step, the Playbook+BC policy's forward against ``PushCube-v1``'s CPU env step (a rollout
   of ``--acting-steps`` steps, each timed apart); then the same computation fused into one plain function, the
-  floor that removing module overhead could reach; then one forward acting for B envs at once (``--acting-batch``:
+  floor that removing module overhead could reach, and that function with its tensor work (plays, primitives,
+  product, clamp) under ``torch.compile``; then one forward acting for B envs at once (``--acting-batch``:
   as for a TorchRL ``ParallelEnv`` of B ManiSkill envs, or B sub-scenes of ManiSkill's GPU simulation), its cost
   per env step, forward / B, against the same single env step.
 * ``scaling``: a playbook update's time, the process's peak resident memory, and how far the updates (model,
@@ -170,30 +171,43 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
     env = TransformedEnv(base, policy.make_tensordict_primer())
     low, high = base.action_spec.space.low, base.action_spec.space.high
 
-    def fused(td):
-        """The actor's deterministic computation as one plain function: no modules, no distribution (a floor
-        for what removing overhead could reach, not an API)."""
-        obs = td.get("observation")
-        shape = obs.shape[:-1]
-        index, left = td.get("play_index").reshape(shape), td.get("play_steps_left").reshape(shape)
-        new = left <= 0
-        if new.any():
-            chosen = bc(obs).argmax(-1)
-            index, left = torch.where(new, chosen, index), torch.where(new, torch.full_like(left, pb.horizon), left)
+    def tensor_work(obs, index):
         weights = pb.plays.weights_from_index(index)
         loc, scale = product_composite(weights, *pb.primitives(pb.normalizer(obs)), pb.primitives.group_sizes)
-        td.set("play_index", index), td.set("play_weights", weights), td.set("loc", loc), td.set("scale", scale)
-        td.set("action", loc.clamp(low, high))
-        td.set(("next", "play_index"), index), td.set(("next", "play_steps_left"), (left - 1).unsqueeze(-1))
-        return td
+        return weights, loc, scale, loc.clamp(low, high)
+
+    def make_fused(work):
+        def fused(td):
+            """The actor's deterministic computation as one plain function: no modules, no distribution (a
+            floor for what removing overhead could reach, not an API)."""
+            obs = td.get("observation")
+            shape = obs.shape[:-1]
+            index, left = td.get("play_index").reshape(shape), td.get("play_steps_left").reshape(shape)
+            new = left <= 0
+            if new.any():
+                chosen = bc(obs).argmax(-1)
+                index = torch.where(new, chosen, index)
+                left = torch.where(new, torch.full_like(left, pb.horizon), left)
+            weights, loc, scale, action = work(obs, index)
+            td.set("play_index", index), td.set("play_weights", weights), td.set("loc", loc), td.set("scale", scale)
+            td.set("action", action)
+            td.set(("next", "play_index"), index), td.set(("next", "play_steps_left"), (left - 1).unsqueeze(-1))
+            return td
+        return fused
 
     n = cfg.acting_steps
     policy_s, env_s = _rollout(env, policy, n)
     print(f"acting: policy forward {policy_s / n * 1e3:.2f} ms per env step (a new play every H steps), env step "
           f"{env_s / n * 1e3:.2f} ms: the policy costs {policy_s / env_s:.1%} of the env step")
-    policy_s, env_s = _rollout(env, fused, n)
+    policy_s, env_s = _rollout(env, make_fused(tensor_work), n)
     print(f"acting, the same computation fused into one plain function: {policy_s / n * 1e3:.2f} ms per env step, "
           f"env step {env_s / n * 1e3:.2f} ms: {policy_s / env_s:.1%} of the env step")
+    from torchrl_playbook.compiled import CompiledOrEager
+
+    compiled = make_fused(CompiledOrEager(tensor_work))  # compiled by the rollout's first, untimed call
+    c_policy_s, c_env_s = _rollout(env, compiled, n)
+    print(f"acting, that function's tensor work under torch.compile: {c_policy_s / n * 1e3:.2f} ms per env step, "
+          f"env step {c_env_s / n * 1e3:.2f} ms: {c_policy_s / c_env_s:.1%} of the env step")
     env_ms = env_s / n * 1e3
     print(f"acting for B envs per forward, against the env step of {env_ms:.2f} ms above:")
     print("| B | forward (ms) | per env step (ms) | share of the env step |\n|---|---|---|---|")
