@@ -158,6 +158,7 @@ def _batched_forward_s(env, policy, batch: int, steps: int) -> float:
 def acting_part(cfg: PipelineSpeedConfig) -> None:
     from torchrl.envs import TransformedEnv
 
+    from torchrl_playbook.compiled import CompiledOrEager
     from torchrl_playbook.envs import ManiSkillEnv
     from torchrl_playbook.modules import Playbook
     from torchrl_playbook.modules.mcp import product_composite
@@ -202,12 +203,11 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
     policy_s, env_s = _rollout(env, make_fused(tensor_work), n)
     print(f"acting, the same computation fused into one plain function: {policy_s / n * 1e3:.2f} ms per env step, "
           f"env step {env_s / n * 1e3:.2f} ms: {policy_s / env_s:.1%} of the env step")
-    from torchrl_playbook.compiled import CompiledOrEager
-
-    compiled = make_fused(CompiledOrEager(tensor_work))  # compiled by the rollout's first, untimed call
-    c_policy_s, c_env_s = _rollout(env, compiled, n)
+    work = CompiledOrEager(tensor_work)  # compiled by the rollout's first, untimed call
+    c_policy_s, c_env_s = _rollout(env, make_fused(work), n)
+    failed = f" (compiling failed, so this ran eagerly: {work.failed!r})" if work.failed else ""
     print(f"acting, that function's tensor work under torch.compile: {c_policy_s / n * 1e3:.2f} ms per env step, "
-          f"env step {c_env_s / n * 1e3:.2f} ms: {c_policy_s / c_env_s:.1%} of the env step")
+          f"env step {c_env_s / n * 1e3:.2f} ms: {c_policy_s / c_env_s:.1%} of the env step{failed}")
     env_ms = env_s / n * 1e3
     print(f"acting for B envs per forward, against the env step of {env_ms:.2f} ms above:")
     print("| B | forward (ms) | per env step (ms) | share of the env step |\n|---|---|---|---|")
