@@ -14,7 +14,8 @@ GC-IQL, trained as the ``gc_iql`` column's). Writes ``OUT/table2.md`` and ``OUT/
 every finished cell of the folder (a call with ``--seeds 2 --methods gc_cql`` adds its cells to the table); with
 ``--report-only``, over the ``--methods`` and ``--seeds`` given.
 ``--plan.scenarios.workers N`` evaluates every column's scenarios in N processes (give each one thread with
-``--threads 1`` on few cores).
+``--threads 1`` on few cores). A finished cell resumes; under a changed config only with ``--plan.force``, which
+recomputes what the change makes stale (more chain lengths or scenarios: only the evaluations missing).
 """
 from __future__ import annotations
 
@@ -34,6 +35,8 @@ from torchrl_playbook.io import read_json
 from torchrl_playbook.pipeline import (
     BaselinePolicy, TTIQLPolicy, build_playbook, load_data, open_run, train_gc_baseline, train_trajectory_model,
 )
+from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS
+from torchrl_playbook.pipeline.run import remove_matching
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.scenarios import evaluation_seed
 
@@ -93,7 +96,8 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
             described["tt"] = dataclasses.asdict(cfg.tt)
         run = open_run(described, m,
                        seed, RunConfig(run_dir=str(out / "runs" / f"seed{seed}_{m}"), threads=cfg.threads,
-                                       progress=plan.run.progress))
+                                       progress=plan.run.progress, force=plan.run.force),
+                       on_force=remove_stale_cell_outputs, hint="pass --plan.force to resume under the new config")
         demos = load_data(plan.data, run, plan.playbook.horizon)
         run.record_config()
         playbook = build_playbook(plan.playbook, demos)
@@ -109,6 +113,35 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
                                sc.budget_per_subtask, out=run.dir / "eval" / f"{m}_k{k}.json",
                                obs_pad_to=demos.obs_dim, progress=plan.run.progress, name=m,
                                seed=evaluation_seed(seed, m, k), workers=sc.workers, threads=cfg.threads)
+
+
+PLAYBOOK_ONLY = ("plan.selectors", "plan.psi", "plan.gcbc", "plan.delta", "plan.beam", "plan.mcts", "plan.bcq_threshold",
+                 "plan.replan_every", "plan.logger")
+"""recorded fields of a raw-action cell that only the Playbook columns read"""
+
+
+def remove_stale_cell_outputs(run_dir, changed: list[str], old: dict, new: dict) -> list:
+    """What ``--plan.force`` does to a raw-action cell's folder (``runs/seed{k}_{method}``): the chain lengths,
+    the scenarios' folder and their number, and the Playbook columns' settings stale nothing (an evaluation is kept
+    per chain length and extended to more scenarios); TT+IQL's planner settings (``tt.plan.*``) and the other
+    scenario settings the evaluations; a field of the trajectory transformer (``tt.*``) its checkpoint too; any
+    other (data, seed, playbook sizes, ``baseline.*``) every checkpoint. ``old``, ``new``: flattened records."""
+    keeps = tuple(f"plan.{f}" for f in KEEPS_EVALUATIONS)
+    changed = [f for f in changed if f not in keeps and not f.startswith(tuple(p + "." for p in PLAYBOOK_ONLY))
+               and f not in PLAYBOOK_ONLY]
+    if not changed:
+        return []
+    if all(f.startswith(("tt.plan.", "plan.scenarios.")) for f in changed):
+        patterns = ["eval"]
+    elif all(f.startswith(("tt.", "plan.scenarios.")) for f in changed):
+        patterns = ["checkpoints/tt.pt", "eval"]
+    else:
+        patterns = ["checkpoints", "eval"]
+    removed = remove_matching(run_dir, patterns)
+    if removed:
+        logging.getLogger(__name__).warning("removed what the changed config makes stale: %s",
+                                            ", ".join(map(str, removed)))
+    return removed
 
 
 def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:

@@ -162,6 +162,33 @@ def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
     assert (tmp_path / "table2.md").read_text().startswith(rows[0])
 
 
+def test_play_table_force_keeps_a_cell_where_only_its_evaluations_or_the_playbook_columns_change(tmp_path):
+    """benchmarks/play_table.py --plan.force on a raw-action cell: more chain lengths or scenarios, or a Playbook
+    column's setting, remove nothing; TT+IQL's planner its evaluations; its transformer its checkpoint too; the
+    baseline's settings every checkpoint."""
+    from play_table import remove_stale_cell_outputs
+
+    def folder():
+        d = tmp_path / "cell"
+        for f in ("checkpoints/gc_iql.pt", "checkpoints/tt.pt", "eval/tt_iql_k3.json"):
+            (d / f).parent.mkdir(parents=True, exist_ok=True)
+            (d / f).write_text("x")
+        return d
+
+    def left(changed):
+        d = folder()
+        remove_stale_cell_outputs(d, changed, {}, {})
+        return sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file())
+
+    everything = ["checkpoints/gc_iql.pt", "checkpoints/tt.pt", "eval/tt_iql_k3.json"]
+    assert left(["plan.scenarios.chains", "plan.scenarios.scenarios", "plan.psi.steps", "plan.selectors"]) == everything
+    assert left(["tt.plan.width"]) == everything[:2]
+    assert left(["plan.scenarios.budget_per_subtask"]) == everything[:2]
+    assert left(["tt.model.layers", "plan.scenarios.chains"]) == everything[:1]
+    assert left(["baseline.steps"]) == []
+    assert left(["plan.seed"]) == []
+
+
 def test_play_assignment_measures_each_play_on_the_primitives_it_could_weigh():
     """``own_support``: base plays on the first M primitives, a later unisolated block on the primitives up to its
     own, an isolated block on its own primitives only."""
