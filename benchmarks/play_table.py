@@ -81,7 +81,7 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
     selectors = tuple(m for m in cfg.methods if m in PLAYBOOK_METHODS)
     plan = replace(cfg.plan, dict(seed=seed, scenarios=dict(cache_dir=str(out / "scenarios"))))
     plan = dataclasses.replace(plan, run=RunConfig(run_dir=str(out / "runs" / f"seed{seed}"), threads=cfg.threads,
-                                                   progress=cfg.plan.run.progress))
+                                                   progress=cfg.plan.run.progress, force=cfg.plan.run.force))
     if selectors:
         plan_main(dataclasses.replace(plan, selectors=selectors))
     baselines = [m for m in cfg.methods if m in BASELINES]
