@@ -189,6 +189,23 @@ def test_play_table_force_keeps_a_cell_where_only_its_evaluations_or_the_playboo
     assert left(["plan.seed"]) == []
 
 
+def test_play_table_passes_force_and_threads_to_the_playbook_columns_run(tmp_path):
+    """benchmarks/play_table.py rebuilds each seed's run config (its folder, threads): ``--plan.force`` survives."""
+    import dataclasses
+
+    from play_table import Table2Config, run_seed
+
+    from torchrl_playbook.config import PlanConfig, RunConfig
+
+    for force in (False, True):
+        seen = []
+        cfg = Table2Config(out=str(tmp_path), seeds=(0,), methods=("psi_greedy",), threads=1,
+                           plan=dataclasses.replace(PlanConfig(), run=RunConfig(force=force)))
+        run_seed(cfg, 3, seen.append)
+        assert [(p.run.force, p.run.threads, p.seed, p.run.run_dir) for p in seen] == [
+            (force, 1, 3, str(tmp_path / "runs" / "seed3"))]
+
+
 def test_play_assignment_measures_each_play_on_the_primitives_it_could_weigh():
     """``own_support``: base plays on the first M primitives, a later unisolated block on the primitives up to its
     own, an isolated block on its own primitives only."""
