@@ -9,7 +9,9 @@ Each row is one ``maniskill_plan`` run in a scratch folder holding copies of the
 as trained: nothing trains) and its recorded config, with ``--selectors`` the one timed, the first ``--scenarios``
 3-chains and ``--threads`` torch threads per process. Prints a table of the evaluation stage's wall time, and
 whether the outcomes equal the first row's and those the folder recorded (``eval/{selector}_k{chain}.json``; the
-latter only where the folder evaluated at ``--threads``, with the current code and its per-scenario seeding).
+latter only where the folder evaluated at ``--threads``, with the current code and its per-scenario seeding). In
+the one-process rows it also times the policy's calls inside each episode (the selector's planning and the
+composite's action) against the episode's whole wall time: planning's share of an episode.
 """
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ import logging
 import shutil
 import sys
 import tempfile
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -57,6 +61,33 @@ class WorkersConfig:
             raise FieldError(self, "workers", f"each must be >= 1, got {self.workers}")
 
 
+@contextmanager
+def timed_episodes(totals: dict):
+    """Within it, every in-process scenario episode adds its wall seconds to ``totals["episode_s"]`` and those of
+    its policy calls to ``totals["policy_s"]`` (spawned evaluation workers run the untimed episode)."""
+    from torchrl_playbook.planning import scenarios
+
+    original = scenarios.run_scenario
+
+    def run(policy, env, scenario, budget_per_subtask):
+        def timed(td):
+            t = time.perf_counter()
+            out = policy(td)
+            totals["policy_s"] += time.perf_counter() - t
+            return out
+
+        t = time.perf_counter()
+        out = original(timed, env, scenario, budget_per_subtask)
+        totals["episode_s"] += time.perf_counter() - t
+        return out
+
+    scenarios.run_scenario = run
+    try:
+        yield totals
+    finally:
+        scenarios.run_scenario = original
+
+
 def main(argv=None) -> None:
     cfg = cli(WorkersConfig, argv=argv, description=__doc__)
     for name in ("config.json", "checkpoints/playbook.pt"):
@@ -78,9 +109,11 @@ def main(argv=None) -> None:
             plan = replace(plan, dict(selectors=(cfg.selector,), scenarios=dict(
                 chains=(cfg.chain,), scenarios=cfg.scenarios, workers=workers, cache_dir=str(scratch / "scenarios"))))
             plan = dataclasses.replace(plan, run=RunConfig(run_dir=str(folder), threads=cfg.threads, progress=False))
-            out = plan_main(plan)
+            with timed_episodes(dict(policy_s=0.0, episode_s=0.0)) as totals:
+                out = plan_main(plan)
             outcomes.append(out["summaries"][cfg.selector, cfg.chain]["results"])
-            rows.append((workers, out["timings"]["eval_s"]))
+            share = totals["policy_s"] / totals["episode_s"] if workers == 1 and totals["episode_s"] else None
+            rows.append((workers, out["timings"]["eval_s"], share))
     finally:
         if cfg.scratch is None:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -92,12 +125,13 @@ def main(argv=None) -> None:
 
     base = rows[0][1]
     print(f"{cfg.selector}, {cfg.scenarios} {cfg.chain}-chains of {cfg.run_dir}, {cfg.threads} thread(s) per process\n")
-    print("| processes | evaluation s | s per scenario | x the first row's speed | outcomes as the first row's | "
-          "as the folder's own evaluation |")
-    print("|---|---|---|---|---|---|")
-    for (workers, seconds), results in zip(rows, outcomes):
+    print("| processes | evaluation s | s per scenario | x the first row's speed | policy's share of an episode | "
+          "outcomes as the first row's | as the folder's own evaluation |")
+    print("|---|---|---|---|---|---|---|")
+    for (workers, seconds, share), results in zip(rows, outcomes):
         print(f"| {workers} | {seconds:.0f} | {seconds / cfg.scenarios:.1f} | {base / seconds:.2f} | "
-              f"{'yes' if results == outcomes[0] else 'NO'} | {same(results)} |")
+              f"{'—' if share is None else f'{share:.1%}'} | {'yes' if results == outcomes[0] else 'NO'} | "
+              f"{same(results)} |")
 
 
 if __name__ == "__main__":

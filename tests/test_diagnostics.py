@@ -206,6 +206,35 @@ def test_play_table_passes_force_and_threads_to_the_playbook_columns_run(tmp_pat
             (force, 1, 3, str(tmp_path / "runs" / "seed3"))]
 
 
+def test_eval_workers_times_the_policy_inside_each_real_episode():
+    """benchmarks/eval_workers.py's share of an episode spent in the policy: a policy that sleeps 20 ms per call on
+    a real PlayTable-v1 scenario (4 steps) accounts for at least 80 ms of an episode that lasts longer still; the
+    evaluation's own function is back in place afterwards."""
+    import time
+
+    import torch
+    from eval_workers import timed_episodes
+    from tensordict.nn import TensorDictModuleBase
+
+    from torchrl_playbook.planning import evaluate_scenarios, make_scenarios, scenarios
+
+    class Slow(TensorDictModuleBase):
+        in_keys, out_keys = ["observation"], ["action"]
+
+        def forward(self, td):
+            time.sleep(0.02)
+            td["action"] = torch.zeros(1, 7)
+            return td
+
+    original = scenarios.run_scenario
+    with timed_episodes(dict(policy_s=0.0, episode_s=0.0)) as totals:
+        summary = evaluate_scenarios(lambda env: Slow(), make_scenarios(1, 1, progress=False), budget_per_subtask=4,
+                                     progress=False)
+    assert summary["results"][0]["steps"] == 4
+    assert 0.08 <= totals["policy_s"] < totals["episode_s"]
+    assert scenarios.run_scenario is original
+
+
 def test_play_assignment_measures_each_play_on_the_primitives_it_could_weigh():
     """``own_support``: base plays on the first M primitives, a later unisolated block on the primitives up to its
     own, an isolated block on its own primitives only."""
