@@ -126,9 +126,8 @@ def remove_stale_cell_outputs(run_dir, changed: list[str], old: dict, new: dict)
     per chain length and extended to more scenarios); TT+IQL's planner settings (``tt.plan.*``) and the other
     scenario settings the evaluations; a field of the trajectory transformer (``tt.*``) its checkpoint too; any
     other (data, seed, playbook sizes, ``baseline.*``) every checkpoint. ``old``, ``new``: flattened records."""
-    keeps = tuple(f"plan.{f}" for f in KEEPS_EVALUATIONS)
-    changed = [f for f in changed if f not in keeps and not f.startswith(tuple(p + "." for p in PLAYBOOK_ONLY))
-               and f not in PLAYBOOK_ONLY]
+    unread = tuple(f"plan.{f}" for f in KEEPS_EVALUATIONS) + PLAYBOOK_ONLY
+    changed = [f for f in changed if not any(f == u or f.startswith(u + ".") for u in unread)]
     if not changed:
         return []
     if all(f.startswith(("tt.plan.", "plan.scenarios.")) for f in changed):
