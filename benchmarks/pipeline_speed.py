@@ -10,7 +10,9 @@
   floor that removing module overhead could reach, and that function with its tensor work (plays, primitives,
   product, clamp) under ``torch.compile``; then one forward acting for B envs at once (``--acting-batch``:
   as for a TorchRL ``ParallelEnv`` of B ManiSkill envs, or B sub-scenes of ManiSkill's GPU simulation), its cost
-  per env step, forward / B, against the same single env step.
+  per env step, forward / B, against the same single env step; then the same on a real TorchRL ``ParallelEnv``
+  of B ManiSkill CPU envs (``--acting-parallel``, one process per env): the forward per env step against the
+  single env step, and the policy's share of the parallel rollout's wall time.
 * ``scaling``: a playbook update's time, the process's peak resident memory, and how far the updates (model,
   Adam state, activations) raise it above the loaded data, as N (plays) and M (primitives) double together,
   32/16 -> 256/128, each size in its own process.
@@ -58,6 +60,8 @@ class PipelineSpeedConfig:
     """env steps of the acting rollout"""
     acting_batch: tuple[int, ...] = (1, 4, 16, 64)
     """envs acted for by one forward, B, in the acting part's batched measurement"""
+    acting_parallel: tuple[int, ...] = (2, 4)
+    """worker processes of the acting part's ``ParallelEnv`` rollouts (none: skip them)"""
     sizes: tuple[str, ...] = ("32x16", "64x32", "128x64", "256x128")
     """N x M of the scaling part"""
     playbook: PlaybookTrainConfig = dataclasses.field(default_factory=main_job_playbook)
@@ -155,6 +159,22 @@ def _batched_forward_s(env, policy, batch: int, steps: int) -> float:
     return elapsed / steps
 
 
+def _parallel_rollout(env, policy, steps: int) -> tuple[float, float]:
+    """``_rollout`` for a batched env: each env resets on its own (``step_and_maybe_reset``, counted as env time)."""
+    td = env.reset()
+    policy_s = env_s = 0.0
+    with torch.no_grad():
+        for t in range(steps + 3):
+            t0 = time.perf_counter()
+            td = policy(td)
+            t1 = time.perf_counter()
+            _, td = env.step_and_maybe_reset(td)
+            t2 = time.perf_counter()
+            if t >= 3:
+                policy_s, env_s = policy_s + t1 - t0, env_s + t2 - t1
+    return policy_s, env_s
+
+
 def acting_part(cfg: PipelineSpeedConfig) -> None:
     from torchrl.envs import TransformedEnv
 
@@ -215,6 +235,23 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
         ms = _batched_forward_s(env, policy, b, n) * 1e3
         print(f"| {b} | {ms:.2f} | {ms / b:.3f} | {ms / b / env_ms:.1%} |")
     env.close()
+    if not cfg.acting_parallel:
+        return
+    from functools import partial
+
+    from torchrl.envs import ParallelEnv
+
+    print(f"acting for a ParallelEnv of B ManiSkill CPU envs (one process each, {cfg.acting_steps} steps), against "
+          f"the single env step of {env_ms:.2f} ms above:")
+    print("| B | forward (ms) | per env step (ms) | share of the single env step | ParallelEnv step (ms) | "
+          "policy's share of the rollout's wall time |\n|---|---|---|---|---|---|")
+    for b in cfg.acting_parallel:
+        penv = TransformedEnv(ParallelEnv(b, partial(ManiSkillEnv, "PushCube-v1")), policy.make_tensordict_primer())
+        policy_s, env_s = _parallel_rollout(penv, policy, n)
+        penv.close()
+        ms, step_ms = policy_s / n * 1e3, env_s / n * 1e3
+        print(f"| {b} | {ms:.2f} | {ms / b:.3f} | {ms / b / env_ms:.1%} | {step_ms:.2f} | "
+              f"{policy_s / (policy_s + env_s):.1%} |")
 
 
 def scaling_one(size: str, cfg: PipelineSpeedConfig) -> dict:

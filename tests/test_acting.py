@@ -73,6 +73,32 @@ def test_policy_in_multisync_collector():
         _check_play_schedule(batch[worker].reshape(-1))
 
 
+def test_one_forward_acts_for_a_parallel_env_of_cpu_envs():
+    """A ``ParallelEnv`` of ManiSkill CPU envs (episodes of 5 and 7 steps, so they reset apart): one batched
+    forward per step, each env's play state its own across partial resets (plays sampled, so a play chosen for
+    the wrong env shows), and each env's composite the one the policy gives it alone."""
+    from functools import partial
+
+    from torchrl.envs import ParallelEnv
+
+    policy = _policy()
+    make = partial(ManiSkillEnv, "PushCube-v1")
+    env = TransformedEnv(ParallelEnv(2, [partial(make, max_episode_steps=5), partial(make, max_episode_steps=7)]),
+                         policy.make_tensordict_primer())
+    collector = SyncDataCollector(env, policy, frames_per_batch=2 * 16, total_frames=2 * 16)
+    batch = next(iter(collector)).reshape(2, -1)
+    collector.shutdown()
+    assert batch["next", "truncated"].reshape(2, -1).sum(1).tolist() == [3, 2]  # 16 steps: resets at 5, 7 apart
+    for i in range(2):
+        _check_play_schedule(batch[i])
+    # each step again on its own, its play held (play_steps_left >= 1): the same composite as in the batch
+    rows = batch.select("observation", "play_index").reshape(-1, 1)
+    rows.set("play_steps_left", torch.ones(rows.shape[0], 1, 1, dtype=torch.long))
+    with torch.no_grad():
+        alone = torch.stack([policy(rows[j].clone())["loc"] for j in range(rows.shape[0])])
+    torch.testing.assert_close(alone.reshape(2, -1, 7), batch["loc"], rtol=1e-5, atol=1e-6)
+
+
 def _tiny_playbook_config(**train):
     model = PlaybookConfig(horizon=5, num_plays=4, num_primitives=3, hidden=16, primitive_hidden=8,
                            action_latent_dim=3, state_latent_dim=3)
