@@ -62,6 +62,17 @@ def test_policy_in_sync_collector():
     _check_play_schedule(batch.reshape(-1))
 
 
+def test_collector_adds_the_play_state_primer_itself():
+    """``auto_register_policy_transforms=True`` (TorchRL's default from 0.16): a bare env, and the collector
+    finds the policy's primer, so plays are still held for H steps (without it, a new play every step)."""
+    collector = SyncDataCollector(lambda: ManiSkillEnv("PushCube-v1", max_episode_steps=EPISODE), _policy(),
+                                  frames_per_batch=2 * EPISODE + 3, total_frames=2 * EPISODE + 3,
+                                  auto_register_policy_transforms=True)
+    batch = next(iter(collector))
+    collector.shutdown()
+    _check_play_schedule(batch.reshape(-1))
+
+
 @pytest.mark.slow
 def test_policy_in_multisync_collector():
     collector = MultiSyncDataCollector([make_env, make_env], _policy(), frames_per_batch=4 * EPISODE,
