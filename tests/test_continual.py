@@ -151,6 +151,10 @@ def test_mixed_batches_take_each_share_by_its_steps(tmp_path, push_demos):
     assert int(4 * small.num_steps / (demos.num_steps + small.num_steps)) == 0
     assert [c for _, c in sampler.parts] == [3, 1] and sampler.first_rows == 3
     assert sampler.sample()[3:]["episode"].max() == 0  # the last row is the one-episode set's
+    # a small new set beside a large kept one and two small ones: every set keeps a row, the new one too
+    sampler = MixedSampler([small, demos, small, small], 4, 4)
+    assert [c for _, c in sampler.parts] == [1, 1, 1, 1] and sampler.first_rows == 1
+    assert sampler.sample()["kept"].tolist() == [False, True, True, True]
 
 
 def test_an_old_selector_never_picks_a_new_play():

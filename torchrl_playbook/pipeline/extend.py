@@ -37,7 +37,8 @@ from torchrl_playbook.training import OfflineTrainer
 class MixedSampler:
     """Batches of H-step windows from several demonstration sets, each set's share of a batch proportional to its
     number of steps (the new task's data and the kept old shares, sampled as one dataset), and at least one row
-    for every set after the first (a kept share below one row per batch would otherwise never be sampled).
+    for every set after the first (a kept share below one row per batch would otherwise never be sampled); the first set keeps at least one
+row too, taken from the largest kept sets when their minimums fill the batch.
 
     Each batch carries ``"kept"`` ([B] bool, read by :class:`KeptRows`): True on the rows of every set after the
     first, and on the first set's windows whose start is True in ``explained`` ([num_steps] of ``demos[0]``,
@@ -50,8 +51,12 @@ class MixedSampler:
         steps = torch.tensor([float(d.num_steps) for d in demos])
         counts = torch.floor(steps / steps.sum() * batch_size).long()
         counts[1:] = counts[1:].clamp_min(1)
-        counts[0] += batch_size - int(counts.sum())
-        self.parts = [(d.window_buffer(horizon, int(c)), int(c)) for d, c in zip(demos, counts) if c > 0]
+        counts[0] = batch_size - int(counts[1:].sum())
+        while counts[0] < 1:  # the kept sets' minimum rows took the new set's: it gives them back, largest first
+            largest = 1 + int(counts[1:].argmax())
+            counts[largest] -= 1
+            counts[0] += 1
+        self.parts = [(d.window_buffer(horizon, int(c)), int(c)) for d, c in zip(demos, counts)]
         self.first_rows = int(counts[0])  # a batch's rows [:first_rows] come from demos[0]
         if explained is not None and explained.shape != (demos[0].num_steps,):
             raise ValueError(f"explained holds {tuple(explained.shape)} flags, not one per stored step of the first "
@@ -61,7 +66,7 @@ class MixedSampler:
     def sample(self):
         batches = [rb.sample() for rb, _ in self.parts]
         for i, b in enumerate(batches):
-            if i == 0 and self.first_rows:  # the new data's rows
+            if i == 0:  # the new data's rows
                 flag = torch.zeros(b.shape, dtype=torch.bool) if self.explained is None else self.explained[b["index"]]
             else:
                 flag = torch.ones(b.shape, dtype=torch.bool)
