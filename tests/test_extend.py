@@ -107,6 +107,9 @@ def test_base_input_clip_bounds_the_base_networks_only():
     action = torch.rand(20, H, A)
     pb.eval()  # the embedding's w: its base model sees the bound (the new branch still outputs 0 after extend)
     assert torch.equal(pb.embedding(x_far, action)[0], pb.embedding(edge, action)[0])
+    # distillation's teacher is that w: the summed logits read the bound too
+    from torchrl_playbook.pipeline.extend import summed_logits
+    torch.testing.assert_close(torch.sigmoid(summed_logits(pb, far, action)), pb.embedding(x_far, action)[0])
     # the bound travels with the checkpoint: a playbook grown without it and loaded from it clips the same way
     state = pb.state_dict()
     extend(fresh, 2, 1)

@@ -85,6 +85,10 @@ class InputBound(nn.Module):
         self.input_bound.fill_(float("inf") if value is None else float(value))
         self._clip = None if value is None else float(value)
 
+    def bounded(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` clipped to +-``input_clip`` (``x`` itself when there is no bound)."""
+        return x if self._clip is None else x.clamp(-self._clip, self._clip)
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         state_dict.setdefault(prefix + "input_bound", self.input_bound.clone())
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -117,9 +121,7 @@ class EmbeddingBranch(InputBound):
         return self.projection[-1].out_features
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        x = self.restandardize(observation)
-        if self.input_clip is not None:
-            x = x.clamp(-self.input_clip, self.input_clip)
+        x = self.bounded(self.restandardize(observation))
         return self.projection(torch.cat([self.state_encoder(x),
                                           self.action_encoder(action.flatten(-2))], -1))
 
@@ -154,8 +156,7 @@ class StateActionEmbedding(InputBound):
         """
         z_loc, z_scale = self.action_encoder(action.flatten(-2))
         z = z_loc + z_scale * torch.randn_like(z_loc) if self.action_encoder.training else z_loc
-        own = observation if self.input_clip is None else observation.clamp(-self.input_clip, self.input_clip)
-        logits = self.projection(torch.cat([self.state_encoder(own), z], -1))
+        logits = self.projection(torch.cat([self.state_encoder(self.bounded(observation)), z], -1))
         if len(self.branches):
             w = self._extended(logits, observation, action)
         else:

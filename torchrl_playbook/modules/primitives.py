@@ -72,8 +72,7 @@ class Primitives(InputBound):
     def _own(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.restandardize is not None:
             observation = self.restandardize(observation)
-        if self.input_clip is not None:
-            observation = observation.clamp(-self.input_clip, self.input_clip)
+        observation = self.bounded(observation)
         lead = observation.shape[:-1]
         h = F.silu(self.hidden[0].forward_shared(observation.reshape(-1, observation.shape[-1])))  # [M, n, hidden]
         for layer in self.hidden[1:]:

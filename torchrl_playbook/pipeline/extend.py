@@ -294,11 +294,13 @@ def frozen_modules_to_eval(module: torch.nn.Module, keep_training: torch.nn.Modu
 
 
 def summed_logits(playbook: Playbook, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """The extended embedding's logits [..., M] (the original projection's, zero-padded, plus every branch's)."""
+    """The extended embedding's logits [..., M] (the original projection's, zero-padded, plus every branch's): the
+    embedding's w is their sigmoid. The original encoder sees its bounded input (``base_input_clip``), the
+    branches the state itself, as in the embedding's forward."""
     emb = playbook.embedding
     obs = playbook.normalizer(observation)
     z_loc, _ = emb.action_encoder(action.flatten(-2))
-    logits = emb.projection(torch.cat([emb.state_encoder(obs), z_loc], -1))
+    logits = emb.projection(torch.cat([emb.state_encoder(emb.bounded(obs)), z_loc], -1))
     total = nn.functional.pad(logits, (0, emb.num_outputs - logits.shape[-1]))
     for b in emb.branches:
         out = b(obs, action)
@@ -325,7 +327,7 @@ def distill_embedding(playbook: Playbook, sample, steps: int, lr: float = 1e-3) 
     opt = torch.optim.Adam(student.parameters(), lr)
 
     def features(batch):
-        obs = playbook.normalizer(batch["observation"])
+        obs = emb.bounded(playbook.normalizer(batch["observation"]))  # what the student's encoder sees when acting
         z_loc, _ = emb.action_encoder(batch["action"].flatten(-2))
         return torch.cat([emb.state_encoder(obs), z_loc], -1).detach()
 
