@@ -35,7 +35,7 @@ from torchrl_playbook.io import read_json
 from torchrl_playbook.pipeline import (
     BaselinePolicy, TTIQLPolicy, build_playbook, load_data, open_run, train_gc_baseline, train_trajectory_model,
 )
-from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS
+from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, check_goal_reward
 from torchrl_playbook.pipeline.run import remove_matching
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.scenarios import evaluation_seed
@@ -74,6 +74,8 @@ class Table2Config:
         unknown = [m for m in self.methods if m not in LABELS]
         if unknown:
             raise FieldError(self, "methods", f"unknown {unknown}; known: {', '.join(LABELS)}")
+        if any(m in BASELINES for m in self.methods):
+            check_goal_reward(self.baseline)  # before any training
 
 
 def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:

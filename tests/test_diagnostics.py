@@ -266,3 +266,15 @@ def test_play_runs_counts_repeats_and_the_longest_run_per_episode(tmp_path, caps
     out = capsys.readouterr().out
     assert "2 episodes" in out and "again in 0.250 of choices" in out and "median 2" in out
     assert "runs of >= 3: 0.00" in out
+
+
+def test_play_table_refuses_a_sparse_reward_for_its_goal_conditioned_baselines():
+    """The goal-conditioned baselines learn from the relabelling's goal reward; ``--baseline.reward sparse`` would
+    overwrite it with the task's success, so it is refused before any work (playbook-only methods are not)."""
+    from play_table import Table2Config
+    from torchrl_playbook.baselines import BaselineConfig
+    from torchrl_playbook.checks import FieldError
+
+    with pytest.raises(FieldError, match="BaselineConfig.reward is 'sparse'"):
+        Table2Config(methods=("psi_greedy", "gc_iql"), baseline=BaselineConfig(reward="sparse"))
+    Table2Config(methods=("psi_greedy",), baseline=BaselineConfig(reward="sparse"))

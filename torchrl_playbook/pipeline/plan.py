@@ -26,6 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import RandomSampler
 
 from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, make_actor, make_baseline
+from torchrl_playbook.checks import FieldError
 from torchrl_playbook.config import (
     DataConfig, GCBCTrainConfig, PlaybookTrainConfig, PsiTrainConfig, TTTrainConfig, replace,
 )
@@ -147,10 +148,19 @@ def _goal_view(demos: Demonstrations) -> Demonstrations:
                                obs_scale=demos.obs_scale.repeat(2))
 
 
+def check_goal_reward(cfg: BaselineConfig) -> None:
+    """A goal-conditioned baseline learns from the relabelling's goal reward: ``reward="sparse"`` (the task's
+    success as the reward) would overwrite it, so it is refused (:class:`FieldError` on ``reward``)."""
+    if cfg.reward != "dense":
+        raise FieldError(cfg, "reward", f"is {cfg.reward!r}: a goal-conditioned baseline's reward is the goal "
+                         "relabelling's (1 at the goal), not the task's; leave it at its default")
+
+
 def train_gc_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run: Run, goal_p: float = 0.01,
                       other_episode: float = 0.1, match_params: int | None = None) -> Baseline:
     """Stage 4: ``method`` (``bc``, ``iql`` or ``cql``) on goal-relabelled transitions of ``demos`` (goal ``eta ~
     Geometric(goal_p)`` steps ahead; reward 1 and done at the goal); returned with its actor in eval mode."""
+    check_goal_reward(cfg)
     view = _goal_view(demos)
     baseline = make_baseline(method, cfg, view, action_spec(demos.action_dim), match_params=match_params)
     relabel = _GoalConcat(GoalRelabel.over_steps(demos.storage, demos.num_steps, goal_p, other_episode))
