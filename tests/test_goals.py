@@ -46,6 +46,15 @@ def test_goals_follow_the_geometric_distance_and_rewards():
     assert torch.equal(batch["goal"], batch["next", "goal"])
 
 
+def test_one_episode_draws_every_goal_from_itself():
+    """With a single episode there is no other one: other_episode=1 still gives geometric goals in it."""
+    rb = goal_buffer(_data((6,)), 256, p=0.5, other_episode=1.0, generator=torch.Generator().manual_seed(0))
+    batch = rb.sample()
+    win, goal_win = batch["step_count"] // 10, batch["goal"][:, 1].long()
+    assert (goal_win >= win).all() and torch.equal(batch["goal_steps"], goal_win - win + 1)
+    assert torch.equal(batch["next", "reward"].squeeze(-1) == 1, goal_win == win) and (goal_win == win).any()
+
+
 def test_goal_relabelling_refuses_overlapping_windows_and_bad_rates():
     data = _data()
     with pytest.raises(ValueError, match="0 < p <= 1"):

@@ -59,6 +59,7 @@ class GoalRelabel:
         starts = torch.cumsum(counts, 0) - counts
         self.episode_of = torch.repeat_interleave(torch.arange(len(counts)), counts)  # row -> episode number
         self.last_row = (starts + counts - 1)[self.episode_of]  # row -> its episode's last window
+        self.num_episodes = len(counts)
 
     def _rand(self, shape) -> torch.Tensor:
         return torch.rand(shape, generator=self.generator)
@@ -73,7 +74,7 @@ class GoalRelabel:
         goal_row = torch.minimum(rows + eta - 1, self.last_row[rows])  # the window whose end is the goal
         reached = goal_row == rows
         other = self._rand(B) < self.other_episode
-        if other.any() and len(self.last_row) > 1:
+        if other.any() and self.num_episodes > 1:  # with one episode, every goal is from its own
             pick = (self._rand(int(other.sum())) * self.n).long().clamp_max(self.n - 1)
             same = self.episode_of[pick] == self.episode_of[rows[other]]
             pick = torch.where(same, (self.last_row[pick] + 1) % self.n, pick)  # step past the own episode
