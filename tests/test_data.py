@@ -410,9 +410,19 @@ def test_collection_whose_workers_cannot_build_their_env_stops_with_an_error(tmp
     restart it forever. The failure is real: SAPIEN, pointed at a Vulkan driver that does not exist (the workers
     inherit the environment), cannot build the scene."""
     from torchrl_playbook.data.collect import collect
+    from torchrl_playbook.io import ConfigMismatchError
 
     monkeypatch.setenv("VK_ICD_FILENAMES", str(tmp_path / "no_driver.json"))
     out = tmp_path / "demos.h5"
     with pytest.raises(RuntimeError, match="PushCube-v1 collection worker stopped"):
         collect("PushCube-v1", 2, out, workers=2, seed=3)
-    assert not out.exists() and (tmp_path / "demos.h5.parts" / "config.json").exists()  # kept for a resume
+    config = tmp_path / "demos.h5.parts" / "config.json"
+    assert not out.exists() and config.exists()  # kept for a resume
+    # parts recorded before --exact existed (no "exact" in their config) resume as exact=False, not refused
+    recorded = json.loads(config.read_text())
+    assert recorded.pop("exact") is False
+    config.write_text(json.dumps(recorded))
+    with pytest.raises(RuntimeError, match="PushCube-v1 collection worker stopped"):
+        collect("PushCube-v1", 2, out, workers=2, seed=3)
+    with pytest.raises(ConfigMismatchError, match="exact: '<absent>' -> True"):
+        collect("PushCube-v1", 2, out, workers=2, seed=3, exact=True)

@@ -193,11 +193,10 @@ def collect(
     parts.mkdir(exist_ok=True)
     config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE,
                   exact=exact)
-    if exact:  # absent otherwise, so that parts written before the option existed still resume
-        config["exact"] = True
     if subtasks is not None:
         config["subtasks"] = list(subtasks)
-    check_config(parts / "config.json", config, hint="remove it or use those settings")
+    # parts written before --exact existed record no "exact": they resume as exact=False
+    check_config(parts / "config.json", config, hint="remove it or use those settings", defaults=dict(exact=False))
 
     done: dict[int, dict] = {}
     for path in sorted(parts.glob("attempt_*.npz")):
