@@ -78,6 +78,9 @@ class ExtendConfig:
                              f"({list(self.tasks[1:])})")
         if self.isolate_tasks and not self.extension.new_primitives:
             raise FieldError(self, "isolate_tasks", "isolated steps need extension.new_primitives >= 1")
+        if self.play_bc.task_conditioned:  # each step's data holds one task: a task id would say nothing
+            raise FieldError(self.play_bc, "task_conditioned", "does not apply here: each step trains its new "
+                             "task's own selector (leave --play-bc.task-conditioned off)")
 
 
 PRESETS = {

@@ -399,3 +399,19 @@ def test_the_anchored_preset_turns_on_the_three_options_and_flags_still_win(name
     assert default.steps == (15000 if name == "extend_play_table" else 5000)
     weaker = cli(cls, recipe.PRESETS, argv=["--preset", "anchored", "--extension.anchor-old", "10"])
     assert weaker.extension.anchor_old == 10.0 and weaker.extension.kept_on_old_plays
+
+
+def test_the_extension_recipe_refuses_a_task_conditioned_selector():
+    """Each step's data holds one task, and its selector is that task's own: ``--play-bc.task-conditioned`` is
+    refused with the config (it used to load step 0's selector at step 1 and fail on its size)."""
+    import importlib.util
+
+    from torchrl_playbook.checks import FieldError
+    from torchrl_playbook.config import PlayBCTrainConfig
+
+    spec = importlib.util.spec_from_file_location("extend_playbook", ROOT / "recipes" / "extend_playbook.py")
+    recipe = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = recipe
+    spec.loader.exec_module(recipe)
+    with pytest.raises(FieldError, match="PlayBCTrainConfig.task_conditioned does not apply"):
+        recipe.ExtendConfig(play_bc=PlayBCTrainConfig(task_conditioned=True))
