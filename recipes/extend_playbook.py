@@ -40,6 +40,7 @@ from torchrl_playbook.pipeline.extend import (
 from torchrl_playbook.modules.playbook import Normalizer
 from torchrl_playbook.modules.policy import make_playbook_policy
 from torchrl_playbook.pipeline.run import run_recipe
+from torchrl_playbook.training.trainer import load_checkpoint, rng_state, set_rng_state
 
 
 @dataclass
@@ -128,16 +129,18 @@ def main(cfg: ExtendConfig) -> dict:
             if cfg.extension.distill_steps:
                 path = run.dir / "checkpoints" / f"step{step}_distilled.pt"
                 if path.exists():
-                    state = torch.load(path, weights_only=True)
+                    state = load_checkpoint(path)
                     playbook.embedding.branches = torch.nn.ModuleList()
                     _resize_projection(playbook, state["model"])
                     playbook.load_state_dict(state["model"])
                     distilled[step] = state["fit"]
+                    if "rng" in state:  # the RNGs as the distillation left them: the run goes on as uninterrupted
+                        set_rng_state(state["rng"])
                 else:
                     sampler = MixedSampler([demos[step], *kept], playbook.horizon, cfg.extension.batch_size)
                     with run.stage(f"distill_{step}"):
                         distilled[step] = distill_embedding(playbook, sampler.sample, cfg.extension.distill_steps)
-                    atomic_save(dict(model=playbook.state_dict(), fit=distilled[step]), path)
+                    atomic_save(dict(model=playbook.state_dict(), fit=distilled[step], rng=rng_state()), path)
             sizes.append(playbook.plays.num_plays)
         with run.stage(f"play_bc_{step}"):
             state_play = convert(playbook, demos[step], run)  # (its buffer is rewritten at each step)
@@ -173,7 +176,8 @@ def _resize_projection(playbook, state: dict) -> None:
     proj = playbook.embedding.projection
     out = state[f"embedding.projection.{len(proj) - 1}.weight"].shape[0]
     if out != proj[-1].out_features:
-        proj[-1] = torch.nn.Linear(proj[-1].in_features, out)
+        with torch.random.fork_rng(devices=[]):  # its values come from the checkpoint: draw no random numbers
+            proj[-1] = torch.nn.Linear(proj[-1].in_features, out)
 
 
 def convert_share(playbook, demos, run, sizes) -> list[float]:

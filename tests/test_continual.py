@@ -200,6 +200,15 @@ def test_extend_recipe_smoke_and_resume(tmp_path, capsys):
     assert torch.equal(support[32:, :16], torch.zeros(2, 16)) and torch.equal(support[:32], torch.ones(32, 17))
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.splitlines()[-5:-1] == out.stdout.splitlines()[-5:-1]
+    # killed after step 1's distillation, before its selector's first checkpoint: the resumed run trains the same
+    # selector bit for bit (the distilled checkpoint carries the RNGs the distillation left)
+    selector = run_dir / "checkpoints" / "play_bc_LiftPegUpright-v1.pt"
+    first = torch.load(selector, weights_only=True)["module"]
+    selector.unlink()
+    resumed = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    second = torch.load(selector, weights_only=True)["module"]
+    assert all(torch.equal(second[k], v) for k, v in first.items())
     # the run's grown playbook rebuilt from its folder (benchmarks/play_assignment.py): every window on some play
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import play_assignment
