@@ -163,6 +163,19 @@ def test_trainer_flushes_subnormals_only_while_training():
         assert float(tiny * 1.0) > 0
 
 
+def test_trainer_rates_count_the_steps_each_row_covers():
+    """A last row of fewer than log_every steps reports its own steps over its own wall time."""
+    from tensordict import TensorDict
+    from torchrl_playbook.training import OfflineTrainer
+
+    w = torch.nn.Parameter(torch.zeros(()))
+    history = OfflineTrainer("t", torch.nn.ParameterList([w]), lambda b: TensorDict({"loss_w": (w - 1) ** 2}, []),
+                             torch.optim.SGD([w], 0.1), lambda: None, 7, log_every=5, progress=False).run()
+    assert [r["step"] for r in history] == [5, 7]
+    for r, steps in zip(history, (5, 2)):
+        assert r["steps_per_s"] * r["wall_s"] == pytest.approx(steps)
+
+
 def test_dead_plays_are_not_reseeded_after_reseed_until(tmp_path, monkeypatch):
     from torchrl_playbook.data import load_demonstrations
     from torchrl_playbook.modules.plays import PlaySet

@@ -22,7 +22,8 @@ def train_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run:
                              progress=run.progress, checkpoint_every=max(1, cfg.steps // 10))
     trainer.run()
     baseline.actor.eval()
-    return baseline, sum(trainer.log_every / r["steps_per_s"] for r in trainer.history)
+    # rows logged before "wall_s" existed: their rate was log_every over the interval's wall time
+    return baseline, sum(r.get("wall_s", trainer.log_every / r["steps_per_s"]) for r in trainer.history)
 
 
 def baseline_policy(baseline: Baseline, demos: Demonstrations, spec):
