@@ -60,7 +60,8 @@ class Table18Config:
     """Table 18 benchmark."""
 
     tasks: tuple[str, ...] = ("PushCube-v1", "LiftPegUpright-v1")
-    """ManiSkill tasks (PullCube-v1 needs its data: python -m torchrl_playbook.data.collect ...)"""
+    """ManiSkill tasks, each with its datasets/{task}.h5 (shipped: PushCube-v1, LiftPegUpright-v1, PullCube-v1,
+    PokeCube-v1; others from python -m torchrl_playbook.data.collect)"""
     data_dir: str = "datasets"
     """folder of {task}.h5 demonstration files"""
     methods: tuple[str, ...] = ALL_METHODS
