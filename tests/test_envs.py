@@ -58,6 +58,16 @@ def test_cpu_refuses_many_envs():
         ManiSkillEnv("PushCube-v1", num_envs=4)
 
 
+def test_one_env_stays_on_the_cpu_simulator_with_cuda(monkeypatch):
+    """CUDA is faked (this machine has none): one env, as the recipes' evaluation builds it, keeps the CPU
+    simulator whose tensordicts meet the CPU policies; several envs take ManiSkill's GPU simulator."""
+    from torchrl_playbook.envs.maniskill import default_backends
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert default_backends() == default_backends(1) == ("physx_cpu", "cpu")
+    assert default_backends(256) == ("physx_cuda", "gpu")
+
+
 def test_missing_vulkan_is_a_clear_error(monkeypatch):
     # Mocked: this machine has a Vulkan driver; the test removes it from view.
     monkeypatch.setattr(ms, "_vulkan_icds", lambda: [])

@@ -51,9 +51,11 @@ def check_vulkan() -> None:
         raise VulkanUnavailableError(_VULKAN_HELP)
 
 
-def default_backends() -> tuple[str, str]:
-    """(sim_backend, render_backend): ManiSkill's GPU simulator when CUDA is present, else the CPU ones."""
-    if torch.cuda.is_available():
+def default_backends(num_envs: int = 1) -> tuple[str, str]:
+    """(sim_backend, render_backend): ManiSkill's GPU simulator for several envs when CUDA is present, else the CPU
+    ones. One env stays on the CPU simulator even with CUDA: it is what the demonstrations were recorded in, and
+    its tensordicts live on the CPU, where the pipeline's policies are."""
+    if num_envs > 1 and torch.cuda.is_available():
         return "physx_cuda", "gpu"
     return "physx_cpu", "cpu"
 
@@ -99,7 +101,8 @@ class ManiSkillEnv(EnvBase):
         ignore_terminations: when True (ManiSkill's evaluation protocol) episodes run to ``max_episode_steps``
             and success does not end them; when False ``terminated`` is ManiSkill's ``success | fail``.
         reward_mode: ManiSkill reward mode, ``"normalized_dense"`` by default.
-        sim_backend, render_backend: ``None`` picks the GPU ones when CUDA is present, else the CPU ones.
+        sim_backend, render_backend: ``None``: :func:`default_backends` (the GPU ones for ``num_envs > 1`` when
+            CUDA is present, else the CPU ones).
         render_size: side in pixels of the frames :meth:`render` returns (CPU rendering costs ~0.7 s per 512^2
             frame, so keep this small).
         device: where the tensordicts live; defaults to ManiSkill's own device.
@@ -128,7 +131,7 @@ class ManiSkillEnv(EnvBase):
         register_tasks()
 
         check_vulkan()
-        default_sim, default_render = default_backends()
+        default_sim, default_render = default_backends(num_envs)
         sim_backend = sim_backend or default_sim
         render_backend = render_backend or default_render
         if num_envs > 1 and sim_backend == "physx_cpu":
