@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from torchrl_playbook.benchmarking import sweep
+from torchrl_playbook.checks import FieldError
 
 
 def test_grid_names_every_combination_and_refuses_bad_items():
@@ -54,6 +55,14 @@ def test_two_trial_sweep_runs_on_local_ray_and_resumes(tmp_path):
     with pytest.raises(ValueError, match=r"--playbook\.primitive-hidden: \d+ -> \d+.*another --out"):
         sweep.main([*argv[:3], "0", "1", *argv[4:]])
     assert not any("seed=1" in p.name for p in (tmp_path / "trials").iterdir())
+    # a trial that fails (its recipe refuses play-bc.steps=0) fails the sweep, after the others' table is written
+    failing = tmp_path / "failing"
+    with pytest.raises(SystemExit) as stop:
+        sweep.main(["--grid", "play-bc.steps=0,20", *argv[2:-4], "--out", str(failing), "--cpus", "2"])
+    assert stop.value.code == 1 and "n=1" in (failing / "sweep.md").read_text()
+    assert not (failing / "trials" / "play-bc.steps=0__seed=0" / "trial.json").exists()
+    with pytest.raises(FieldError, match="SweepConfig.recipe must be recipes/maniskill_bc.py"):
+        sweep.SweepConfig(recipe="recipes/maniskill_plan.py")
 
 
 @pytest.mark.slow
@@ -81,3 +90,13 @@ def test_table18_cells_run_as_a_sweep_on_local_ray_and_resume(tmp_path, monkeypa
     table18.main(argv)
     assert {c: (tmp_path / "cells" / c).stat().st_mtime_ns for c in cells} == stamps
     assert "n=2" in (tmp_path / "table18.md").read_text()
+
+
+def test_table18_cells_added_later_keep_the_folders_matched_size(tmp_path):
+    """A folder's cells_config.json holds the parameter count its baselines were matched to; cells added later for
+    one task take it, not the count of a playbook built on that task's smaller states."""
+    from torchrl_playbook.benchmarking import table18
+
+    assert table18.folder_match_params(tmp_path) is None
+    (tmp_path / "cells_config.json").write_text(json.dumps({"match_params": 565811}))
+    assert table18.folder_match_params(tmp_path) == 565811

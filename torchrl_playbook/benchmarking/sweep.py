@@ -49,7 +49,8 @@ class SweepConfig:
     fixed: tuple[str, ...] = ()
     """flags every trial gets: FLAG=VALUE, or FLAG alone for a switch (e.g. preset=smoke eval.no-video)"""
     recipe: str = "recipes/maniskill_bc.py"
-    """the recipe each trial runs"""
+    """the recipe each trial runs (one whose run folder holds an ``eval/{task}.json`` per task, as the main job's
+    does)"""
     out: str = "results/sweep"
     """output folder: trials/ (one run folder each), sweep.csv, sweep.md, plots"""
     address: Optional[str] = None
@@ -65,6 +66,8 @@ class SweepConfig:
         run_checks(self)
 
     def check(self) -> None:
+        if Path(self.recipe).name != "maniskill_bc.py":  # trial_args and run_trial speak the main job's flags and files
+            raise FieldError(self, "recipe", f"must be recipes/maniskill_bc.py (the main job), got {self.recipe!r}")
         positive(self, "cpus_per_trial")
         positive(self, "cpus", optional=True)
         check_range(self, "gpus_per_trial", 0)
@@ -205,22 +208,33 @@ def run_on_tune(jobs: Sequence[dict], run_job: Callable[[dict], dict], storage: 
     return errors
 
 
-def run_sweep(cfg: SweepConfig) -> list[dict]:
-    """Run the trials that are not finished on Ray Tune; returns every finished trial's result."""
+def run_sweep(cfg: SweepConfig) -> tuple[list[dict], list[str]]:
+    """Run the trials that are not finished on Ray Tune; returns every finished trial's result and the errors of
+    the trials that failed."""
     out = Path(cfg.out).resolve()
     done = [t for t in trials(cfg) if finished(t, cfg, out)]
     todo = [t for t in trials(cfg) if t not in done]
     logger.info("%d trials, %d to run", len(trials(cfg)), len(todo))
+    errors = []
     if todo:
         check_defaults_unchanged(done, cfg, out)
         def job(trial):
             result = run_trial(trial, cfg, out)
             return {f"{task}/success_once": r["success_once"] for task, r in result["tasks"].items()}
 
-        run_on_tune(todo, job, out / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
-                    gpus_per_trial=cfg.gpus_per_trial)
-    return [read_json(out / "trials" / t["name"] / "trial.json") for t in trials(cfg)
-            if (out / "trials" / t["name"] / "trial.json").exists()]
+        errors = run_on_tune(todo, job, out / "ray", address=cfg.address, cpus=cfg.cpus,
+                             cpus_per_trial=cfg.cpus_per_trial, gpus_per_trial=cfg.gpus_per_trial)
+    results = [read_json(out / "trials" / t["name"] / "trial.json") for t in trials(cfg)
+               if (out / "trials" / t["name"] / "trial.json").exists()]
+    return results, errors
+
+
+def exit_if_failed(errors: Sequence[str]) -> None:
+    """After the outputs of the finished trials are written: failed trials end the run with exit status 1."""
+    if errors:
+        print(f"error: {len(errors)} trials failed, so the table holds only the finished ones; the same command "
+              f"runs the rest again. First failure: {errors[0]}", file=sys.stderr)
+        raise SystemExit(1)
 
 
 def write_outputs(cfg: SweepConfig, results: Sequence[dict]) -> str:
@@ -275,5 +289,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     cfg = cli(SweepConfig, argv=argv, description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
-    results = run_sweep(cfg)
+    results, errors = run_sweep(cfg)
     print(write_outputs(cfg, results))
+    exit_if_failed(errors)

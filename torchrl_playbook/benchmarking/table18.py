@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from torchrl_playbook.baselines import METHODS, BaselineConfig
+from torchrl_playbook.benchmarking.sweep import exit_if_failed, run_on_tune
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import (
     MAIN_JOB_STEPS, MAX_EVAL_SEED, DataConfig, EvalConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig,
@@ -202,6 +203,15 @@ def playbook_param_count(cfg: Table18Config) -> int:
     return sum(p.numel() for p in build_playbook(cfg.playbook, demos).parameters())
 
 
+def folder_match_params(out: Path) -> Optional[int]:
+    """The parameter count ``OUT``'s cells were matched to (its ``cells_config.json``), if recorded: cells added
+    later for one task (``--tasks LiftPegUpright-v1``) keep the folder's, where the playbook built on that task's
+    states alone would be smaller."""
+    path = out / "cells_config.json"
+    return int(read_json(path, "delete it to record the folder's config again")["match_params"]) if path.exists() \
+        else None
+
+
 def cells_config(cfg: Table18Config, match_params: int) -> dict:
     """What every cell of an ``--out`` folder is trained under, recorded as ``OUT/cells_config.json``: cells added
     later (another method, seed or task) must share it, or one table would mix models (the playbook's sizes, the
@@ -342,21 +352,21 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    match = playbook_param_count(cfg)
+    match = folder_match_params(out) or playbook_param_count(cfg)
     jobs = [] if cfg.report_only else cell_jobs(cfg, out)
+    errors: list[str] = []
     try:
         if jobs:
             guard_cells(cfg, out, match)
         if cfg.ray and jobs:
-            from torchrl_playbook.benchmarking.sweep import run_on_tune
 
             # absolute paths, resolved here: Tune starts trials in their own working directories
             root = out.resolve()
             worker_cfg = dataclasses.replace(cfg, progress=False, data_dir=str(Path(cfg.data_dir).resolve()),
                                              out=str(root))
-            run_on_tune(jobs, lambda job: run_job(worker_cfg, root, job, match, cfg.cpus_per_trial),
-                        root / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
-                        gpus_per_trial=cfg.gpus_per_trial)
+            errors = run_on_tune(jobs, lambda job: run_job(worker_cfg, root, job, match, cfg.cpus_per_trial),
+                                 root / "ray", address=cfg.address, cpus=cfg.cpus, cpus_per_trial=cfg.cpus_per_trial,
+                                 gpus_per_trial=cfg.gpus_per_trial)
         else:
             for job in jobs:
                 run_job(cfg, out, job, match)
@@ -366,5 +376,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     table = write_outputs(cfg, out)
     print(table)
     print(f"\nplaybook parameters (baselines matched to it): {match}; wall time {time.time() - start:.0f} s")
+    exit_if_failed(errors)
 
 
