@@ -249,6 +249,8 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
         penv = TransformedEnv(ParallelEnv(b, partial(ManiSkillEnv, "PushCube-v1")), policy.make_tensordict_primer())
         policy_s, env_s = _parallel_rollout(penv, policy, n)
         penv.close()
+        if cfg.threads:  # closing a ParallelEnv sets this process's thread count back to its initial one
+            torch.set_num_threads(cfg.threads)
         ms, step_ms = policy_s / n * 1e3, env_s / n * 1e3
         print(f"| {b} | {ms:.2f} | {ms / b:.3f} | {ms / b / env_ms:.1%} | {step_ms:.2f} | "
               f"{policy_s / (policy_s + env_s):.1%} |")
