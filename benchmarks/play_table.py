@@ -40,6 +40,7 @@ from torchrl_playbook.pipeline.run import remove_matching
 from torchrl_playbook.planning import chain_metrics, chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.scenarios import evaluation_seed
 
+logger = logging.getLogger(__name__)
 PLAYBOOK_METHODS = ("psi_greedy", "psi_policy", "psi_bcq", "gcbc", "beam", "mcts")
 BASELINES = {"gc_bc": "bc", "gc_iql": "iql", "gc_cql": "cql", "tt_iql": "iql"}
 LABELS = dict(psi_greedy="Playbook (Psi-greedy)", psi_policy="Playbook (Psi's policy)", psi_bcq="Playbook (Psi-BCQ)",
@@ -166,6 +167,25 @@ def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:
     return out
 
 
+def _table_contents(table: str) -> dict[int, tuple[set[str], int]]:
+    """{k: (column labels, training seeds)} of a Table-2 markdown file."""
+    out, k = {}, None
+    for line in table.splitlines():
+        if m := re.match(r"\| k = (\d+) \|(.*)\|$", line):
+            k = int(m.group(1))
+            out[k] = ({c.strip() for c in m.group(2).split("|")}, 0)
+        elif k is not None and (m := re.search(r"(\d+) training seed", line)):
+            out[k] = (out[k][0], int(m.group(1)))
+    return out
+
+
+def covers(new: str, old: str) -> bool:
+    """Whether table ``new`` holds every chain length, column and training seed count of table ``old``."""
+    have = _table_contents(new)
+    return all(k in have and labels <= have[k][0] and seeds <= have[k][1]
+               for k, (labels, seeds) in _table_contents(old).items())
+
+
 def report(cfg: Table2Config, scenarios: int | None = None) -> str:
     """Table 2 of ``cfg``'s methods and seeds (``OUT/table2.md``, ``.png``); with ``scenarios``, only the cells
     evaluated on that many scenarios (one condition per table)."""
@@ -180,6 +200,11 @@ def report(cfg: Table2Config, scenarios: int | None = None) -> str:
     table = "\n\n".join(tables)
     out.mkdir(parents=True, exist_ok=True)
     suffix = f"_first{cfg.first}" if cfg.first else ""
+    old = out / f"table2{suffix}.md"
+    if old.exists() and not covers(table, old.read_text()):
+        suffix += ".partial"  # e.g. a checkout without the other columns' run folders: the fuller table stays
+        logger.warning("%s holds columns or seeds this table lacks; it is kept, this one goes to table2%s.md", old,
+                       suffix)
     (out / f"table2{suffix}.md").write_text(table + "\n")
     if not bars:
         return table

@@ -160,6 +160,17 @@ def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
     assert rows[0] == "| k = 3 | Playbook (Psi-greedy) | GC-CQL |"
     assert rows[-3] == "| average length | 0.750 ± 0.250 | 0.300 ± 0.100 |"
     assert (tmp_path / "table2.md").read_text().startswith(rows[0])
+    # a folder with fewer cells (a checkout without GC-CQL's run folders, or fewer seeds) keeps the fuller table
+    full = (tmp_path / "table2.md").read_text()
+    for run in ("seed0_gc_cql", "seed3_gc_cql"):
+        (tmp_path / "runs" / run / "eval" / "gc_cql_k3.json").unlink()
+    folder_report(cfg)
+    assert (tmp_path / "table2.md").read_text() == full
+    assert (tmp_path / "table2.partial.md").read_text().startswith("| k = 3 | Playbook (Psi-greedy) |\n")
+    (tmp_path / "runs" / "seed1" / "eval" / "psi_greedy_k3.json").unlink()
+    (tmp_path / "table2.md").write_text((tmp_path / "table2.partial.md").read_text())
+    folder_report(cfg)  # the same columns, one seed fewer: kept too
+    assert "2 training seed(s)" in (tmp_path / "table2.md").read_text()
 
 
 def test_play_table_force_keeps_a_cell_where_only_its_evaluations_or_the_playbook_columns_change(tmp_path):
