@@ -145,3 +145,25 @@ def test_fresh_scene_episode_does_not_depend_on_earlier_ones():
     finally:
         env.close()
     assert torch.equal(after, alone)
+
+
+def test_evaluate_task_reuses_its_cache_only_under_the_same_protocol(tmp_path):
+    """A cached summary is returned for the same episodes and length; more episodes or another length evaluate
+    again (a table's cell would otherwise report the cached, other condition)."""
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_playbook.config import EvalConfig
+    from torchrl_playbook.evaluation import evaluate_task
+
+    def make_policy(env):
+        return TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 7), ["observation"], ["action"])
+
+    def run(**kw):
+        cfg = EvalConfig(**dict(dict(episodes=1, max_episode_steps=2, video=False), **kw))
+        return evaluate_task(make_policy, "PushCube-v1", None, cfg, tmp_path, progress=False)
+
+    first = run()
+    assert run() == first  # from the cache: the same summary, wall time included
+    assert run(episodes=2)["episodes"] == 2
+    again = run(episodes=2, max_episode_steps=3)
+    assert again["protocol"]["max_episode_steps"] == 3

@@ -167,13 +167,22 @@ def seen_initial_states(demos, task: str, cfg) -> int:
 def evaluate_task(make_policy: Callable, task: str, obs_dim: int, cfg, out_dir: Path, progress: bool = True,
                   demos=None) -> dict:
     """Evaluate ``make_policy(env)`` on the ManiSkill ``task`` under ``cfg`` (an ``EvalConfig``); the summary
-    with per-episode outcomes is cached as ``out_dir/{task}.json`` and returned from there when it exists.
+    with per-episode outcomes is cached as ``out_dir/{task}.json`` and returned from there when it exists and was
+    evaluated under the same protocol (episodes and their seeds, episode length, fresh scenes); otherwise the
+    task is evaluated again and the cache replaced.
 
     With ``demos`` the summary also counts ``seen_initial_states``: episodes that start where a demonstration did.
     """
     cached = out_dir / f"{task}.json"
+    protocol = dict(max_episode_steps=cfg.max_episode_steps, fresh_scene=bool(cfg.fresh_scene))
     if cached.exists():
-        return read_json(cached, "delete it to evaluate again")
+        summary = read_json(cached, "delete it to evaluate again")
+        same = summary.get("episode_seeds") == episode_seeds(cfg.episodes, cfg.seed) and all(
+            summary.get("protocol", protocol).get(k) == v for k, v in protocol.items())  # older caches: seeds only
+        if same:
+            return summary
+        logger.info("%s was evaluated under another protocol (episodes, seed, length or scenes): evaluating again",
+                    cached)
     seen = seen_initial_states(demos, task, cfg) if demos is not None else None
     extra = dict(reconfiguration_freq=1) if cfg.fresh_scene else {}
     env = ManiSkillEnv(task, obs_pad_to=obs_dim, render_size=cfg.video_size, max_episode_steps=cfg.max_episode_steps,
@@ -185,7 +194,7 @@ def evaluate_task(make_policy: Callable, task: str, obs_dim: int, cfg, out_dir: 
         env.close()
     summary = result.summary()
     summary.update(success_once_per_episode=result.success_once, success_at_end_per_episode=result.success_at_end,
-                   episode_seeds=result.episode_seeds, videos=result.videos)
+                   episode_seeds=result.episode_seeds, videos=result.videos, protocol=protocol)
     if seen is not None:
         summary["seen_initial_states"] = seen
     write_json(summary, cached)
