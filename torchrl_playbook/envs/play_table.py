@@ -160,9 +160,13 @@ class PlayTableEnv(BaseEnv):
         return info
 
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
-        """As ManiSkill's, and the latched flags restart from the conditions of the state set."""
+        """As ManiSkill's, and the latched flags of the envs whose state is set (all by default) restart from their
+        conditions."""
         super().set_state_dict(state, env_idx)
-        self.latched[:] = self.conditions()
+        if env_idx is None:
+            self.latched[:] = self.conditions()
+        else:
+            self.latched[env_idx] = self.conditions()[env_idx]
 
     def _get_obs_extra(self, info: dict):
         obs = dict(tcp_pose=self.agent.tcp.pose.raw_pose)
