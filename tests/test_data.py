@@ -389,6 +389,11 @@ def test_exact_collection_resumed_over_a_gap_equals_an_uninterrupted_one(tmp_pat
     seed, task = 1000006, "PushCube-v1"
     whole = tmp_path / "whole.h5"
     collect_module.collect(task, 3, whole, workers=1, seed=seed, exact=True)
+    stamp = whole.stat().st_mtime_ns  # the same command again: the finished file is kept, nothing re-simulated
+    assert collect_module.collect(task, 3, whole, workers=1, seed=seed, exact=True)["episodes"] == 3
+    assert whole.stat().st_mtime_ns == stamp
+    with pytest.raises(FileExistsError, match="already holds another collection .*episodes=3"):
+        collect_module.collect(task, 4, whole, workers=1, seed=seed, exact=True)
     resumed = tmp_path / "resumed.h5"
     parts = Path(str(resumed) + ".parts")
     parts.mkdir()

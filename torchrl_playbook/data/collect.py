@@ -40,7 +40,7 @@ from torchrl_playbook.data.experts import EXPERTS
 from torchrl_playbook.envs.maniskill import CONTROL_MODE, max_episode_steps
 from torchrl_playbook.evaluation import EPISODE_SEED_BASE
 from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
-from torchrl_playbook.io import atomic_path, check_config, write_json
+from torchrl_playbook.io import ConfigMismatchError, atomic_path, check_config, read_json, write_json
 from torchrl_playbook.progress import Progress
 
 logger = logging.getLogger(__name__)
@@ -190,11 +190,20 @@ def collect(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = Path(str(out) + ".parts")
-    parts.mkdir(exist_ok=True)
     config = dict(task=task, seed=seed, max_steps=max_steps, hold_steps=hold_steps, control_mode=CONTROL_MODE,
                   exact=exact)
     if subtasks is not None:
         config["subtasks"] = list(subtasks)
+    if out.exists() and json_path(out).exists() and not parts.exists():  # a finished collection: not redone
+        done = read_json(json_path(out), "delete it and the .h5 to collect again").get("generator", {})
+        asked = dict(config, keep_failed=keep_failed, episodes=episodes)
+        if {k: done.get(k, False if k == "exact" else None) for k in asked} == asked:
+            logger.info("%s already holds this collection (%d episodes); nothing to do", out, episodes)
+            return {k: v for k, v in done.items() if k not in config}
+        differ = ", ".join(f"{k}={done.get(k)!r}" for k in asked if done.get(k) != asked[k])
+        raise FileExistsError(f"{out} already holds another collection ({differ}); delete it (and "
+                              f"{json_path(out).name}) or pick another --out")
+    parts.mkdir(exist_ok=True)
     # parts written before --exact existed record no "exact": they resume as exact=False
     check_config(parts / "config.json", config, hint="remove it or use those settings", defaults=dict(exact=False))
 
@@ -376,10 +385,14 @@ def main(argv=None) -> None:
     cfg = cli(CollectConfig, argv=argv, description=__doc__.split("\n\n")[0],
               prog="python -m torchrl_playbook.data.collect")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    stats = collect(
-        cfg.task, cfg.episodes, cfg.out, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
-        hold_steps=cfg.hold_steps, keep_failed=cfg.keep_failed, exact=cfg.exact, subtasks=cfg.subtasks,
-    )
+    try:
+        stats = collect(
+            cfg.task, cfg.episodes, cfg.out, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
+            hold_steps=cfg.hold_steps, keep_failed=cfg.keep_failed, exact=cfg.exact, subtasks=cfg.subtasks,
+        )
+    except (FileExistsError, ConfigMismatchError) as e:  # bad input: one line, status 2
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     json.dump(stats, sys.stdout, indent=1)
     print()
 
