@@ -118,7 +118,11 @@ def main(argv=None) -> None:
         if cfg.scratch is None:
             shutil.rmtree(scratch, ignore_errors=True)
     saved = Path(cfg.run_dir) / "eval" / f"{cfg.selector}_k{cfg.chain}.json"
-    recorded_results = read_json(saved)["results"][: cfg.scenarios] if saved.exists() else None
+    recorded = Path(cfg.run_dir) / "config.json"
+    threads = read_json(recorded).get("run", {}).get("threads") if recorded.exists() else None
+    # the folder's outcomes are comparable only where it evaluated at --threads (sums regroup with the threads)
+    recorded_results = read_json(saved)["results"][: cfg.scenarios] if saved.exists() and threads == cfg.threads \
+        else None
 
     def same(results):
         return "—" if recorded_results is None else ("yes" if results == recorded_results else "NO")

@@ -67,6 +67,11 @@ def run_seed(cfg: LearningCurveConfig, seed: int) -> None:
             playbook = build_playbook(job.playbook, demos)
             playbook.load_state_dict(torch.load(weights, weights_only=True))
         else:
+            trained = run.dir / "checkpoints" / "playbook.pt"
+            reached = torch.load(trained, weights_only=True)["step"] if trained.exists() else 0
+            if reached > steps:  # training only goes on: the weights of this point are gone
+                raise FieldError(cfg, "points", f"{steps} is below the {reached} steps {run.dir}'s playbook has "
+                                 "trained, and it has no saved weights there: pick points above it, or another --out")
             playbook = train_playbook(job.playbook, demos, run, stop_at=steps)
             atomic_save(playbook.state_dict(), weights)
         playbook.eval()
