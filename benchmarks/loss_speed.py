@@ -7,8 +7,11 @@
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --compile     # and torch.compile'd
     python benchmarks/loss_speed.py --methods bc_pairs playbook --threads 1 --breakdown   # the step's parts alone
 
-Each method is built exactly as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's
-parameter count) and runs ``--steps`` timed steps (sample, loss, backward, Adam, target update) after
+Each method is built as ``benchmarks/table18.py`` builds it (baselines matched to the playbook's parameter
+count), for the playbook of ``--playbook`` (default: ``PlaybookTrainConfig``'s wide model, 64-wide primitives and
+32 IB negatives, the sizes of the tables measured with it; the main job's and today's Table 18's:
+``--playbook.primitive-hidden 32 --playbook.ib-negatives 8``), and runs ``--steps`` timed steps (sample, loss,
+backward, Adam, target update) after
 ``--warmup`` untimed ones. Prints ms per step, the ratio to BC's, the hours 10,000 steps would take, and
 the warm-up's wall time (which holds ``--compile``'s compilation).
 
