@@ -200,6 +200,12 @@ def test_run_folder_refuses_another_config(tmp_path):
     assert not (run_dir / "checkpoints" / "play_bc_PushCube-v1.pt").exists()
     run({"playbook": {"model": {"horizon": 6}, "steps": 20_000}, "eval": {"episodes": 7}}, force=True)
     assert not (run_dir / "checkpoints" / "playbook.pt").exists()  # another model: trained anew
+    # longer, where re-seeding stops at half the steps: the cut-off moves with them, so the playbook is retrained
+    half = {"model": {"horizon": 6}, "reseed_until": 0.5}
+    run({"playbook": dict(half, steps=20_000), "eval": {"episodes": 7}}, force=True)
+    (run_dir / "checkpoints" / "playbook.pt").write_text("x")
+    run({"playbook": dict(half, steps=30_000), "eval": {"episodes": 7}}, force=True)
+    assert not (run_dir / "checkpoints" / "playbook.pt").exists()
 
 
 def test_table18_refuses_cells_under_another_config(tmp_path, caplog):

@@ -58,8 +58,11 @@ def _first_stale_stage(field: str, old: dict, new: dict) -> str:
         return "eval"
     if field.startswith("play_bc."):
         return "play_bc"
-    if field == "playbook.steps" and new.get(field, 0) > old.get(field, 0):
-        return "play_bc"  # the playbook's checkpoint trains on to the new length
+    if field == "playbook.steps" and new.get(field, 0) > old.get(field, 0) and (
+            new.get("playbook.reseed_until", 1.0) >= 1.0 or not new.get("playbook.reseed_every", 0)):
+        # the playbook's checkpoint trains on to the new length; not when re-seeding stops at a share of the
+        # steps, which moves with them (a fresh run would have re-seeded past the old length's cut-off)
+        return "play_bc"
     return "playbook"
 
 
