@@ -118,6 +118,12 @@ def play_table_report(cfg: Table3Config) -> str:
     return table
 
 
+def _cell(values, runs: int) -> str:
+    """``mean_std`` of a cell, with its count where fewer of the ``runs`` hold it (a run missing a step or task)."""
+    text = mean_std(values)
+    return f"{text} (n={len(values)})" if values and len(values) < runs else text
+
+
 def report(cfg: Table3Config) -> str:
     if cfg.play_table:
         return play_table_report(cfg)
@@ -131,7 +137,7 @@ def report(cfg: Table3Config) -> str:
             name = "init" if step == 0 else f"step {step} (+{tasks[step]}), {label}"
             if step == 0 and label != "extended":
                 continue  # one base for both: the extension's first row
-            lines.append(f"| {name} | " + " | ".join(mean_std(cells.get(t)) for t in tasks) + " |")
+            lines.append(f"| {name} | " + " | ".join(_cell(cells.get(t), len(runs)) for t in tasks) + " |")
             series.setdefault(label, {})[step] = cells
     joint = {}
     for run in cfg.joint:
@@ -140,7 +146,8 @@ def report(cfg: Table3Config) -> str:
             if f.exists():
                 joint.setdefault(t, []).append(json.loads(f.read_text())[cfg.metric])
     if joint:
-        lines.append("| joint (all at once) | " + " | ".join(mean_std(joint.get(t)) for t in tasks) + " |")
+        lines.append("| joint (all at once) | " + " | ".join(_cell(joint.get(t), len(cfg.joint)) for t in tasks)
+                     + " |")
     counts = f"runs: extension {len(ext)}, fine-tuning {len(cfg.finetune)}, joint {len(cfg.joint)}"
     table = "\n".join(lines) + f"\n\n{cfg.metric}; mean ± std over runs ({counts})"
     out = Path(cfg.out)

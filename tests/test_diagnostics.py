@@ -90,6 +90,10 @@ def test_continual_table_averages_each_step_over_runs(tmp_path):
     assert rows[4] == "| step 1 (+B-v1), fine-tuned | 0.10 | 0.90 |"
     assert rows[5] == "| joint (all at once) | 0.40 | 0.30 |"
     assert (tmp_path / "t3.md").read_text().startswith(rows[0])
+    # a run that has not reached step 1: that row's cells say how many runs they average
+    ext.append(run("e2", {0: {"A-v1": 0.7}}))
+    rows = report(Table3Config(extension=tuple(ext), out=str(tmp_path / "t3"))).splitlines()
+    assert rows[2] == "| init | 0.70 ± 0.08 | — |" and rows[3].endswith("| 0.70 ± 0.10 (n=2) | 0.60 ± 0.10 (n=2) |")
 
 
 def test_continual_table_on_the_play_table_reads_subtasks_and_the_joint_reference(tmp_path):
