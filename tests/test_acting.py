@@ -181,8 +181,8 @@ def test_dead_plays_are_not_reseeded_after_reseed_until(tmp_path, monkeypatch):
     from torchrl_playbook.modules.plays import PlaySet
     from test_data import _episode, _write
 
-    calls = []
-    monkeypatch.setattr(PlaySet, "reseed_dead", lambda self, w, *a, **k: calls.append(len(calls)) or 0)
+    calls, real = [], PlaySet.reseed_dead  # the real re-seeding, counted
+    monkeypatch.setattr(PlaySet, "reseed_dead", lambda self, w, *a, **k: calls.append(len(calls)) or real(self, w, *a, **k))
     path = _write(tmp_path / "d.h5", [_episode(30, obs_dim=6, seed=i) for i in range(4)])
     cfg = _tiny_playbook_config(steps=40, batch_size=8, reseed_every=10, reseed_until=0.5)
     train_playbook(cfg, load_demonstrations(path, min_length=5, scratch_dir=tmp_path / "rb"),

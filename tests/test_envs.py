@@ -155,7 +155,10 @@ def test_evaluate_task_reuses_its_cache_only_under_the_same_protocol(tmp_path):
     from torchrl_playbook.config import EvalConfig
     from torchrl_playbook.evaluation import evaluate_task
 
+    built = []
+
     def make_policy(env):
+        built.append(env)
         return TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 7), ["observation"], ["action"])
 
     def run(**kw):
@@ -163,7 +166,9 @@ def test_evaluate_task_reuses_its_cache_only_under_the_same_protocol(tmp_path):
         return evaluate_task(make_policy, "PushCube-v1", None, cfg, tmp_path, progress=False)
 
     first = run()
-    assert run() == first  # from the cache: the same summary, wall time included
-    assert run(episodes=2)["episodes"] == 2
-    again = run(episodes=2, max_episode_steps=3)
-    assert again["protocol"]["max_episode_steps"] == 3
+    stamp = (tmp_path / "PushCube-v1.json").stat().st_mtime_ns
+    assert run() == first and len(built) == 1  # from the cache: no policy built, the file untouched
+    assert (tmp_path / "PushCube-v1.json").stat().st_mtime_ns == stamp
+    assert run(episodes=2)["episodes"] == 2 and len(built) == 2
+    assert run(episodes=2, max_episode_steps=3)["protocol"]["max_episode_steps"] == 3 and len(built) == 3
+    assert run(episodes=2, max_episode_steps=3, fresh_scene=True)["protocol"]["fresh_scene"] and len(built) == 4

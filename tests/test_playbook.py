@@ -29,10 +29,15 @@ def _playbook(**kw):
 
 
 def test_loss_terms_and_keys():
-    loss = PlaybookLoss(_playbook())
-    out = loss(_batch())
+    loss = PlaybookLoss(_playbook().eval())  # eval: z^a is its mean, so encode() repeats the loss's play choice
+    batch = _batch()
+    out = loss(batch)
     assert {"loss_nll", "loss_codebook", "loss_commitment", "loss_ib", "loss_vae"} <= set(out.keys())
-    assert 1 <= float(out["perplexity"]) <= 6
+    # perplexity: exp of the entropy of the batch's play histogram
+    p = torch.bincount(loss.encode(batch)["index"].reshape(-1), minlength=6).double()
+    p = p[p > 0] / p.sum()
+    torch.testing.assert_close(out["perplexity"].double(), torch.exp(-(p * p.log()).sum()), rtol=1e-5, atol=1e-6)
+    loss.playbook.train()
     loss.set_keys(window_observation="obs_seq")
     b = _batch()
     b["obs_seq"] = b.pop("window")["observation"]
