@@ -219,3 +219,35 @@ def test_psi_ranks_near_states_above_far_ones_on_real_play_data(tmp_path):
         near, far = psi.distance_value(ep["observation"][-1:], goal), psi.distance_value(ep["observation"][:1], goal)
         wins.append(bool(near > far))
     assert len(wins) >= 30 and sum(wins) / len(wins) >= 0.8, (sum(wins), len(wins))
+
+
+def test_the_psi_and_gcbc_stages_train_their_selectors(tmp_path):
+    """The pipeline's own stages (not a test loop): ``train_psi`` relabels goals and soft-updates Psi's target Q
+    (it ends next to the online Q, where a fresh one is far from it), and Psi-greedy advances toward a goal one
+    cell ahead; ``train_gcbc`` stays toward the current state and advances toward a goal three cells ahead, its
+    advancing share growing with the goal's distance."""
+    from torchrl_playbook.config import GCBCTrainConfig, PsiTrainConfig
+    from torchrl_playbook.modules import Playbook, PlaybookConfig
+    from torchrl_playbook.pipeline import Run, train_gcbc, train_psi
+    from torchrl_playbook.pipeline.plan import build_psi
+    from torchrl_playbook.planning import PsiGreedy
+
+    torch.manual_seed(0)
+    data = _stay_or_advance(0.4)
+    pb = Playbook(PlaybookConfig(obs_dim=2, action_dim=7, num_plays=2, num_primitives=2, hidden=16,
+                                 primitive_hidden=8, ib_hidden=8, action_latent_dim=2, state_latent_dim=2))
+    run = Run(tmp_path, progress=False)
+    model = PsiConfig(hidden=64, tau=0.05)
+    psi = train_psi(PsiTrainConfig(model=model, steps=600, batch_size=256, lr=1e-3, goal_p=0.3), data, pb, run)
+    assert PsiGreedy(psi).td_module()(TensorDict(observation=HERE, goal=AHEAD, batch_size=[3]))[
+        "play_index"].tolist() == [1, 1, 1]
+    online, targets = dict(psi.loss.named_parameters()), dict(psi.loss.named_buffers())
+    fresh = dict(build_psi(model, 2, pb).loss.named_buffers())
+    keys = [k for k in online if k.startswith("qvalue_network_params") and "target_" + k in targets]
+    gap = lambda other: torch.cat([(online[k] - other["target_" + k]).flatten() for k in keys]).abs().mean()  # noqa
+    assert keys and gap(targets) < 0.05 * gap(fresh), (gap(targets), gap(fresh))
+    bc = train_gcbc(GCBCTrainConfig(steps=600, batch_size=256, lr=1e-3, goal_p=0.3, hidden=64), data, pb, run)
+    with torch.no_grad():
+        advance = [torch.softmax(bc(HERE, goal=HERE + torch.tensor([d, 0.0])), -1)[:, 1] for d in (0.0, 0.1, 0.3)]
+    assert (advance[0] < 0.5).all() and (advance[2] > 0.5).all()
+    assert (advance[0] < advance[1]).all() and (advance[1] < advance[2]).all()
