@@ -172,3 +172,36 @@ def test_evaluate_task_reuses_its_cache_only_under_the_same_protocol(tmp_path):
     assert run(episodes=2)["episodes"] == 2 and len(built) == 2
     assert run(episodes=2, max_episode_steps=3)["protocol"]["max_episode_steps"] == 3 and len(built) == 3
     assert run(episodes=2, max_episode_steps=3, fresh_scene=True)["protocol"]["fresh_scene"] and len(built) == 4
+
+
+def test_evaluate_counts_the_successes_maniskill_reports():
+    """``evaluate`` on the real CPU env, driven by the scripted PushCube-v1 expert (it reads the simulator, so it
+    stands in for a trained policy): every episode succeeds, and the last episode's success at its end is what
+    ManiSkill's own ``evaluate()`` says of the final state."""
+    import numpy as np
+    from tensordict.nn import TensorDictModuleBase
+
+    from torchrl_playbook.data.experts import PushCubeExpert
+    from torchrl_playbook.evaluation import evaluate
+
+    env = ManiSkillEnv("PushCube-v1", max_episode_steps=50)
+
+    class Expert(TensorDictModuleBase):
+        in_keys, out_keys = ["observation"], ["action"]
+
+        def __init__(self):
+            super().__init__()
+            self.expert = None
+
+        def forward(self, td):
+            if int(env.unwrapped.elapsed_steps[0]) == 0:  # a new episode: a new plan
+                self.expert = PushCubeExpert(env.unwrapped, np.random.default_rng(0))
+            td["action"] = torch.from_numpy(self.expert.act())[None]
+            return td
+
+    try:
+        result = evaluate(Expert(), env, episodes=2, seed=0, progress=False)
+        assert result.success_once == [True, True]
+        assert result.success_at_end[-1] == bool(env.unwrapped.evaluate()["success"][0])
+    finally:
+        env.close()
