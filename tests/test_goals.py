@@ -82,3 +82,15 @@ def test_step_relabelling_and_the_goal_conditioned_baselines_view():
     assert torch.equal(reached, (goal == td["next", "observation"][:, :2]).all(-1))
     assert torch.equal(reached, td["next", "done"].squeeze(-1))
     assert 0.4 < reached.float().mean() < 0.65  # P(eta = 1) = 0.5, plus the rows at their episode's end
+
+
+def test_delta_sequences_are_consecutive_windows_of_one_long_enough_episode():
+    """``sequence_buffer(L)`` as ``train_delta`` reads it (flat, reshaped to [-1, L]): each row is L consecutive
+    windows of one episode, and an episode shorter than L windows is never drawn."""
+    data = _data((5, 2, 7))
+    rb = data.sequence_buffer(length=3, batch_size=16)
+    rows = torch.cat([rb.sample().reshape(-1, 3) for _ in range(50)])
+    episode, window = rows["episode"], rows["step_count"] // 10
+    assert (episode == episode[:, :1]).all() and (episode != 1).all()
+    assert torch.equal(window - window[:, :1], torch.arange(3).expand_as(window))
+    assert set(episode[:, 0].tolist()) == {0, 2} and set(window[:, 0].tolist()) == set(range(5))  # every start
