@@ -214,6 +214,17 @@ def test_extend_recipe_smoke_and_resume(tmp_path, capsys):
     import play_assignment
 
     play_assignment.main(play_assignment.AssignmentConfig(run_dir=str(run_dir), step=1, windows=40))
+    # the grown playbook rebuilt from the folder is the one the run went on with (distilled, step 1 isolated)
+    from torchrl_playbook.data import load_demonstrations
+    from torchrl_playbook.pipeline.extend import load_grown_playbook
+
+    demos = [load_demonstrations([ROOT / "datasets" / f"{t}.h5"], obs_pad_to=35, action_dim=7, min_length=5,
+                                 drop_short=True, max_episodes_per_file=5, scratch_dir=tmp_path / t)
+             for t in ("PushCube-v1", "LiftPegUpright-v1")]
+    pb, sizes = load_grown_playbook(run_dir, 1, demos)
+    saved = torch.load(run_dir / "checkpoints" / "step1_distilled.pt", weights_only=True)["model"]
+    assert sizes == [32, 34] and not pb.training and pb.state_dict().keys() == saved.keys()
+    assert all(torch.equal(v, saved[k]) for k, v in pb.state_dict().items())
     rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| PushCube-v1 |")
             or line.startswith("| LiftPegUpright-v1 |")]
     assert len(rows) == 2
