@@ -76,21 +76,30 @@ def test_param_matching(demos):
     target = 200_000
     for method in ("bc", "cql", "iql"):
         b = make_baseline(method, BaselineConfig(), demos, SPEC, match_params=target)
-        assert abs(b.num_params() - target) / target < 0.2
+        assert abs(b.num_params() - target) / target < 0.02  # the width is searched for the nearest count
 
 
 def test_baseline_runs_in_shared_evaluation(demos):
     from torchrl_playbook.envs import ManiSkillEnv
     from torchrl_playbook.evaluation import evaluate
 
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     b = make_baseline("iql", BaselineConfig(hidden=32, depth=2), demos, SPEC)
     env = ManiSkillEnv("PushCube-v1", max_episode_steps=5)
     try:
         result = evaluate(b.actor, env, 2, seed=3, progress=False)
+        again = evaluate(b.actor, env, 2, seed=3, progress=False)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(5, b.actor)
+            acted = b.actor(rollout.select("observation").clone())["action"]
     finally:
         env.close()
     assert result.episodes == 2 and result.episode_seeds == [10**9 + 300_000, 10**9 + 300_001]
-    assert all(isinstance(s, bool) for s in result.success_once)
+    assert again.returns == result.returns  # deterministic actions from the same reset seeds: the same episodes
+    # the env stepped with the actor's actions, inside the spec's bounds
+    torch.testing.assert_close(rollout["action"], acted, rtol=1e-5, atol=1e-6)  # one forward over 5 steps: last bits
+    assert (rollout["action"].abs() <= 1).all()
 
 
 def _csv(path, rows):
