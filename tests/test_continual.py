@@ -435,3 +435,20 @@ def test_the_extension_recipe_refuses_a_task_conditioned_selector():
     spec.loader.exec_module(recipe)
     with pytest.raises(FieldError, match="PlayBCTrainConfig.task_conditioned does not apply"):
         recipe.ExtendConfig(play_bc=PlayBCTrainConfig(task_conditioned=True))
+
+
+def test_a_growth_standardizes_with_the_pooled_statistics_of_its_data(tmp_path, push_demos):
+    """``own_statistics`` (the default): the new networks see (s - mean) / std of the new and kept data pooled
+    (float64, population std), a constant dimension unscaled; the base networks keep the playbook's statistics."""
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    small = load_data(DataConfig(files=(str(push_demos),), max_episodes_per_file=1), run, 4, buffer="small")
+    base = pb.normalizer.loc.clone(), pb.normalizer.scale.clone()
+    train_extension(ExtensionConfig(new_plays=2, new_primitives=1, steps=2, batch_size=16), pb, demos, [small], run,
+                    "step1", PlaybookLossConfig())
+    obs = torch.cat([d.storage[: d.num_steps]["observation"] for d in (demos, small)]).double()
+    mean, std = obs.mean(0), obs.std(0, unbiased=False)
+    std[std < 1e-6] = 1.0
+    s = obs[:50].float()
+    seen = pb.primitives.extra[0].restandardize(pb.normalizer(s))
+    torch.testing.assert_close(seen.double(), (s.double() - mean) / std, rtol=1e-4, atol=1e-4)
+    assert torch.equal(pb.normalizer.loc, base[0]) and torch.equal(pb.normalizer.scale, base[1])
