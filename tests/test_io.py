@@ -24,27 +24,27 @@ for i in range(10**6):
     atomic_save({"w": torch.full((300_000,), float(i))}, f"{out}/ckpt.pt")
     with atomic_path(f"{out}/demos.h5") as tmp, create_file(tmp) as h5:
         h5.create_dataset("x", data=np.full(300_000, i, np.float32))
+    if i == 0:
+        print("wrote", flush=True)
 """
 
 
 @pytest.mark.parametrize("delay", [0.3, 0.7, 1.3])
 def test_a_kill_during_writes_leaves_every_file_whole_or_absent(tmp_path, delay):
-    """SIGKILL a process that keeps rewriting a JSON, a checkpoint and an HDF5 file: each destination is either
-    absent or a complete earlier version (never a torn one); only `name.tmp.ext` files may be left over."""
+    """SIGKILL a process that keeps rewriting a JSON, a checkpoint and an HDF5 file, after its first whole round:
+    each destination is a complete version (never a torn one); only `name.tmp.ext` files may be left over."""
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
-    time.sleep(delay)
+    assert proc.stdout.readline().strip() == "wrote"  # one whole round on disk: every check below has a file
+    time.sleep(delay)  # then killed somewhere inside a later round
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    if (tmp_path / "cell.json").exists():
-        assert len(json.loads((tmp_path / "cell.json").read_text())["rows"]) == 200_000
-    if (tmp_path / "ckpt.pt").exists():
-        w = torch.load(tmp_path / "ckpt.pt", weights_only=True)["w"]
-        assert w.shape == (300_000,) and (w == w[0]).all()
-    if (tmp_path / "demos.h5").exists():
-        with h5py.File(tmp_path / "demos.h5", "r") as h5:
-            x = h5["x"][()]
-        assert x.shape == (300_000,) and np.all(x == x[0])
+    assert len(json.loads((tmp_path / "cell.json").read_text())["rows"]) == 200_000
+    w = torch.load(tmp_path / "ckpt.pt", weights_only=True)["w"]
+    assert w.shape == (300_000,) and (w == w[0]).all()
+    with h5py.File(tmp_path / "demos.h5", "r") as h5:
+        x = h5["x"][()]
+    assert x.shape == (300_000,) and np.all(x == x[0])
     leftovers = {p.name for p in tmp_path.iterdir()} - {"cell.json", "ckpt.pt", "demos.h5"}
     assert leftovers <= {"cell.tmp.json", "ckpt.tmp.pt", "demos.tmp.h5"}
 
