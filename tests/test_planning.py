@@ -272,7 +272,13 @@ def test_beam_search_returns_the_best_enumerable_sequence():
     assert states[-1].item() == end(plays.tolist())
     # with one beam and one play per expansion the search is a single random rollout, not a search
     narrow = BeamSearchPlanner(toy, q, BeamConfig(width=1, expansion=1, horizon=3))
-    assert len(narrow.plan(start, goal)[1]) == 3
+    rollouts = set()
+    for seed in range(8):
+        torch.manual_seed(seed)
+        _, seq, imagined = narrow.plan(start, goal)
+        assert len(seq) == 3 and imagined[-1].item() == min(15.0, max(0.0, end(seq.tolist())))  # the toy's walls
+        rollouts.add(tuple(seq.tolist()))
+    assert len(rollouts) > 1  # sampled, so the seeds give different rollouts
 
 
 class _ToyDeltaNoJump(_ToyDelta):
@@ -698,7 +704,8 @@ def test_delta_over_state_vae_latents_tokenizes_latents_and_plans_in_states():
     planner = BeamSearchPlanner(delta, lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 4),
                                 BeamConfig(width=4, expansion=2, horizon=2, context=0))
     first, plays, imagined = planner.plan(states[0], states[1])
-    assert imagined.shape == (3, 6) and 0 <= first < 4 and len(plays) == 2
+    assert imagined.shape == (3, 6) and len(plays) == 2 and first == int(plays[0])  # it acts on its plan's first
+    assert torch.equal(imagined[0], states[0])  # the imagined trajectory starts at the real current state
     delta.train()
     delta.loss(states[:8].reshape(2, 4, 6), torch.randint(0, 4, (2, 4))).backward()
     assert all(p.grad is None for p in codec.parameters())
