@@ -151,8 +151,7 @@ def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
     if all(cell_path(out, "playbook_bc", t, seed).exists() for t in cfg.tasks):
         return
     cell = PlaybookCellConfig(
-        # resolved, as --ray resolves them for its trials: a cell resumes with or without --ray
-        data=DataConfig(files=tuple(str((Path(cfg.data_dir) / f"{t}.h5").resolve()) for t in cfg.tasks),
+        data=DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
                         max_episodes_per_file=cfg.max_episodes_per_file),
         playbook=cfg.playbook, play_bc=cfg.play_bc, eval=EvalConfig(episodes=cfg.episodes, seed=seed, video=False),
         seed=seed)
