@@ -25,6 +25,7 @@ from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import PlaybookBCConfig, cli, replace
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.io import atomic_save, read_json, write_json
+from torchrl_playbook.training.trainer import load_checkpoint
 from torchrl_playbook.pipeline import (
     Run, build_playbook, convert, load_data, open_run, playbook_bc_policy, train_play_bc, train_playbook,
 )
@@ -68,7 +69,7 @@ def run_seed(cfg: LearningCurveConfig, seed: int) -> None:
             playbook.load_state_dict(torch.load(weights, weights_only=True))
         else:
             trained = run.dir / "checkpoints" / "playbook.pt"
-            reached = torch.load(trained, weights_only=True)["step"] if trained.exists() else 0
+            reached = load_checkpoint(trained)["step"] if trained.exists() else 0
             if reached > steps:  # training only goes on: the weights of this point are gone
                 raise FieldError(cfg, "points", f"{steps} is below the {reached} steps {run.dir}'s playbook has "
                                  "trained, and it has no saved weights there: pick points above it, or another --out")

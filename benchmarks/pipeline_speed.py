@@ -246,7 +246,9 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
     print("| B | forward (ms) | per env step (ms) | share of the single env step | ParallelEnv step (ms) | "
           "policy's share of the rollout's wall time |\n|---|---|---|---|---|---|")
     for b in cfg.acting_parallel:
-        penv = TransformedEnv(ParallelEnv(b, partial(ManiSkillEnv, "PushCube-v1")), policy.make_tensordict_primer())
+        # num_threads: else the ParallelEnv lowers this process's threads below the single-env rows' while it runs
+        penv = TransformedEnv(ParallelEnv(b, partial(ManiSkillEnv, "PushCube-v1"), num_threads=cfg.threads),
+                              policy.make_tensordict_primer())
         policy_s, env_s = _parallel_rollout(penv, policy, n)
         penv.close()
         if cfg.threads:  # closing a ParallelEnv sets this process's thread count back to its initial one

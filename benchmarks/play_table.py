@@ -167,23 +167,29 @@ def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:
     return out
 
 
-def _table_contents(table: str) -> dict[int, tuple[set[str], int]]:
-    """{k: (column labels, training seeds)} of a Table-2 markdown file."""
+def _table_contents(table: str) -> dict[int, dict[str, int]]:
+    """{k: {column label: training seeds}} of a Table-2 markdown file (its footers: "N training seed(s)" for
+    every column, or "training seeds: A 4, B 3")."""
     out, k = {}, None
     for line in table.splitlines():
         if m := re.match(r"\| k = (\d+) \|(.*)\|$", line):
             k = int(m.group(1))
-            out[k] = ({c.strip() for c in m.group(2).split("|")}, 0)
+            out[k] = {c.strip(): 0 for c in m.group(2).split("|")}
         elif k is not None and (m := re.search(r"(\d+) training seed", line)):
-            out[k] = (out[k][0], int(m.group(1)))
+            out[k] = dict.fromkeys(out[k], int(m.group(1)))
+        elif k is not None and "training seeds: " in line:
+            for part in line.split("training seeds: ", 1)[1].split(", "):
+                label, _, n = part.rpartition(" ")
+                if label in out[k] and n.isdigit():
+                    out[k][label] = int(n)
     return out
 
 
 def covers(new: str, old: str) -> bool:
-    """Whether table ``new`` holds every chain length, column and training seed count of table ``old``."""
+    """Whether table ``new`` holds every chain length and column of table ``old``, each on as many seeds."""
     have = _table_contents(new)
-    return all(k in have and labels <= have[k][0] and seeds <= have[k][1]
-               for k, (labels, seeds) in _table_contents(old).items())
+    return all(k in have and all(label in have[k] and n <= have[k][label] for label, n in cols.items())
+               for k, cols in _table_contents(old).items())
 
 
 def report(cfg: Table2Config, scenarios: int | None = None) -> str:

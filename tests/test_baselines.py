@@ -86,7 +86,7 @@ def test_baseline_runs_in_shared_evaluation(demos):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     b = make_baseline("iql", BaselineConfig(hidden=32, depth=2), demos, SPEC)
-    env = ManiSkillEnv("PushCube-v1", max_episode_steps=5)
+    env = ManiSkillEnv("PushCube-v1", max_episode_steps=5, reconfiguration_freq=1)  # fresh scenes: no carry-over
     try:
         result = evaluate(b.actor, env, 2, seed=3, progress=False)
         again = evaluate(b.actor, env, 2, seed=3, progress=False)

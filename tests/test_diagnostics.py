@@ -175,6 +175,10 @@ def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
     (tmp_path / "table2.md").write_text((tmp_path / "table2.partial.md").read_text())
     folder_report(cfg)  # the same columns, one seed fewer: kept too
     assert "2 training seed(s)" in (tmp_path / "table2.md").read_text()
+    from play_table import covers
+    old = "| k = 3 | A | B |\n\n100 scenarios per seed, 3 training seed(s)"
+    assert covers("| k = 3 | A | B |\n\n100 scenarios per seed, training seeds: A 4, B 3", old)  # a seed more
+    assert not covers("| k = 3 | A | B |\n\n100 scenarios per seed, training seeds: A 4, B 2", old)
 
 
 def test_play_table_force_keeps_a_cell_where_only_its_evaluations_or_the_playbook_columns_change(tmp_path):

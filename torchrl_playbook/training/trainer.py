@@ -150,7 +150,7 @@ class OfflineTrainer:
         return self.history
 
     def _loop(self, end: int, params: list, bar) -> None:
-        t0, step0 = time.time(), self.step
+        t0, step0 = time.perf_counter(), self.step
         while self.step < end:
             batch = self.sample()
             loss_td = self.loss_fn(batch)
@@ -167,9 +167,9 @@ class OfflineTrainer:
                 row = {k: float(v.detach()) for k, v in loss_td.items() if v.numel() == 1}
                 row["loss"] = float(loss.detach())
                 # the steps since the last row: fewer than log_every at the end, or after resuming off the grid
-                row["wall_s"] = time.time() - t0
+                row["wall_s"] = time.perf_counter() - t0
                 row["steps_per_s"] = (self.step - step0) / max(row["wall_s"], 1e-9)
-                t0, step0 = time.time(), self.step
+                t0, step0 = time.perf_counter(), self.step
                 self.history.append(dict(step=self.step, **row))
                 self._unlogged.append(self.history[-1])
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
