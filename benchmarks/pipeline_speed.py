@@ -114,8 +114,10 @@ def data_part(cfg: PipelineSpeedConfig) -> None:
           f"than training consumes (its share of an update: {sample_ms / step_ms:.1%})")
 
 
-def _rollout(env, act, steps: int) -> tuple[float, float]:
-    """Seconds spent in ``act`` and in ``env.step`` over ``steps`` env steps (after 3 untimed ones)."""
+def _rollout(env, act, steps: int, partial_resets: bool = False) -> tuple[float, float]:
+    """Seconds spent in ``act`` and in ``env.step`` over ``steps`` env steps (after 3 untimed ones). With
+    ``partial_resets`` (a batched env), each env resets on its own inside the timed ``step_and_maybe_reset``;
+    otherwise the env resets, untimed, when it is done."""
     from torchrl.envs.utils import step_mdp
 
     td = env.reset()
@@ -125,11 +127,15 @@ def _rollout(env, act, steps: int) -> tuple[float, float]:
             t0 = time.perf_counter()
             td = act(td)
             t1 = time.perf_counter()
-            td = env.step(td)
-            t2 = time.perf_counter()
-            td = step_mdp(td)
-            if bool(td.get("done", torch.zeros(1, dtype=torch.bool)).any()):
-                td = env.reset()
+            if partial_resets:
+                _, td = env.step_and_maybe_reset(td)
+                t2 = time.perf_counter()
+            else:
+                td = env.step(td)
+                t2 = time.perf_counter()
+                td = step_mdp(td)
+                if bool(td.get("done", torch.zeros(1, dtype=torch.bool)).any()):
+                    td = env.reset()
             if t >= 3:
                 policy_s, env_s = policy_s + t1 - t0, env_s + t2 - t1
     return policy_s, env_s
@@ -157,22 +163,6 @@ def _batched_forward_s(env, policy, batch: int, steps: int) -> float:
             for key in ("play_index", "play_steps_left"):
                 td.set(key, out.get(("next", key)))
     return elapsed / steps
-
-
-def _parallel_rollout(env, policy, steps: int) -> tuple[float, float]:
-    """``_rollout`` for a batched env: each env resets on its own (``step_and_maybe_reset``, counted as env time)."""
-    td = env.reset()
-    policy_s = env_s = 0.0
-    with torch.no_grad():
-        for t in range(steps + 3):
-            t0 = time.perf_counter()
-            td = policy(td)
-            t1 = time.perf_counter()
-            _, td = env.step_and_maybe_reset(td)
-            t2 = time.perf_counter()
-            if t >= 3:
-                policy_s, env_s = policy_s + t1 - t0, env_s + t2 - t1
-    return policy_s, env_s
 
 
 def acting_part(cfg: PipelineSpeedConfig) -> None:
@@ -249,7 +239,7 @@ def acting_part(cfg: PipelineSpeedConfig) -> None:
         # num_threads: else the ParallelEnv lowers this process's threads below the single-env rows' while it runs
         penv = TransformedEnv(ParallelEnv(b, partial(ManiSkillEnv, "PushCube-v1"), num_threads=cfg.threads),
                               policy.make_tensordict_primer())
-        policy_s, env_s = _parallel_rollout(penv, policy, n)
+        policy_s, env_s = _rollout(penv, policy, n, partial_resets=True)
         penv.close()
         if cfg.threads:  # closing a ParallelEnv sets this process's thread count back to its initial one
             torch.set_num_threads(cfg.threads)
