@@ -40,7 +40,8 @@ from torchrl_playbook.data.experts import EXPERTS
 from torchrl_playbook.envs.maniskill import CONTROL_MODE, max_episode_steps
 from torchrl_playbook.evaluation import EPISODE_SEED_BASE
 from torchrl_playbook.data.trajectories import create_file, json_path, write_episode
-from torchrl_playbook.io import ConfigMismatchError, atomic_path, check_config, read_json, write_json
+from torchrl_playbook.io import (ConfigMismatchError, atomic_path, check_config, config_differences, read_json,
+                                 write_json)
 from torchrl_playbook.progress import Progress
 
 logger = logging.getLogger(__name__)
@@ -197,10 +198,11 @@ def collect(
     if out.exists() and json_path(out).exists() and not parts.exists():  # a finished collection: not redone
         done = read_json(json_path(out), "delete it and the .h5 to collect again").get("generator", {})
         asked = dict(config, keep_failed=keep_failed, episodes=episodes)
-        if {k: done.get(k, False if k == "exact" else None) for k in asked} == asked:
+        changed = config_differences({k: done[k] for k in asked if k in done}, asked, defaults=dict(exact=False))
+        if not changed:
             logger.info("%s already holds this collection (%d episodes); nothing to do", out, episodes)
             return {k: v for k, v in done.items() if k not in config}
-        differ = ", ".join(f"{k}={done.get(k)!r}" for k in asked if done.get(k) != asked[k])
+        differ = ", ".join(f"{k}={done.get(k)!r}" for k in changed)
         raise FileExistsError(f"{out} already holds another collection ({differ}); delete it (and "
                               f"{json_path(out).name}) or pick another --out")
     parts.mkdir(exist_ok=True)
