@@ -217,6 +217,31 @@ def test_run_folder_refuses_another_config(tmp_path):
     assert not (run_dir / "checkpoints" / "playbook.pt").exists()
 
 
+def test_run_folder_compares_data_files_as_the_files_they_name(tmp_path, monkeypatch):
+    """A folder recorded with relative data paths resumes under the same files given absolute (as Ray Tune's
+    trials get them), and the reverse; other files are refused, naming the flag."""
+    from torchrl_playbook.config import ROOT, DataConfig, PlaybookBCConfig, RunConfig
+    from torchrl_playbook.pipeline import open_run
+
+    monkeypatch.chdir(tmp_path)  # relative paths not found here are taken from the repository root
+    run_dir = tmp_path / "run"
+
+    def run(files):
+        cfg = PlaybookBCConfig(data=DataConfig(files=files), run=RunConfig(run_dir=str(run_dir)))
+        open_run(cfg, "playbook_bc", 0, cfg.run).record_config()
+
+    relative = ("datasets/PushCube-v1.h5",)
+    run(relative)
+    run((str(ROOT / relative[0]),))
+    run(relative)
+    with pytest.raises(ConfigMismatchError, match=r"--data.files: \['datasets/PushCube-v1.h5'\] -> "):
+        run(("datasets/LiftPegUpright-v1.h5",))
+    absolute_dir = tmp_path / "run_abs"
+    run_dir = absolute_dir
+    run((str(ROOT / relative[0]),))
+    run(relative)
+
+
 def test_table18_refuses_cells_under_another_config(tmp_path, caplog):
     """A folder's cells share one config: a later run with other playbook sizes or another matched width is
     refused naming the field; cells older than the record are let through with a warning."""

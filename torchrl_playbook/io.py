@@ -5,7 +5,7 @@ import json
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional
 
 import torch
 
@@ -72,27 +72,31 @@ def flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = (), defaults: Optional[dict] = None
-                       ) -> list[str]:
+def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = (), defaults: Optional[dict] = None,
+                       canonical: Optional[Callable[[str, Any], Any]] = None) -> list[str]:
     """Dotted names of the fields where two (nested) configs differ, e.g. ``["playbook.steps"]``;
     fields under a name in ``ignore`` are left out, at any depth (``"run"`` ignores ``run.*`` and ``plan.run.*``,
     ``"run.force"`` both ``run.force`` and ``plan.run.force``). With ``defaults`` (a config of every field's
     default), a field the old config lacks counts as changed only where the new value is not its default: a
-    field added to the code later does not make earlier run folders stale."""
+    field added to the code later does not make earlier run folders stale. With ``canonical`` (dotted field,
+    value) -> value, values are compared in that form (e.g. file paths resolved)."""
     old, new = flatten(json.loads(json.dumps(old))), flatten(json.loads(json.dumps(new)))
     default = flatten(json.loads(json.dumps(defaults))) if defaults is not None else {}
     skip = lambda k: any(f".{i}." in f".{k}." for i in ignore)  # noqa: E731
     added = lambda k: k not in old and k in default and new.get(k) == default[k]  # noqa: E731
+    form = (lambda k, v: v) if canonical is None else canonical  # noqa: E731
+    absent = "<absent>"
+    same = lambda k: k in old and k in new and form(k, old[k]) == form(k, new[k])  # noqa: E731
     return sorted(k for k in set(old) | set(new)
-                  if not skip(k) and not added(k) and old.get(k, "<absent>") != new.get(k, "<absent>"))
+                  if not skip(k) and not added(k) and old.get(k, absent) != new.get(k, absent) and not same(k))
 
 
 def compare_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ...] = (), force: bool = False,
                    hint: str = "start a new folder, or pass --force to resume under the new config",
-                   name_of: Callable[[str], str] = str, defaults: Optional[dict] = None
-                   ) -> Optional[tuple[list[str], dict]]:
+                   name_of: Callable[[str], str] = str, defaults: Optional[dict] = None,
+                   canonical: Optional[Callable[[str, Any], Any]] = None) -> Optional[tuple[list[str], dict]]:
     """Compare ``config`` with the one recorded at ``path`` (a ``config.json``): None when nothing is recorded,
-    else ``(changed fields, recorded config)``.
+    else ``(changed fields, recorded config)``; ``canonical`` as in :func:`config_differences`.
 
     Raises:
         ConfigMismatchError: naming the fields that differ (outside ``ignore``; ``name_of`` turns a dotted field
@@ -102,7 +106,7 @@ def compare_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, 
     if not path.exists():
         return None
     recorded = read_json(path, "delete it (or pass --force) to record this run's config again")
-    changed = config_differences(recorded, config, ignore, defaults)
+    changed = config_differences(recorded, config, ignore, defaults, canonical)
     if changed and not force:
         old, new = flatten(recorded), flatten(json.loads(json.dumps(config)))
         detail = ", ".join(f"{name_of(k)}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in changed)

@@ -147,11 +147,11 @@ def check_defaults_unchanged(done: Sequence[dict], cfg: SweepConfig, out: Path) 
         return
     trial, path = max(recorded, key=lambda tp: tp[1].stat().st_mtime)
     now = resolved_config(trial, cfg, out)
-    from torchrl_playbook.pipeline.run import NOT_RESULTS
+    from torchrl_playbook.pipeline.run import NOT_RESULTS, same_files
 
     try:
         flags = now.get("flags", {})
-        compare_config(path, now["config"], ignore=NOT_RESULTS, defaults=now["defaults"],
+        compare_config(path, now["config"], ignore=NOT_RESULTS, defaults=now["defaults"], canonical=same_files,
                        name_of=lambda field: flags.get(field, field),
                        hint=f"the same flags now give another config than when {out}'s trials ran; pick another "
                             "--out, with the changed flags' old values in --fixed (e.g. --fixed preset=wide, or "

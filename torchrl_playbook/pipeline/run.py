@@ -20,7 +20,7 @@ import torch
 from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_playbook.checks import flag_name
-from torchrl_playbook.config import LoggerConfig, RunConfig, to_dict
+from torchrl_playbook.config import LoggerConfig, RunConfig, resolve_files, to_dict
 from torchrl_playbook.io import compare_config, flatten, write_json
 from torchrl_playbook.training import seed_everything
 
@@ -138,7 +138,8 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     run_dir = Path(run.run_dir or f"runs/{name}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     record = config if isinstance(config, dict) else to_dict(config)
     compared = compare_config(run_dir / "config.json", record, ignore=NOT_RESULTS, force=run.force, hint=hint,
-                              name_of=lambda field: flag_name(config, field), defaults=_defaults(config))
+                              name_of=lambda field: flag_name(config, field), defaults=_defaults(config),
+                              canonical=same_files)
     pending = record
     if compared is not None:
         changed, recorded = compared
@@ -152,6 +153,18 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     seed_everything(seed)
     log = make_logger(logger_cfg, run_dir, name) if logger_cfg is not None else None
     return Run(dir=run_dir, logger=log, progress=run.progress, compile=run.compile, config_record=pending)
+
+
+FILE_FIELDS = ("files", "extra_files")
+"""Config fields (last dotted part) that list data files: compared as the files they name, so a folder recorded with
+relative paths resumes under the same files given absolute (how Ray Tune's trials get them), and the reverse."""
+
+
+def same_files(field: str, value):
+    """``value`` in the form run folders compare it: a :data:`FILE_FIELDS` list as its resolved paths."""
+    if field.rsplit(".", 1)[-1] in FILE_FIELDS and isinstance(value, (list, tuple)):
+        return [str(p.resolve()) for p in resolve_files(value)]
+    return value
 
 
 PRINT_CONFIG_PREFIX = "config: "
