@@ -177,12 +177,29 @@ def test_distillation_folds_the_branches_into_one_projection(tmp_path, push_demo
     batch = rb.sample()
     teacher = summed_logits(pb, batch["observation"], batch["action"]).detach()
     plays_before = {n: p.clone() for n, p in pb.named_parameters() if n.startswith(("plays", "primitives"))}
+    projection_before = [p.clone() for p in pb.embedding.projection.parameters()]
     fit = distill_embedding(pb, rb.sample, steps=200, lr=3e-3)
     assert len(pb.embedding.branches) == 0 and pb.embedding.num_outputs == 5
+    # the whole projection is fitted, not only its last layer (extend froze the original one)
+    hidden_after = list(pb.embedding.projection.parameters())[:-2]
+    assert hidden_after and all(not torch.equal(a, b) for a, b in zip(hidden_after, projection_before))
     student = summed_logits(pb, batch["observation"], batch["action"]).detach()
     assert torch.nn.functional.mse_loss(student, teacher) < 0.5 * teacher.var()
     assert 0 <= fit["same_play"] <= 1
     assert all(torch.equal(p, plays_before[n]) for n, p in pb.named_parameters() if n in plays_before)
+
+
+def test_finetuning_after_a_distillation_trains_every_parameter(tmp_path, push_demos):
+    """The fine-tuning reference trains every parameter at every step, the projection a distillation left frozen
+    included (a resumed step, whose projection is loaded trainable, then trains the same parameter list)."""
+    run, cfg, demos, pb = _setup(tmp_path, push_demos)
+    ext = ExtensionConfig(new_plays=2, new_primitives=1, steps=3, batch_size=16)
+    train_extension(ext, pb, demos, [], run, "step1", PlaybookLossConfig(), finetune=True)
+    distill_embedding(pb, demos.window_buffer(4, 16).sample, steps=2)
+    before = [p.clone() for p in pb.embedding.projection.parameters()]
+    train_extension(ext, pb, demos, [], run, "step2", PlaybookLossConfig(), finetune=True)
+    assert all(p.requires_grad for p in pb.parameters())
+    assert all(not torch.equal(a, b) for a, b in zip(pb.embedding.projection.parameters(), before))
 
 
 @pytest.mark.slow

@@ -359,13 +359,15 @@ class TTTrainConfig(DeltaTrainConfig):
 
 ANCHORED_EXTENSION = dict(anchor_old=1.0, mean_distance=True, kept_on_old_plays=True)
 """The three :class:`ExtensionConfig` options that keep old tasks' windows on their own plays through every step
-(docs/continual.md), the extension recipes' ``--preset anchored``. The default stays the paper's extension, which
-every measured table ran."""
+(docs/continual.md), the extension recipes' ``--preset anchored``. The default stays the paper's extension (its
+distillation phase optional, :class:`ExtensionConfig`), which every measured table ran."""
 
 
 @dataclass
 class ExtensionConfig:
-    """One continual play learning step (sec. 4, Table 13 of the paper: 4 plays and 2 primitives per step)."""
+    """One continual play learning step (sec. 4.1). Table 13 of the paper adds 4 plays and 2 primitives per step to a
+    playbook of N 64, M 32, trains 2e5 steps per step and distills 1e5; here the base playbook is N 32, M 16, a step
+    adds 8 plays and 4 primitives, trains 5,000 steps and distills only with ``distill_steps`` (CPU budget)."""
 
     new_plays: int = 8
     """plays added per step"""

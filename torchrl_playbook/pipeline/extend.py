@@ -235,8 +235,8 @@ def train_extension(cfg: ExtensionConfig, playbook: Playbook, new: Demonstration
                              base_input_clip=cfg.base_input_clip, isolate=cfg.isolate)
     if cfg.mean_distance:
         playbook.plays.mean_distance.fill_(True)
-    if finetune:
-        params = [p for p in playbook.parameters() if p.requires_grad]
+    if finetune:  # every parameter, also one an earlier step's distillation left frozen
+        params = list(playbook.requires_grad_(True).parameters())
     sampler = MixedSampler([new, *kept], playbook.horizon, cfg.batch_size, explained)
     rows = None  # a batch's "kept" rows: the kept old windows (and the explained ones)
     if kept and (before is not None or cfg.kept_on_old_plays):
@@ -316,7 +316,8 @@ def distill_embedding(playbook: Playbook, sample, steps: int, lr: float = 1e-3) 
     teacher = copy.deepcopy(playbook).eval()
     M = emb.num_outputs
     old = emb.projection
-    student = nn.Sequential(*[copy.deepcopy(m) for m in old])
+    # every layer trains: extend() froze the original projection, and a copy keeps requires_grad
+    student = copy.deepcopy(old).requires_grad_(True)
     last_old = old[-1]
     last = nn.Linear(last_old.in_features, M)
     with torch.no_grad():  # start from the original projection on its dimensions, zero on the new ones
