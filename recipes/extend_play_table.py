@@ -89,6 +89,9 @@ class ExtendPlanConfig:
         run_checks(self)
 
     def check(self) -> None:
+        if self.extension.distill_steps:
+            raise FieldError(self, "extension.distill_steps", "is not run here (a planning set reads the summed "
+                             "embedding's conversion): recipes/extend_playbook.py only")
         if self.delta.extra_files:
             raise FieldError(self, "delta.extra_files", "each step's Delta trains on that step's data: "
                              "recipes/maniskill_plan.py only")

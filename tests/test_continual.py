@@ -452,6 +452,13 @@ def test_the_extension_recipe_refuses_a_task_conditioned_selector():
     spec.loader.exec_module(recipe)
     with pytest.raises(FieldError, match="PlayBCTrainConfig.task_conditioned does not apply"):
         recipe.ExtendConfig(play_bc=PlayBCTrainConfig(task_conditioned=True))
+    # the play-table extension has no distillation stage: the flag is refused, not ignored
+    spec = importlib.util.spec_from_file_location("extend_play_table", ROOT / "recipes" / "extend_play_table.py")
+    table = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = table
+    spec.loader.exec_module(table)
+    with pytest.raises(FieldError, match="distill_steps is not run here"):
+        table.ExtendPlanConfig(extension=ExtensionConfig(distill_steps=10))
 
 
 def test_a_growth_standardizes_with_the_pooled_statistics_of_its_data(tmp_path, push_demos):
