@@ -336,6 +336,30 @@ def test_beam_search_scored_by_first_is_q_greedy_over_the_roots_sampled_plays():
     assert firsts == {1}
 
 
+class _ToyDeltaOnePlay(_ToyDelta):
+    """The toy whose play probabilities put everything on play 1."""
+
+    def _play_logits(self, n):
+        return torch.tensor([-float("inf"), 0.0, -float("inf")]).expand(n, 3)
+
+
+def test_beam_search_never_expands_a_play_of_probability_zero():
+    """Expanding more plays than have nonzero probability: ``torch.multinomial`` without replacement then returns
+    zero-probability plays; the search expands the likeliest one again instead, so every plan is Delta's."""
+    toy = _ToyDeltaOnePlay()
+    q = lambda s, g: -(s + toy.MOVES.float()[None] - g).abs()  # noqa: E731  prefers play 2 (+3) toward 9
+    for seed in range(5):
+        planner = BeamSearchPlanner(toy, q, BeamConfig(width=8, expansion=3, horizon=3),
+                                    generator=torch.Generator().manual_seed(seed))
+        first, plays, _ = planner.plan(torch.tensor([2.0]), torch.tensor([9.0]))
+        assert first == 1 and plays.tolist() == [1, 1, 1]
+    from torchrl_playbook.planning.trajectory import TTPlanConfig
+
+    for config in (BeamConfig, TTPlanConfig):  # a typo is refused with the config, not met after training
+        with pytest.raises(FieldError, match="score"):
+            config(score="best")
+
+
 def test_planners_score_states_by_psis_v_with_value_v():
     """With ``value="v"`` beam search and MCTS rank imagined states by the given V(s, g), not by max over plays of
     Q: here Q points at one cell and V at another, and each planner's plan ends where its value says."""

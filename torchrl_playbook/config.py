@@ -310,7 +310,7 @@ class ScenarioConfig:
 
 @dataclass
 class DeltaTrainConfig:
-    """Delta, the trajectory transformer over state-play sequences (sec. 5.2, App. D)."""
+    """Delta, the trajectory transformer over state-play sequences (sec. 5.1, App. D)."""
 
     model: Annotated[DeltaConfig, _Flat] = field(default_factory=DeltaConfig)
     steps: int = 3000
@@ -482,7 +482,7 @@ class PlanConfig:
 
 PLAN_PRESETS = {
     "default": dict(),
-    # the paper's Delta (Table 12) and beam search (App. D.1: 64 beams, 8 plays ahead)
+    # the paper's Delta (Tables 7 and 10) and beam search (App. D.1: 64 beams, 8 plays ahead)
     "paper": dict(delta=dict(model=dict(layers=4, heads=4, embed=128, transitions=11)), beam=dict(width=64, horizon=8)),
     "smoke": dict(playbook=dict(steps=60, batch_size=32, reseed_every=20), psi=dict(steps=50, batch_size=32),
                   gcbc=dict(steps=50, batch_size=32), delta=dict(steps=20, batch_size=4),

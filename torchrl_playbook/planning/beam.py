@@ -1,4 +1,4 @@
-"""Beam search over plays (sec. 5.2, App. D.1): imagine state-play futures with Delta, score them with Psi,
+"""Beam search over plays (sec. 5.1, App. D.1): imagine state-play futures with Delta, score them with Psi,
 execute the first play of the best one.
 
 The search starts from ``roots`` copies of the current state (``width`` by default, as the trajectory
@@ -25,7 +25,7 @@ Proposals (``proposal``): the plays each beam expands are sampled from Delta's p
 from a goal-conditioned play policy's at the beam's newest state (``"policy"``: Playbook+GCBC, passed as
 ``policy(states, goals) -> logits``), so the search refines what that policy would do.
 
-Context (App. D.1: the last 2 transitions): the earlier (state, play) choices of the episode, which the play
+Context (the official code's: the last 2 transitions; the paper does not say): the earlier (state, play) choices of the episode, which the play
 scheduler keeps in the tensordict (``PlayScheduler(context=...)``; :func:`~torchrl_playbook.pipeline.selector_policy`
 sets it), go before the current state, as many as Delta's block leaves room for beside the horizon.
 """
@@ -78,6 +78,8 @@ class BeamConfig:
             raise FieldError(self, "proposal", f"must be 'delta' or 'policy', got {self.proposal!r}")
         if self.value not in ("max_q", "v"):
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
+        if self.score not in ("last", "max", "first"):
+            raise FieldError(self, "score", f"must be 'last', 'max' or 'first', got {self.score!r}")
 
 
 class BeamSearchPlanner(nn.Module):
@@ -135,6 +137,9 @@ class BeamSearchPlanner(nn.Module):
                 probs = torch.softmax(logits, -1)[:, :delta.num_plays]
             k = min(cfg.expansion, delta.num_plays)
             chosen = torch.multinomial(probs, k, replacement=False, generator=self.generator)  # [beams, k]
+            # a row with fewer than k plays of nonzero probability gets zero-probability picks from multinomial
+            # (a sharp softmax underflows): those beams expand the row's likeliest play again instead
+            chosen = torch.where(probs.gather(1, chosen) > 0, chosen, probs.argmax(-1, keepdim=True))
             parent = torch.arange(beams).repeat_interleave(k)
             play = chosen.reshape(-1)
             cache = expand_cache(cache, k)

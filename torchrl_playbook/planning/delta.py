@@ -1,4 +1,4 @@
-"""Delta (sec. 5.2, App. D): a trajectory transformer over state-play sequences, for planning with plays.
+"""Delta (sec. 5.1, App. D): a trajectory transformer over state-play sequences, for planning with plays.
 
 A state-play sequence (s_0, play_0, s_1, play_1, ...) is taken every H steps from the converted buffer. Each
 state dimension is discretized into equal-count bins (:class:`QuantileDiscretizer`, the trajectory
@@ -23,8 +23,8 @@ from torchrl_playbook.checks import FieldError, positive, run_checks
 
 @dataclass
 class DeltaConfig:
-    """Delta's size and discretization. The defaults are sized for a CPU: the paper's model (Table 12: 4 layers,
-    4 heads, 128 embedding; ``--preset paper`` of ``recipes/maniskill_plan.py``) costs about 5x more per training
+    """Delta's size and discretization. The defaults are sized for a CPU: the paper's model (Tables 7 and 10: 4 layers,
+    4 heads; TT's default 128 embedding; ``--preset paper`` of ``recipes/maniskill_plan.py``) costs about 5x more per training
     step and per planning call (``benchmarks/planning_speed.py``)."""
 
     layers: int = 2

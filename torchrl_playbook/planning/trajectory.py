@@ -52,6 +52,8 @@ class TTPlanConfig:
             positive(self, "roots")
         if self.replan_every > self.horizon:
             raise FieldError(self, "replan_every", f"must be <= horizon ({self.horizon}), got {self.replan_every}")
+        if self.score not in ("last", "max"):
+            raise FieldError(self, "score", f"must be 'last' or 'max', got {self.score!r}")
 
 
 class TrajectoryModel(Delta):
