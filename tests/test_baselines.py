@@ -9,6 +9,7 @@ import torch
 from torchrl.data import Bounded
 
 from torchrl_playbook.baselines import BaselineConfig, make_baseline
+from torchrl_playbook.checks import FieldError
 from torchrl_playbook.data import load_demonstrations
 from torchrl_playbook.training import OfflineTrainer, seed_everything
 
@@ -43,6 +44,59 @@ def test_baseline_loss_decreases(method, demos):
         assert set(keys) == {"loss_bc"}
     if method == "cql":
         assert "loss_actor_bc" not in keys and "loss_alpha_prime" in keys  # one actor loss; the Lagrange weight
+
+
+def test_a_success_step_ends_the_td_targets_with_the_sparse_reward_only(demos):
+    """The files' terminated is ManiSkill's success. With the dense reward (positive at every step) the TD targets
+    bootstrap past it: a terminal success would be worth less than not finishing. With the sparse reward, or
+    ``success_ends=True``, success ends them; a goal-relabelled batch keeps the goal's termination."""
+    from torchrl_playbook.pipeline.plan import check_goal_reward
+
+    batch = demos.step_buffer(demos.num_steps).sample()
+    terminated = batch.get(("next", "terminated"))
+    assert terminated.any() and torch.equal(terminated, batch.get(("next", "success")))
+
+    def prepared(task_reward=True, **kw):
+        b = make_baseline("iql", BaselineConfig(hidden=32, depth=2, **kw), demos, SPEC)
+        return b, b.prepare(batch.clone(), task_reward)
+
+    assert not prepared()[1].get(("next", "terminated")).any()
+    for kw in (dict(success_ends=True), dict(reward="sparse")):
+        assert torch.equal(prepared(**kw)[1].get(("next", "terminated")), terminated)
+    assert torch.equal(prepared(task_reward=False)[1].get(("next", "terminated")), terminated)
+    assert prepared(reward="sparse", success_ends=False)[1].get(("next", "terminated")).sum() == 0
+    # the loss reads it: the same networks give another Q loss once success bootstraps
+    seed_everything(0)
+    b, _ = prepared()
+    losses = []
+    for ends in (None, True):
+        b.cfg = BaselineConfig(hidden=32, depth=2, success_ends=ends)
+        losses.append(float(b.loss_fn()(batch.clone())["loss_qvalue"]))
+    assert losses[0] != losses[1]
+    with pytest.raises(FieldError, match="success_ends does not apply"):
+        check_goal_reward(BaselineConfig(success_ends=False))
+
+
+@pytest.mark.parametrize("method", ["cql", "iql"])
+def test_goal_conditioned_baselines_learn_the_goals_termination(tmp_path, demos, monkeypatch, method):
+    """A goal-conditioned baseline's batches reach its loss with the relabelling's termination (the goal reached at
+    the next state), not the task's success nor the dense reward's none."""
+    from torchrl_playbook.baselines.common import Baseline
+    from torchrl_playbook.pipeline import Run
+    from torchrl_playbook.pipeline.plan import train_gc_baseline
+
+    seen, prepare = [], Baseline.prepare
+
+    def spy(self, batch, task_reward=True):
+        out = prepare(self, batch, task_reward)
+        seen.append((out.get(("next", "terminated")).reshape(-1), out.get("goal_steps").reshape(-1)))
+        return out
+
+    monkeypatch.setattr(Baseline, "prepare", spy)
+    train_gc_baseline(method, BaselineConfig(hidden=16, depth=1, steps=3, batch_size=256), demos,
+                      Run(tmp_path, progress=False), goal_p=0.5)
+    terminated, eta = (torch.cat(x) for x in zip(*seen))
+    assert terminated.any() and torch.equal(terminated, eta == 1)
 
 
 def test_cql_actor_clones_behaviour_first_then_follows_q(demos):

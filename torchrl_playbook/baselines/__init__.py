@@ -5,7 +5,9 @@
 * CQL and IQL: ``TanhNormal`` actors as in TorchRL's offline recipes; dataset actions are pulled inside
   (-1, 1) by 1e-3 so their tanh log-likelihood is finite (scripted experts saturate at the bounds).
   Rewards: ManiSkill's normalized dense reward, ``("next", "reward")`` of the demonstration files
-  (``reward="sparse"`` uses ``("next", "success")``), episodes end at ``("next", "terminated")``.
+  (``reward="sparse"`` uses ``("next", "success")``). The files' ``("next", "terminated")`` is ManiSkill's success;
+  it ends the TD targets with the sparse reward only (``success_ends``: with the dense reward, positive at every
+  step, a terminal success would be worth less than not finishing).
 
 Hyperparameters follow TorchRL's offline CQL / IQL recipes (``sota-implementations/{cql,iql}/offline_config.yaml``:
 lr 3e-4, gamma 0.99, tau 0.005; CQL: min_q_weight 1, 10 random actions, temperature 1, Lagrange with threshold 5,

@@ -46,6 +46,12 @@ class BaselineConfig:
     """target-network soft update"""
     reward: Literal["dense", "sparse"] = "dense"
     """ManiSkill's normalized dense reward, or success as a sparse reward"""
+    success_ends: Optional[bool] = None
+    """whether a success step is terminal in the TD targets (no bootstrapping past it); None: with the sparse reward
+    only. ManiSkill's episodes terminate at success, but its dense reward is positive at every step, so with a
+    terminal success the return falls at every step toward success: finishing is worth less than not finishing.
+    The evaluation runs on past success (``ignore_terminations``), and ManiSkill's own RL baselines bootstrap at
+    done with the dense reward. Table 18's CQL and IQL cells measured before this field existed ran with True"""
     iql_expectile: float = 0.7
     """IQL expectile"""
     iql_temperature: float = 0.5
@@ -73,6 +79,11 @@ class BaselineConfig:
         check_range(self, "cql_bc_fraction", 0, 1)
         if self.reward not in ("dense", "sparse"):
             raise FieldError(self, "reward", f"must be 'dense' or 'sparse', got {self.reward!r}")
+
+    @property
+    def success_terminal(self) -> bool:
+        """:attr:`success_ends`, its default resolved."""
+        return self.reward == "sparse" if self.success_ends is None else self.success_ends
 
 
 class _Obs(nn.Module):
@@ -130,15 +141,22 @@ class Baseline:
         """Trainable parameters (targets are buffers in TorchRL, so not counted)."""
         return sum(p.numel() for p in self.loss.parameters() if p.requires_grad and p.dim() > 0)
 
-    def prepare(self, batch: TensorDictBase) -> TensorDictBase:
+    def prepare(self, batch: TensorDictBase, task_reward: bool = True) -> TensorDictBase:
+        """A sampled batch as the loss reads it. ``task_reward``: the batch's reward and termination are the task's
+        (ManiSkill's, from the files), set by ``cfg.reward`` and ``cfg.success_ends``; False for goal-relabelled
+        batches, whose reward and termination are the goal's."""
         if self.tanh:
             batch.set("action", batch.get("action").clamp(-1 + ACTION_EPS, 1 - ACTION_EPS))
-        if self.cfg.reward == "sparse":
-            batch.set(("next", "reward"), batch.get(("next", "success")).float())
+        if task_reward:
+            if self.cfg.reward == "sparse":
+                batch.set(("next", "reward"), batch.get(("next", "success")).float())
+            if not self.cfg.success_terminal:  # the files' terminated is ManiSkill's success
+                batch.set(("next", "terminated"), torch.zeros_like(batch.get(("next", "terminated"))))
         return batch
 
-    def loss_fn(self) -> Callable[[TensorDictBase], TensorDictBase]:
-        return lambda batch: self.loss(self.prepare(batch))
+    def loss_fn(self, task_reward: bool = True) -> Callable[[TensorDictBase], TensorDictBase]:
+        """The training loss of a sampled batch (:meth:`prepare`'s ``task_reward``)."""
+        return lambda batch: self.loss(self.prepare(batch, task_reward))
 
     def after_step(self) -> None:
         if self.updater is not None:

@@ -23,9 +23,9 @@ class CQL(Baseline):
         self.bc_steps = round(cfg.cql_bc_fraction * cfg.steps)
         return loss
 
-    def loss_fn(self):
+    def loss_fn(self, task_reward: bool = True):
         def fn(batch):
-            out = self.loss(self.prepare(batch))
+            out = self.loss(self.prepare(batch, task_reward))
             # CQLLoss reports both actor losses; one is optimized: behaviour cloning first, then CQL's
             if int(self.loss.steps_done) < self.bc_steps:
                 out.set("loss_actor", out.get("loss_actor_bc"))

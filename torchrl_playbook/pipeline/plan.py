@@ -154,6 +154,9 @@ def check_goal_reward(cfg: BaselineConfig) -> None:
     if cfg.reward != "dense":
         raise FieldError(cfg, "reward", f"is {cfg.reward!r}: a goal-conditioned baseline's reward is the goal "
                          "relabelling's (1 at the goal), not the task's; leave it at its default")
+    if cfg.success_ends is not None:
+        raise FieldError(cfg, "success_ends", "does not apply: a goal-conditioned baseline's episodes end at its "
+                         "goal (the relabelling's); leave it at its default")
 
 
 def train_gc_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run: Run, goal_p: float = 0.01,
@@ -166,7 +169,8 @@ def train_gc_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, r
     relabel = _GoalConcat(GoalRelabel.over_steps(demos.storage, demos.num_steps, goal_p, other_episode))
     rb = GoalReplayBuffer(storage=demos.storage, sampler=RandomSampler(), batch_size=cfg.batch_size, relabel=relabel)
     optimizer = torch.optim.Adam(baseline.loss.parameters(), cfg.lr)
-    trainer = OfflineTrainer(f"gc_{method}", baseline.loss, baseline.loss_fn(), optimizer, rb.sample, cfg.steps,
+    trainer = OfflineTrainer(f"gc_{method}", baseline.loss, baseline.loss_fn(task_reward=False), optimizer, rb.sample,
+                             cfg.steps,
                              checkpoint=run.dir / "checkpoints" / f"gc_{method}.pt", hooks=(baseline.hook(),),
                              logger=run.logger, progress=run.progress, checkpoint_every=max(1, cfg.steps // 10))
     trainer.run()
