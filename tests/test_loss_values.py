@@ -73,6 +73,24 @@ def test_ib_estimate_equals_pair_by_pair_float64():
     assert (got <= torch.where(own, math.log(4), math.log(5)) + 1e-5).all()
 
 
+def test_ib_negatives_of_the_batch_size_average_every_row_over_all_b_latents():
+    """``ib_negatives >= B``: the paper's estimate, log p(z^s_i | s_i, z_i) - log mean over all B windows' z_j."""
+    pb = _playbook()
+    B = 6
+    loss = PlaybookLoss(pb, ib_negatives=B)
+    others = loss.ib_others(B)
+    assert sorted(others.tolist()) == list(range(B))
+    torch.manual_seed(2)
+    z_s, obs, z = torch.randn(B, 5), torch.randn(B, D), torch.randn(B, 4)
+    got = loss.ib_mutual_information(z_s, obs, z, others)
+    lm = copy.deepcopy(pb.latent_mapping).double()
+    for i in range(B):
+        terms = torch.stack([_normal_log_prob64(z_s[i], *lm(obs[i].double(), z[j].double())) for j in range(B)])
+        expected = terms[i] - (torch.logsumexp(terms, 0) - math.log(B))
+        torch.testing.assert_close(got[i].double(), expected, atol=1e-4, rtol=1e-4)
+    assert len(PlaybookLoss(pb, ib_negatives=4).ib_others(B)) == 3  # fewer: K - 1 others
+
+
 def test_ib_loss_value_and_its_sign():
     """loss_ib = c3 * -(mean MI estimate - ib_beta * KL(N(z_loc, z_scale) || N(0, I))), z^s from the state VAE."""
     pb = _playbook()

@@ -165,7 +165,9 @@ class PlaySet(nn.Module):
 
     @torch.no_grad()
     def init_from(self, w: torch.Tensor) -> None:
-        """Place the plays on raw vectors of a batch (k-means++-like start without the cost)."""
+        """Place the plays on raw vectors of a batch, drawn uniformly with replacement (a cheap random start, not
+        k-means++: a play drawn twice loses every tie to its lower-numbered twin and stays unused until the first
+        re-seeding of dead plays; drawing without replacement would change every seed's published runs)."""
         if self.fixed_one_hot:
             return
         w = w.reshape(-1, w.shape[-1])

@@ -201,8 +201,11 @@ class PlaybookLoss(LossModule):
         return codebook, commitment
 
     def ib_others(self, batch_size: int, device=None) -> torch.Tensor:
-        """Indices of the K - 1 windows whose latents estimate the marginal (shared by every row)."""
+        """Indices of the K - 1 windows whose latents estimate the marginal (shared by every row); with K >= B
+        every window, so that each row averages over all B latents (its own counted once): the paper's estimate."""
         K = min(batch_size, self.ib_negatives)
+        if K == batch_size:
+            return torch.arange(batch_size, device=device)
         return torch.randperm(batch_size, device=device)[: K - 1]
 
     def ib_mutual_information(self, z_s: torch.Tensor, observation: torch.Tensor, z: torch.Tensor,
