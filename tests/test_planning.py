@@ -116,6 +116,45 @@ def test_beam_search_plans_the_same_with_a_shared_cache_as_with_a_copy_per_beam(
     assert torch.allclose(shared[2], copied[2])
 
 
+def test_likeliest_states_are_greedy_token_by_token_and_reach_beam_search(monkeypatch):
+    """``likeliest``: each state token is the argmax of Delta's logits given the tokens before it (decoded one at
+    a time here), whatever the generator; ``states="likeliest"`` passes it from beam search; the three planners'
+    configs refuse another value."""
+    from torchrl_playbook.planning.mcts import MCTSConfig
+    from torchrl_playbook.planning.trajectory import TTPlanConfig
+
+    delta = _delta(transitions=5).eval()
+    state, plays = torch.rand(2, 3), torch.tensor([1, 2])
+
+    def prefix():  # a state's 3 tokens, then a play at position 3: the logits of position 4
+        _, cache = delta.start(delta.state_tokens(state))
+        return delta.step(delta.play_token(plays), cache, 3)
+
+    toks = [delta.sample_state(*prefix(), 4, torch.Generator().manual_seed(g), likeliest=True)[0] for g in (0, 1)]
+    assert torch.equal(toks[0], toks[1])
+    logits, cache = prefix()
+    greedy = []
+    for d in range(3):  # the same decode written out: argmax, feed it, the next logits
+        greedy.append(delta.to_global(logits.argmax(-1), 4 + d))
+        logits, cache = delta.step(greedy[-1], cache, 4 + d)
+    assert torch.equal(torch.stack(greedy, -1), toks[0])
+    seen = []
+    real = type(delta).sample_tokens
+
+    def spy(self, logits, cache, position, count, generator=None, likeliest=False):
+        seen.append(likeliest)
+        return real(self, logits, cache, position, count, generator, likeliest)
+
+    monkeypatch.setattr(type(delta), "sample_tokens", spy)
+    q = lambda s, g: -(s - g).abs().sum(-1, keepdim=True).expand(-1, 4)  # noqa: E731
+    BeamSearchPlanner(delta, q, BeamConfig(width=4, expansion=2, horizon=2, states="likeliest")).plan(
+        torch.rand(3), torch.rand(3))
+    assert seen and all(seen)
+    for config in (BeamConfig, MCTSConfig, TTPlanConfig):
+        with pytest.raises(FieldError, match="states"):
+            config(states="mode")
+
+
 def test_categorical_sampling_follows_the_probabilities_and_never_draws_an_impossible_entry():
     probs = torch.tensor([[0.0, 0.2, 0.0, 0.8], [0.5, 0.0, 0.5, 0.0], [0.0, 0.0, 0.0, 1.0]]).repeat(4000, 1)
     draws = sample_categorical(probs, torch.Generator().manual_seed(0)).view(4000, 3)
@@ -249,7 +288,7 @@ class _ToyDelta:
     def step(self, token, cache, position):
         return token, [(cache[0][0], token[:, None].float())]  # remember the play
 
-    def sample_state(self, play, cache, position, generator=None):
+    def sample_state(self, play, cache, position, generator=None, likeliest=False):
         state = (cache[0][0][:, 0].long() + self.MOVES[play]).clamp(0, 15)
         return state[:, None], self._play_logits(len(state)), [(state[:, None].float(), state[:, None].float())]
 
@@ -436,7 +475,7 @@ class _GridDelta:
     def step(self, token, cache, position):
         return token, dict(cache, play=token)
 
-    def sample_state(self, logits, cache, position, generator=None):
+    def sample_state(self, logits, cache, position, generator=None, likeliest=False):
         state = (cache["state"] + self.moves[cache["play"]]).clamp(0, 5)
         return state, torch.zeros(len(state), self.num_plays), {"state": state}
 

@@ -64,6 +64,9 @@ class BeamConfig:
     proposal: Literal["delta", "policy"] = "delta"
     """where expanded plays are sampled from: Delta's play probabilities, or the goal-conditioned play policy's
     (Playbook+GCBC)"""
+    states: Literal["sample", "likeliest"] = "sample"
+    """how an imagined state is drawn from Delta, token by token: sampled, or each dimension's likeliest bin given
+    those before it (the trajectory transformer's default, ``k_obs`` 1; not measured here yet)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -80,6 +83,8 @@ class BeamConfig:
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
         if self.score not in ("last", "max", "first"):
             raise FieldError(self, "score", f"must be 'last', 'max' or 'first', got {self.score!r}")
+        if self.states not in ("sample", "likeliest"):
+            raise FieldError(self, "states", f"must be 'sample' or 'likeliest', got {self.states!r}")
 
 
 class BeamSearchPlanner(nn.Module):
@@ -151,7 +156,8 @@ class BeamSearchPlanner(nn.Module):
             elif first_score is not None:
                 first_score = first_score[parent]
             logits, cache = delta.step(delta.play_token(play), cache, pos)
-            tok, logits, cache = delta.sample_state(logits, cache, pos + 1, self.generator)
+            tok, logits, cache = delta.sample_state(logits, cache, pos + 1, self.generator,
+                                                    likeliest=cfg.states == "likeliest")
             pos += 1 + D
             new_state = delta.decode_state(tok)
             states = torch.cat([states, new_state[:, None]], 1)

@@ -496,23 +496,26 @@ class Delta(nn.Module):
         return self._masked(logits, position + 1)[:, 0], cache
 
     @torch.no_grad()
-    def sample_tokens(self, logits: torch.Tensor, cache: KVCache, position: int, count: int, generator=None
-                      ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
+    def sample_tokens(self, logits: torch.Tensor, cache: KVCache, position: int, count: int, generator=None,
+                      likeliest: bool = False) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
         """Sample ``count`` tokens one after the other, the first from ``logits`` (the logits of ``position``);
-        returns their ids [B, count], the logits of the token after them and the cache."""
+        returns their ids [B, count], the logits of the token after them and the cache. ``likeliest``: each token
+        the likeliest given those before it (the trajectory transformer's ``k_obs`` 1), drawing no random number."""
         out = []
         for d in range(count):
-            tok = self.to_global(sample_categorical(torch.softmax(logits, -1), generator), position + d)
+            local = logits.argmax(-1) if likeliest else sample_categorical(torch.softmax(logits, -1), generator)
+            tok = self.to_global(local, position + d)
             out.append(tok)
             logits, cache = self.step(tok, cache, position + d)
         return torch.stack(out, -1), logits, cache
 
     @torch.no_grad()
-    def sample_state(self, logits: torch.Tensor, cache: KVCache, position: int, generator=None
-                     ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
+    def sample_state(self, logits: torch.Tensor, cache: KVCache, position: int, generator=None,
+                     likeliest: bool = False) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
         """Sample the D tokens of the next state, starting from ``logits`` (those after a play token at
-        ``position - 1``); returns the state's token ids [B, D], the logits of the play after it and the cache."""
-        return self.sample_tokens(logits, cache, position, self.obs_dim, generator)
+        ``position - 1``); returns the state's token ids [B, D], the logits of the play after it and the cache.
+        ``likeliest`` as in :meth:`sample_tokens`."""
+        return self.sample_tokens(logits, cache, position, self.obs_dim, generator, likeliest)
 
     def max_transitions(self) -> int:
         return self.cfg.transitions

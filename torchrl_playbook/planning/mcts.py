@@ -57,6 +57,9 @@ class MCTSConfig:
     its plays including every earlier step's); or the own set's less its value at the root ("gain")"""
     normalize: bool = False
     """min-max normalize the values inside the search (UCB over sets, PUCT over plays), as MuZero does"""
+    states: Literal["sample", "likeliest"] = "sample"
+    """how an imagined state is drawn from Delta, token by token: sampled, or each dimension's likeliest bin given
+    those before it (the trajectory transformer's default, ``k_obs`` 1; not measured here yet)"""
     goal_support: Optional[float] = None
     """search a set only toward goals inside its Psi's data box (a planning set's ``state_low`` / ``state_high``),
     widened by this share of the range over every set (e.g. 0.05); None: every set toward every goal (App. E)"""
@@ -72,6 +75,8 @@ class MCTSConfig:
             raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
         if self.critic not in ("own", "last", "gain"):
             raise FieldError(self, "critic", f"must be 'own', 'last' or 'gain', got {self.critic!r}")
+        if self.states not in ("sample", "likeliest"):
+            raise FieldError(self, "states", f"must be 'sample' or 'likeliest', got {self.states!r}")
         if self.goal_support is not None and not (0 <= self.goal_support < math.inf):
             raise FieldError(self, "goal_support", f"must be finite and >= 0 (or None), got {self.goal_support!r}")
 
@@ -170,7 +175,7 @@ class MCTSPlanner(nn.Module):
         D = delta.obs_dim  # tokens per state
         _, cache = delta.start(delta.state_tokens(node.state[None]))
         logits, cache = delta.step(delta.play_token(torch.tensor([play])), cache, D)
-        tok, _, _ = delta.sample_state(logits, cache, D + 1, self.generator)
+        tok, _, _ = delta.sample_state(logits, cache, D + 1, self.generator, likeliest=self.cfg.states == "likeliest")
         return _Node(delta.decode_state(tok)[0])
 
     def _choose_set(self, node: _Node) -> int:

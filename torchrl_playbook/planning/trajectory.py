@@ -42,6 +42,9 @@ class TTPlanConfig:
     """steps executed from a plan before the next (at most ``horizon``; 1: plan at every step)"""
     score: Literal["last", "max"] = "last"
     """V(s, g) of a sequence's newest state, or the best V along it"""
+    states: Literal["sample", "likeliest"] = "sample"
+    """how an imagined state is drawn from Delta, token by token: sampled, or each dimension's likeliest bin given
+    those before it (the trajectory transformer's default, ``k_obs`` 1; not measured here yet)"""
 
     def __post_init__(self):
         run_checks(self)
@@ -54,6 +57,8 @@ class TTPlanConfig:
             raise FieldError(self, "replan_every", f"must be <= horizon ({self.horizon}), got {self.replan_every}")
         if self.score not in ("last", "max"):
             raise FieldError(self, "score", f"must be 'last' or 'max', got {self.score!r}")
+        if self.states not in ("sample", "likeliest"):
+            raise FieldError(self, "states", f"must be 'sample' or 'likeliest', got {self.states!r}")
 
 
 class TrajectoryModel(Delta):
@@ -117,7 +122,8 @@ class TTBeamPlanner(nn.Module):
             parent = torch.arange(logits.shape[0]).repeat_interleave(cfg.expansion)
             cache, logits = expand_cache(cache, cfg.expansion), logits[parent]
             a_tok, logits, cache = model.sample_tokens(logits, cache, pos, A, self.generator)
-            s_tok, logits, cache = model.sample_tokens(logits, cache, pos + A, D, self.generator)
+            s_tok, logits, cache = model.sample_tokens(logits, cache, pos + A, D, self.generator,
+                                                       likeliest=cfg.states == "likeliest")
             pos += A + D
             new_state = model.decode_state(s_tok)
             actions = torch.cat([actions[parent], model.decode_action(a_tok)[:, None]], 1)
