@@ -56,8 +56,8 @@ class BaselineConfig:
     """IQL expectile"""
     iql_temperature: float = 0.5
     """IQL advantage temperature (inverse, beta): 0.5 is the IQL paper's setting for its manipulation datasets
-    (Franka Kitchen, Adroit); TorchRL's locomotion recipe uses 3, which failed here only while a success step was
-    terminal (results/README.md, "IQL's temperature")"""
+    (Franka Kitchen, Adroit); TorchRL's locomotion recipe uses 3, which failed here while a success step was
+    terminal and did not at 16,000 steps without that (results/README.md, "IQL's temperature")"""
     cql_alpha: float = 1.0
     """CQL conservative weight (min_q_weight)"""
     cql_lagrange_thresh: float = 5.0
