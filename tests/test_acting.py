@@ -249,6 +249,13 @@ def test_a_killed_run_logs_each_step_once_and_a_bad_checkpoint_names_itself(tmp_
     steps = [int(line.split(",")[0]) for line in
              (tmp_path / "metrics" / "run" / "scalars" / "t" / "loss.csv").read_text().split()]
     assert steps == [5, 10, 15, 20, 25, 30]
+    # a checkpoint overdue by time is written off the step grid: the kill loses only the step it interrupts
+    (tmp_path / "ckpt.pt").unlink()
+    timed = trainer(None, (kill_at_17,))
+    timed.checkpoint_seconds = 0.0
+    with pytest.raises(KeyboardInterrupt):
+        timed.run()
+    assert torch.load(tmp_path / "ckpt.pt", weights_only=True)["step"] == 16  # 17 raised before its save
     (tmp_path / "ckpt.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(RuntimeError, match="ckpt.pt: not a loadable checkpoint .*delete it to train this stage"):
         trainer(None).run()

@@ -1,7 +1,8 @@
 """An offline training loop with checkpoints that resume exactly.
 
 :class:`OfflineTrainer` samples a replay buffer, optimizes a loss, logs through a TorchRL logger and saves a
-checkpoint (modules, optimizer, step and every RNG state) every ``checkpoint_every`` steps, atomically. A run
+checkpoint (modules, optimizer, step and every RNG state) every ``checkpoint_every`` steps and at least every
+``checkpoint_seconds`` of training, atomically. A run
 started again with the same checkpoint path continues from the last checkpoint and, because the RNG states
 are restored, ends with the same parameters as a run that was never interrupted.
 """
@@ -72,6 +73,10 @@ class OfflineTrainer:
         sample: returns the next batch (e.g. ``replay_buffer.sample``).
         steps: total optimization steps.
         checkpoint: file of the checkpoint; when it exists the run resumes from it.
+        checkpoint_every: steps between checkpoints.
+        checkpoint_seconds: also checkpoint once this long has passed since the last one, so a kill loses at most
+            that much training however slow a step is (a CQL step on one core is about half a second); None: by
+            steps only.
         hooks: ``hook(step, batch, loss_td)`` called after every step (e.g. dead-play reseeding, target updates).
         logger: a TorchRL logger (``torchrl.record.loggers``) or None.
         flush_denormal: flush subnormal floats to zero while training (CPU): on x86 CPUs arithmetic on subnormals
@@ -82,13 +87,15 @@ class OfflineTrainer:
     def __init__(self, name: str, module: nn.Module, loss_fn: Callable[[TensorDictBase], TensorDictBase],
                  optimizer: torch.optim.Optimizer, sample: Callable[[], TensorDictBase], steps: int, *,
                  checkpoint: Optional[str | os.PathLike] = None, checkpoint_every: int = 1000,
-                 log_every: int = 100, grad_clip: Optional[float] = 10.0, hooks: tuple = (), logger=None,
+                 checkpoint_seconds: Optional[float] = 300.0, log_every: int = 100,
+                 grad_clip: Optional[float] = 10.0, hooks: tuple = (), logger=None,
                  progress: bool = True, flush_denormal: bool = True):
         self.flush_denormal = flush_denormal
         self.name, self.module, self.loss_fn, self.optimizer = name, module, loss_fn, optimizer
         self.sample, self.steps = sample, steps
         self.checkpoint = Path(checkpoint) if checkpoint else None
         self.checkpoint_every, self.log_every, self.grad_clip = checkpoint_every, log_every, grad_clip
+        self.checkpoint_seconds = checkpoint_seconds
         self.hooks, self.logger, self.progress = hooks, logger, progress
         self.step = 0
         self.history: list[dict] = []
@@ -151,6 +158,7 @@ class OfflineTrainer:
 
     def _loop(self, end: int, params: list, bar) -> None:
         t0, step0 = time.perf_counter(), self.step
+        saved_at = time.monotonic()
         while self.step < end:
             batch = self.sample()
             loss_td = self.loss_fn(batch)
@@ -173,6 +181,8 @@ class OfflineTrainer:
                 self.history.append(dict(step=self.step, **row))
                 self._unlogged.append(self.history[-1])
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
-            if self.step % self.checkpoint_every == 0 or self.step == end:
+            overdue = self.checkpoint_seconds is not None and time.monotonic() - saved_at >= self.checkpoint_seconds
+            if self.step % self.checkpoint_every == 0 or self.step == end or overdue:
                 self.save()
+                saved_at = time.monotonic()
             bar.update(1)
