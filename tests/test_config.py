@@ -113,6 +113,40 @@ def test_configs_built_in_python_are_checked_too():
         TTTrainConfig(pad_short=True)
 
 
+def test_literal_fields_are_checked_from_their_types():
+    """A field typed Literal (Optional, or a tuple of them) is refused outside its values by its type alone, in
+    Python and in a nested replace; the classes write no check of their own for it."""
+    from typing import Literal, Optional
+
+    from torchrl_playbook.baselines import BaselineConfig
+    from torchrl_playbook.checks import FieldError, run_checks
+    from torchrl_playbook.config import LoggerConfig, PlanConfig, replace
+
+    with pytest.raises(FieldError, match="LoggerConfig.backend must be 'csv', 'wandb' or 'tensorboard', got 'json'"):
+        LoggerConfig(backend="json")
+    with pytest.raises(FieldError, match="BaselineConfig.reward must be 'dense' or 'sparse', got 'shaped'"):
+        BaselineConfig(reward="shaped")
+    with pytest.raises(FieldError, match="PlanConfig.selectors entries must be .*'beam'.*, got 'bem'"):
+        PlanConfig(selectors=("gcbc", "bem"))
+    with pytest.raises(FieldError, match="PlaybookConfig.composite must be 'product' or 'mixture', got 'sum'"):
+        replace(PlaybookBCConfig(), {"playbook": {"model": {"composite": "sum"}}})
+    assert PlanConfig(selectors=("beam", "mcts")).selectors == ("beam", "mcts")
+
+    @dataclasses.dataclass
+    class Own:
+        mode: Optional[Literal["a", "b"]] = None
+        modes: tuple[Literal["x"], ...] = ()
+
+        def __post_init__(self):
+            run_checks(self)
+
+    assert Own().mode is None and Own("b", ("x", "x")).modes == ("x", "x")
+    with pytest.raises(FieldError, match="Own.mode must be 'a' or 'b' \\(or None\\), got 'c'"):
+        Own("c")
+    with pytest.raises(FieldError, match="Own.modes must be a sequence of 'x', got 'x'"):
+        Own(modes="x")
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--task", "PushCube-v1", "--out", "x.h5", "--episodes", "0"], "--episodes must be an integer >= 1, got 0"),
     (["--task", "PushCube-v1", "--out", "x.h5", "--workers", "-1"], "--workers must be an integer >= 1 (or None)"),

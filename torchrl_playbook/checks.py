@@ -2,7 +2,8 @@
 any work starts, whether it comes from a recipe's command line, a benchmark, a sweep or Python.
 
 A config class defines ``check(self)`` (calls of :func:`check_range` and plain ``raise FieldError``) and calls
-:func:`run_checks` from ``__post_init__``. Built in Python, a bad field raises :class:`FieldError` naming
+:func:`run_checks` from ``__post_init__``. Fields typed ``Literal[...]`` (also ``Optional[Literal[...]]`` and
+``tuple[Literal[...], ...]``) are checked from their type, before ``check``: a class writes no check for them. Built in Python, a bad field raises :class:`FieldError` naming
 ``Class.field``; read by :func:`torchrl_playbook.config.cli`, the checks run once the whole config is read, and
 the error names the flag (``--playbook.horizon must be >= 1, got 0``), with exit status 2.
 """
@@ -11,7 +12,9 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
+import functools
 import math
+import types
 import typing
 from typing import Iterator, Optional
 
@@ -52,10 +55,58 @@ def positive(cfg, *names: str, optional: bool = False) -> None:
         check_range(cfg, name, 1, optional=optional, integer=True)
 
 
-def run_checks(cfg) -> None:
-    """``cfg.check()``, unless :func:`deferred` is in force (then the caller checks the whole tree)."""
-    if not _deferred.get():
+@functools.lru_cache(maxsize=None)
+def _literal_fields(cls) -> tuple[tuple[str, tuple, bool, bool], ...]:
+    """(name, allowed values, None allowed, a tuple of them) of each ``Literal``-typed field of dataclass ``cls``."""
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        hint, optional, many = hints.get(f.name), False, False
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin in (typing.Union, types.UnionType) and type(None) in args and len(args) == 2:
+            hint = next(a for a in args if a is not type(None))
+            optional, origin, args = True, typing.get_origin(hint), typing.get_args(hint)
+        if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+            hint, many = args[0], True
+            origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin is typing.Literal:
+            out.append((f.name, args, optional, many))
+    return tuple(out)
+
+
+def _one_of(values: tuple) -> str:
+    names = [repr(v) for v in values]
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+
+
+def check_literals(cfg) -> None:
+    """Each ``Literal``-typed field of ``cfg`` holds one of its type's values."""
+    for name, allowed, optional, many in _literal_fields(type(cfg)):
+        value = getattr(cfg, name)
+        if value is None and optional:
+            continue
+        if many:
+            if not isinstance(value, (tuple, list)):
+                raise FieldError(cfg, name, f"must be a sequence of {_one_of(allowed)}, got {value!r}")
+            bad = [v for v in value if v not in allowed]
+            if bad:
+                raise FieldError(cfg, name, f"entries must be {_one_of(allowed)}, got {bad[0]!r}")
+        elif value not in allowed:
+            extra = " (or None)" if optional else ""
+            raise FieldError(cfg, name, f"must be {_one_of(allowed)}{extra}, got {value!r}")
+
+
+def _check(cfg) -> None:
+    check_literals(cfg)
+    if hasattr(cfg, "check"):
         cfg.check()
+
+
+def run_checks(cfg) -> None:
+    """Check ``cfg`` (its ``Literal`` fields, then ``cfg.check()``), unless :func:`deferred` is in force (then the
+    caller checks the whole tree)."""
+    if not _deferred.get():
+        _check(cfg)
 
 
 @contextlib.contextmanager
@@ -94,8 +145,7 @@ def check_tree(cfg, prefix: str = "") -> None:
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
             check_tree(value, prefix if _flat(type(cfg), f.name) else f"{prefix}{f.name}.")
-    if hasattr(cfg, "check"):
-        try:
-            cfg.check()
-        except FieldError as e:
-            raise ValueError(f"--{prefix}{e.field}".replace("_", "-") + f" {e.message}") from None
+    try:
+        _check(cfg)
+    except FieldError as e:
+        raise ValueError(f"--{prefix}{e.field}".replace("_", "-") + f" {e.message}") from None

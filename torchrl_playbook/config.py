@@ -159,6 +159,9 @@ class LoggerConfig:
     project: str = "torchrl_playbook"
     """wandb project"""
 
+    def __post_init__(self):
+        run_checks(self)
+
 
 @dataclass
 class RunConfig:
@@ -423,8 +426,6 @@ class ExtensionConfig:
         check_range(self, "distill_steps", 0, integer=True)
         check_range(self, "reseed_every", 0, integer=True)
         check_range(self, "anchor_old", 0)
-        if self.frozen_latent not in ("mean", "sample"):
-            raise FieldError(self, "frozen_latent", f"must be 'mean' or 'sample', got {self.frozen_latent!r}")
         check_range(self, "lr", 0, lo_open=True)
         check_range(self, "keep_old", 0, 1, lo_open=True)
         if self.base_input_clip is not None:

@@ -13,7 +13,7 @@ from torchrl.data import Bounded
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
-from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
+from torchrl_playbook.checks import check_range, positive, run_checks
 from torchrl_playbook.modules.encoders import mlp
 from torchrl_playbook.modules.playbook import Normalizer
 
@@ -78,8 +78,6 @@ class BaselineConfig:
         check_range(self, "iql_temperature", 0)
         check_range(self, "cql_alpha", 0)
         check_range(self, "cql_bc_fraction", 0, 1)
-        if self.reward not in ("dense", "sparse"):
-            raise FieldError(self, "reward", f"must be 'dense' or 'sparse', got {self.reward!r}")
 
     @property
     def success_terminal(self) -> bool:

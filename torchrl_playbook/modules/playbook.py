@@ -68,8 +68,6 @@ class PlaybookConfig:
         positive(self, "horizon", "num_plays", "num_primitives", "hidden", "ib_hidden", "primitive_hidden",
                  "action_latent_dim", "state_latent_dim")
         check_range(self, "min_scale", 0, 1, lo_open=True)
-        if self.composite not in ("product", "mixture"):
-            raise FieldError(self, "composite", f"must be 'product' or 'mixture', got {self.composite!r}")
         if self.fixed_one_hot and self.num_plays != self.num_primitives:
             raise FieldError(self, "num_plays", f"must equal num_primitives={self.num_primitives} with "
                              f"fixed_one_hot (ablation gamma), got {self.num_plays}")

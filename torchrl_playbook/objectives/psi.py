@@ -63,8 +63,6 @@ class PsiConfig:
         check_range(self, "temperature", 0)
         check_range(self, "gamma", 0, 1)
         check_range(self, "tau", 0, 1, lo_open=True)
-        if self.variant not in ("discrete", "continuous"):
-            raise FieldError(self, "variant", f"must be 'discrete' or 'continuous', got {self.variant!r}")
         check_range(self, "conservative", 0)
         if self.conservative > 0 and self.variant != "discrete":
             raise FieldError(self, "conservative", "CQL's term over plays needs variant 'discrete'")

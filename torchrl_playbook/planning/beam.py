@@ -77,14 +77,6 @@ class BeamConfig:
             positive(self, "roots")
         if self.context < 0:
             raise FieldError(self, "context", f"must be >= 0, got {self.context}")
-        if self.proposal not in ("delta", "policy"):
-            raise FieldError(self, "proposal", f"must be 'delta' or 'policy', got {self.proposal!r}")
-        if self.value not in ("max_q", "v"):
-            raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
-        if self.score not in ("last", "max", "first"):
-            raise FieldError(self, "score", f"must be 'last', 'max' or 'first', got {self.score!r}")
-        if self.states not in ("sample", "likeliest"):
-            raise FieldError(self, "states", f"must be 'sample' or 'likeliest', got {self.states!r}")
 
 
 class BeamSearchPlanner(nn.Module):

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from torchrl_playbook.checks import FieldError, positive, run_checks
+from torchrl_playbook.checks import positive, run_checks
 
 
 @dataclass
@@ -50,8 +50,6 @@ class DeltaConfig:
 
     def check(self) -> None:
         positive(self, "layers", "heads", "embed", "bins", "transitions")
-        if self.tokens not in ("state", "latent"):
-            raise FieldError(self, "tokens", f"must be 'state' or 'latent', got {self.tokens!r}")
 
 
 class QuantileDiscretizer(nn.Module):

@@ -69,14 +69,6 @@ class MCTSConfig:
 
     def check(self) -> None:
         positive(self, "iterations", "depth")
-        if self.prior not in ("delta", "policy"):
-            raise FieldError(self, "prior", f"must be 'delta' or 'policy', got {self.prior!r}")
-        if self.value not in ("max_q", "v"):
-            raise FieldError(self, "value", f"must be 'max_q' or 'v', got {self.value!r}")
-        if self.critic not in ("own", "last", "gain"):
-            raise FieldError(self, "critic", f"must be 'own', 'last' or 'gain', got {self.critic!r}")
-        if self.states not in ("sample", "likeliest"):
-            raise FieldError(self, "states", f"must be 'sample' or 'likeliest', got {self.states!r}")
         if self.goal_support is not None and not (0 <= self.goal_support < math.inf):
             raise FieldError(self, "goal_support", f"must be finite and >= 0 (or None), got {self.goal_support!r}")
 

@@ -55,10 +55,6 @@ class TTPlanConfig:
             positive(self, "roots")
         if self.replan_every > self.horizon:
             raise FieldError(self, "replan_every", f"must be <= horizon ({self.horizon}), got {self.replan_every}")
-        if self.score not in ("last", "max"):
-            raise FieldError(self, "score", f"must be 'last' or 'max', got {self.score!r}")
-        if self.states not in ("sample", "likeliest"):
-            raise FieldError(self, "states", f"must be 'sample' or 'likeliest', got {self.states!r}")
 
 
 class TrajectoryModel(Delta):
