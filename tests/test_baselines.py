@@ -248,6 +248,11 @@ def test_run_folder_refuses_another_config(tmp_path):
         run({"playbook": {"model": {"horizon": 5}, "loss": {"c1": 2.0}}})
     assert config_differences({"a": 1}, {"a": 1, "b": 0}, defaults={"a": 5, "b": 0}) == []
     assert config_differences({"a": 1}, {"a": 1, "b": 3}, defaults={"a": 5, "b": 0}) == ["b"]
+    # compared in canonical form (a file named two ways is one file); a field one side lacks differs from any value
+    canonical = lambda k, v: v.strip("./") if k == "f" else v  # noqa: E731
+    assert config_differences({"f": "./x"}, {"f": "x"}, canonical=canonical) == []
+    assert config_differences({"f": "./x"}, {"f": "y"}, canonical=canonical) == ["f"]
+    assert config_differences({}, {"f": None}) == ["f"] and config_differences({"f": "<absent>"}, {}) == ["f"]
     with pytest.raises(ConfigMismatchError, match=r"\(--playbook.horizon: 5 -> 10\); start a new --run-dir"):
         run()
     with pytest.raises(ConfigMismatchError, match=r"--threads: None -> 1"):

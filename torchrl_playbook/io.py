@@ -72,6 +72,9 @@ def flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+_ABSENT = object()  # a field one of two configs lacks: unequal to any value
+
+
 def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = (), defaults: Optional[dict] = None,
                        canonical: Optional[Callable[[str, Any], Any]] = None) -> list[str]:
     """Dotted names of the fields where two (nested) configs differ, e.g. ``["playbook.steps"]``;
@@ -85,10 +88,8 @@ def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = (), defau
     skip = lambda k: any(f".{i}." in f".{k}." for i in ignore)  # noqa: E731
     added = lambda k: k not in old and k in default and new.get(k) == default[k]  # noqa: E731
     form = (lambda k, v: v) if canonical is None else canonical  # noqa: E731
-    absent = "<absent>"
-    same = lambda k: k in old and k in new and form(k, old[k]) == form(k, new[k])  # noqa: E731
-    return sorted(k for k in set(old) | set(new)
-                  if not skip(k) and not added(k) and old.get(k, absent) != new.get(k, absent) and not same(k))
+    value = lambda config, k: form(k, config[k]) if k in config else _ABSENT  # noqa: E731
+    return sorted(k for k in set(old) | set(new) if not skip(k) and not added(k) and value(old, k) != value(new, k))
 
 
 def compare_config(path: str | os.PathLike, config: dict, *, ignore: tuple[str, ...] = (), force: bool = False,
