@@ -32,6 +32,7 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import cli
+from torchrl_playbook.io import written
 from torchrl_playbook.planning.mcts import CRITIC_SUFFIX, MCTSConfig, search_suffix
 from torchrl_playbook.planning.scenarios import mean_std
 
@@ -84,7 +85,7 @@ def step_rows(runs: list[Path], metric: str) -> dict[int, dict[str, list[float]]
     for run in runs:
         for step_dir in sorted((run / "eval").glob("step*")):
             step = int(step_dir.name[4:])
-            for f in sorted(step_dir.glob("*.json")):
+            for f in written(step_dir, "*.json"):
                 rows.setdefault(step, {}).setdefault(f.stem, []).append(json.loads(f.read_text())[metric])
     return rows
 
@@ -101,7 +102,7 @@ def play_table_report(cfg: Table3Config) -> str:
     per_run = []
     for run in runs:
         cells = {}
-        for f in sorted((run / "eval").glob("step*_k*.json")):
+        for f in written(run / "eval", "step*_k*.json"):
             step, rest = f.stem[4:].split("_", 1)
             name, k = rest.rsplit("_k", 1)
             for planner, sets in (("mcts", 2), ("mcts_newest", 1)):
@@ -109,7 +110,7 @@ def play_table_report(cfg: Table3Config) -> str:
                     cells[int(step), planner, int(k)] = json.loads(f.read_text())
         per_run.append(cells)
     joint_name = "mcts" + search_suffix(mcts, 1)
-    joint = [{int(k): json.loads(f.read_text()) for f in (Path(r) / "eval").glob("mcts*_k*.json")
+    joint = [{int(k): json.loads(f.read_text()) for f in written(Path(r) / "eval", "mcts*_k*.json")
               for name, k in [f.stem.rsplit("_k", 1)] if name == joint_name} for r in cfg.joint]
     table = continual_chain_table(steps, per_run, joint)
     out = Path(cfg.out)

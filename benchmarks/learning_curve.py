@@ -24,7 +24,7 @@ import torch
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import PlaybookBCConfig, cli, replace
 from torchrl_playbook.evaluation import evaluate_task
-from torchrl_playbook.io import atomic_save, read_json, write_json
+from torchrl_playbook.io import atomic_save, read_json, write_json, written
 from torchrl_playbook.training.trainer import load_checkpoint
 from torchrl_playbook.pipeline import (
     Run, build_playbook, convert, load_data, open_run, playbook_bc_policy, train_play_bc, train_playbook,
@@ -90,7 +90,7 @@ def report(cfg: LearningCurveConfig) -> str:
     found = {}
     for steps in cfg.points:
         for seed in cfg.seeds:
-            for f in (Path(cfg.out) / f"seed{seed}" / f"at_{steps}" / "eval").glob("*.json"):
+            for f in written(Path(cfg.out) / f"seed{seed}" / f"at_{steps}" / "eval", "*.json"):
                 s = read_json(f)
                 found.setdefault(f.stem, {}).setdefault(steps, []).append(s["success_once"])
     tasks = sorted(found)

@@ -53,3 +53,14 @@ def test_an_unreadable_file_names_itself_and_the_way_out(tmp_path):
     (tmp_path / "cell.json").write_text('{"task": "PushCube-v1", "episo')
     with pytest.raises(UnreadableFileError, match=r"cell.json: not readable JSON .*; delete it to recompute it"):
         read_json(tmp_path / "cell.json")
+
+
+def test_a_temporary_left_by_a_kill_is_not_read_as_a_result(tmp_path):
+    """A kill during a write can leave ``name.tmp.json`` behind; the tables read only the files written whole."""
+    from torchrl_playbook.benchmarking.table18 import finished_cells
+    from torchrl_playbook.io import temporary_path, write_json, written
+
+    write_json({"success_once": 0.5}, tmp_path / "cells" / "bc__PushCube-v1__0.json")
+    temporary_path(tmp_path / "cells" / "bc__PushCube-v1__1.json").write_text('{"success_on')
+    assert [p.name for p in written(tmp_path / "cells", "*.json")] == ["bc__PushCube-v1__0.json"]
+    assert list(finished_cells(tmp_path)) == [("bc", "PushCube-v1", 0)]

@@ -16,6 +16,12 @@ def temporary_path(path: str | os.PathLike) -> Path:
     return path.with_name(f"{path.stem}.tmp{path.suffix}")
 
 
+def written(folder: str | os.PathLike, pattern: str) -> list[Path]:
+    """``sorted(folder.glob(pattern))`` without the temporaries of :func:`atomic_path` (a kill during a write can
+    leave one behind): the files written whole."""
+    return sorted(p for p in Path(folder).glob(pattern) if not Path(p.stem).suffix == ".tmp")
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; when the block ends without an error, it replaces ``path``.

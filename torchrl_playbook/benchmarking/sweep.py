@@ -33,7 +33,7 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.config import ROOT, cli
-from torchrl_playbook.io import ConfigMismatchError, compare_config, read_json, write_json
+from torchrl_playbook.io import ConfigMismatchError, compare_config, read_json, write_json, written
 
 logger = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ def run_trial(trial: dict, cfg: SweepConfig, out: Path) -> dict:
         done = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     if done.returncode != 0:
         raise RuntimeError(f"trial {trial['name']} failed (exit status {done.returncode}); see {run_dir / 'log.txt'}")
-    rows = [read_json(p) for p in sorted((run_dir / "eval").glob("*.json"))]
+    rows = [read_json(p) for p in written(run_dir / "eval", "*.json")]
     result = dict(trial, command=[cfg.recipe, *trial_args(trial, cfg)],
                   tasks={r["task"]: dict(success_once=r["success_once"], success_at_end=r["success_at_end"],
                                          episodes=r["episodes"]) for r in rows})

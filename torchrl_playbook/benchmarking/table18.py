@@ -40,7 +40,7 @@ from torchrl_playbook.config import (
 )
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.data import TrajectoryFileError
-from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, check_config, read_json, write_json
+from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, check_config, read_json, write_json, written
 from torchrl_playbook.pipeline import (
     Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
@@ -236,7 +236,7 @@ def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
 def finished_cells(out: Path) -> dict:
     """{(method, task, seed): cell} for every finished cell in ``OUT/cells``."""
     rows = {}
-    for p in sorted((out / "cells").glob("*__*__*.json")):
+    for p in written(out / "cells", "*__*__*.json"):
         method, task, seed = p.stem.split("__")
         if method in ALL_METHODS:
             rows[(method, task, int(seed))] = read_json(p, "delete it to run the cell again")
