@@ -39,7 +39,7 @@ from torchrl_playbook.pipeline.extend import (
 )
 from torchrl_playbook.modules.playbook import Normalizer
 from torchrl_playbook.modules.policy import make_playbook_policy
-from torchrl_playbook.pipeline.run import run_recipe
+from torchrl_playbook.pipeline.run import remove_matching, run_recipe
 from torchrl_playbook.training.trainer import load_checkpoint, rng_state, set_rng_state
 
 
@@ -80,8 +80,8 @@ class ExtendConfig:
         if self.isolate_tasks and not self.extension.new_primitives:
             raise FieldError(self, "isolate_tasks", "isolated steps need extension.new_primitives >= 1")
         if self.play_bc.task_conditioned:  # each step's data holds one task: a task id would say nothing
-            raise FieldError(self.play_bc, "task_conditioned", "does not apply here: each step trains its new "
-                             "task's own selector (leave --play-bc.task-conditioned off)")
+            raise FieldError(self, "play_bc.task_conditioned", "does not apply here: each step trains its new "
+                             "task's own selector (leave it off)")
 
 
 PRESETS = {
@@ -92,6 +92,22 @@ PRESETS = {
                   play_bc=dict(steps=30, batch_size=64), eval=dict(episodes=2, max_episode_steps=8, video=False),
                   max_episodes_per_file=30),
 }
+
+
+def remove_stale_outputs(run_dir: Path, changed: list[str], old: dict, new: dict) -> list[Path]:
+    """What ``--force`` removes: every checkpoint for a changed base (playbook, tasks, data, seed, threads); the
+    extension steps and every selector for a changed extension (``extension``, ``isolate_tasks``, ``finetune``);
+    the selectors for changed play-BC settings; the evaluations always (their files do not record the training)."""
+    heads = {f.split(".")[0] for f in changed}
+    steps, selectors = {"extension", "isolate_tasks", "finetune"}, {"play_bc"}
+    patterns = ["eval"]
+    if heads - steps - selectors - {"eval"}:
+        patterns.append("checkpoints")
+    if heads & steps:
+        patterns.append("checkpoints/step*")
+    if heads & (steps | selectors):
+        patterns.append("checkpoints/play_bc*.pt")
+    return remove_matching(run_dir, patterns)
 
 
 def _obs_dim(path: Path) -> int:
@@ -107,7 +123,8 @@ def main(cfg: ExtendConfig) -> dict:
         raise TrajectoryFileError(f"no demonstrations at {', '.join(missing)}: make them with python -m "
                                   "torchrl_playbook.data.collect --task TASK --out FILE")
     pad = max(_obs_dim(f) for f in files)
-    run = open_run(cfg, "extend" if not cfg.finetune else "finetune", cfg.seed, cfg.run, cfg.logger)
+    run = open_run(cfg, "extend" if not cfg.finetune else "finetune", cfg.seed, cfg.run, cfg.logger,
+                   on_force=remove_stale_outputs)
     data = lambda f, n=cfg.max_episodes_per_file: DataConfig(files=(str(f),), obs_pad_to=pad,  # noqa: E731
                                                              max_episodes_per_file=n)
     with run.stage("load"):

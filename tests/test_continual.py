@@ -250,6 +250,45 @@ def test_extend_recipe_smoke_and_resume(tmp_path, capsys):
             assert abs(sum(float(x) for x in cell.split(" / ")) - 1) < 0.01, row
 
 
+def test_force_on_the_extension_recipe_removes_what_a_change_makes_stale(tmp_path, monkeypatch):
+    """``recipes/extend_playbook.py --force`` resumes under a changed config after removing the outputs the change
+    makes stale (it used to remove nothing, reusing a playbook trained under the old flags)."""
+    import importlib.util
+
+    from torchrl_playbook.pipeline import open_run
+
+    spec = importlib.util.spec_from_file_location("extend_playbook", ROOT / "recipes" / "extend_playbook.py")
+    recipe = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = recipe
+    spec.loader.exec_module(recipe)
+    names = ["checkpoints/playbook.pt", "checkpoints/step1.pt", "checkpoints/step1_distilled.pt",
+             "checkpoints/play_bc_PushCube-v1.pt", "checkpoints/play_bc_LiftPegUpright-v1.pt", "eval/step0/a.json"]
+
+    def left_after(*changed):
+        run_dir = tmp_path / "_".join(changed)
+        for name in names:
+            (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
+            (run_dir / name).write_text("x")
+        recipe.remove_stale_outputs(run_dir, list(changed), {}, {})
+        return [n for n in names if (run_dir / n).exists()]
+
+    assert left_after("eval.episodes") == names[:5]
+    assert left_after("play_bc.steps") == names[:3]
+    assert left_after("extension.steps") == left_after("isolate_tasks") == left_after("finetune") == names[:1]
+    assert left_after("playbook.lr") == left_after("seed") == left_after("run.threads") == []
+    # the recipe hands it to its run folder
+    seen = {}
+
+    def opened(*args, on_force=None, **kwargs):
+        seen["on_force"] = on_force
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(recipe, "open_run", opened)
+    with pytest.raises(KeyboardInterrupt):
+        recipe.main(recipe.ExtendConfig(data_dir=str(ROOT / "datasets")))
+    assert seen["on_force"] is recipe.remove_stale_outputs and open_run is not opened
+
+
 def test_the_anchor_starts_at_a_quarter_per_new_primitive(tmp_path, push_demos):
     """A step starts every window at w = 0.5 on its new primitives and unchanged on the old ones (the branch's old
     rows start at 0, the frozen action encoder gives its mean): the anchor is 0.25 per new primitive, and its
@@ -438,7 +477,7 @@ def test_the_anchored_preset_turns_on_the_three_options_and_flags_still_win(name
     assert weaker.extension.anchor_old == 10.0 and weaker.extension.kept_on_old_plays
 
 
-def test_the_extension_recipe_refuses_a_task_conditioned_selector():
+def test_the_extension_recipe_refuses_a_task_conditioned_selector(capsys):
     """Each step's data holds one task, and its selector is that task's own: ``--play-bc.task-conditioned`` is
     refused with the config (it used to load step 0's selector at step 1 and fail on its size)."""
     import importlib.util
@@ -450,8 +489,13 @@ def test_the_extension_recipe_refuses_a_task_conditioned_selector():
     recipe = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = recipe
     spec.loader.exec_module(recipe)
-    with pytest.raises(FieldError, match="PlayBCTrainConfig.task_conditioned does not apply"):
+    with pytest.raises(FieldError, match="ExtendConfig.play_bc.task_conditioned does not apply"):
         recipe.ExtendConfig(play_bc=PlayBCTrainConfig(task_conditioned=True))
+    from torchrl_playbook.config import cli
+
+    with pytest.raises(SystemExit):  # the command line names the flag itself
+        cli(recipe.ExtendConfig, recipe.PRESETS, argv=["--play-bc.task-conditioned"])
+    assert "--play-bc.task-conditioned does not apply here" in capsys.readouterr().err
     # the play-table extension has no distillation stage: the flag is refused, not ignored
     spec = importlib.util.spec_from_file_location("extend_play_table", ROOT / "recipes" / "extend_play_table.py")
     table = importlib.util.module_from_spec(spec)
