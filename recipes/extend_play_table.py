@@ -111,8 +111,6 @@ class ExtendPlanConfig:
             if i and not set(names) - seen:
                 raise FieldError(self, "steps", f"step {i} ({step!r}) adds no sub-task to the earlier steps'")
             seen |= set(names)
-        if self.evaluate not in ("every", "last"):
-            raise FieldError(self, "evaluate", f"must be 'every' or 'last', got {self.evaluate!r}")
         positive(self, "replan_every", optional=True)
 
 
@@ -171,7 +169,8 @@ def main(cfg: ExtendPlanConfig) -> dict:
     H = cfg.playbook.horizon
     data = lambda f, n=None: DataConfig(files=(str(f),), max_episodes_per_file=n)  # noqa: E731
     with run.stage("load"):
-        demos = [load_data(data(f), run, H, buffer=f"demos_step{i}") for i, f in enumerate(files)]
+        # the episodes asked for, though the file may hold more (ensure_step_data accepts a fuller file)
+        demos = [load_data(data(f, cfg.episodes[i]), run, H, buffer=f"demos_step{i}") for i, f in enumerate(files)]
     run.record_config()
     cache = Path(cfg.scenarios.cache_dir or run.dir / "scenarios")
     with run.stage("scenarios"):

@@ -743,3 +743,39 @@ def test_raw_action_baselines_evaluate_in_worker_processes(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert two == one and len(one["results"]) == 2
+
+
+def test_the_play_table_extension_loads_the_episodes_asked_for_from_a_fuller_file(tmp_path, monkeypatch):
+    """A step's file may hold more play than ``--episodes`` asks for (it is accepted); the recipe and the benchmarks
+    reading its folder train on the first ``--episodes`` of it, as its config.json says (they used to load all)."""
+    import importlib.util
+    import sys
+
+    from torchrl_playbook.config import RunConfig
+    from torchrl_playbook.envs.play_table import step_file
+    from torchrl_playbook.pipeline.extend import read_play_table_data
+
+    root = Path(__file__).resolve().parents[1]
+    steps = ("push_a,pull_b,stack_c", "push_a,pull_b,stack_c,press_button")
+    meta = json.loads((root / "datasets" / "PlayTable-v1.json").read_text())  # 400 episodes over the four
+    for step in steps:  # the shipped play, its record saying each step's sub-tasks
+        path = step_file(tmp_path / "data", step)
+        path.parent.mkdir(exist_ok=True)
+        path.symlink_to(root / "datasets" / "PlayTable-v1.h5")
+        generator = dict(meta["generator"], subtasks=step.split(","))
+        path.with_suffix(".json").write_text(json.dumps(dict(meta, generator=generator)))
+    spec = importlib.util.spec_from_file_location("extend_play_table", root / "recipes" / "extend_play_table.py")
+    recipe = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = recipe
+    spec.loader.exec_module(recipe)
+    loaded = []
+    recipe_load = recipe.load_data
+    monkeypatch.setattr(recipe, "load_data", lambda *a, **k: loaded.append(recipe_load(*a, **k)) or loaded[-1])
+    monkeypatch.setattr(recipe, "make_scenarios", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    cfg = recipe.ExtendPlanConfig(steps=steps, episodes=(7, 3), data_dir=str(tmp_path / "data"),
+                                  run=RunConfig(run_dir=str(tmp_path / "run"), progress=False))
+    with pytest.raises(KeyboardInterrupt):  # stopped once the data is loaded and the config recorded
+        recipe.main(cfg)
+    assert [d.num_episodes for d in loaded] == [7, 3]
+    _, _, demos = read_play_table_data(tmp_path / "run", tmp_path / "scratch")
+    assert [d.num_episodes for d in demos] == [7, 3]

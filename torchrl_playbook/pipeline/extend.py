@@ -182,8 +182,8 @@ def read_play_table_data(run_dir: Path, scratch: Path) -> tuple[dict, list[Path]
     H = replace(PlaybookTrainConfig(), config["playbook"]).horizon
     files = [step_file(config["data_dir"], s) for s in config["steps"]]
     scratch_run = Run(dir=Path(scratch))
-    demos = [load_data(DataConfig(files=(str(f),)), scratch_run, H, buffer=f"demos_step{i}")
-             for i, f in enumerate(files)]
+    demos = [load_data(DataConfig(files=(str(f),), max_episodes_per_file=config["episodes"][i]), scratch_run, H,
+                       buffer=f"demos_step{i}") for i, f in enumerate(files)]
     return config, files, demos
 
 
