@@ -431,3 +431,27 @@ def test_collection_whose_workers_cannot_build_their_env_stops_with_an_error(tmp
         collect("PushCube-v1", 2, out, workers=2, seed=3)
     with pytest.raises(ConfigMismatchError, match="exact: '<absent>' -> True"):
         collect("PushCube-v1", 2, out, workers=2, seed=3, exact=True)
+
+
+def test_a_finished_collection_over_some_sub_tasks_is_not_taken_for_one_over_all(tmp_path):
+    """A finished file of play restricted to some sub-tasks is another collection than unrestricted play, either
+    way round (the check used to accept a restricted file when no --subtasks was asked)."""
+    import json
+    import shutil
+
+    from torchrl_playbook.data.collect import collect
+
+    root = Path(__file__).resolve().parents[1]
+    meta = json.loads((root / "datasets" / "PlayTable-v1.json").read_text())
+    settings = {k: meta["generator"][k] for k in ("seed", "max_steps", "hold_steps", "exact", "keep_failed")}
+    for name, subtasks in (("some", ["push_a"]), ("all", None)):
+        shutil.copy(root / "datasets" / "PlayTable-v1.h5", tmp_path / f"{name}.h5")
+        generator = dict(meta["generator"], **({"subtasks": subtasks} if subtasks else {}))
+        (tmp_path / f"{name}.json").write_text(json.dumps(dict(meta, generator=generator)))
+    asked = dict(settings, workers=1)
+    assert collect("PlayTable-v1", 400, tmp_path / "all.h5", **asked)["episodes"] == 400  # the same: kept
+    assert collect("PlayTable-v1", 400, tmp_path / "some.h5", subtasks=("push_a",), **asked)["episodes"] == 400
+    with pytest.raises(FileExistsError, match="already holds another collection .*subtasks=\\['push_a'\\]"):
+        collect("PlayTable-v1", 400, tmp_path / "some.h5", **asked)
+    with pytest.raises(FileExistsError, match="already holds another collection .*subtasks=None"):
+        collect("PlayTable-v1", 400, tmp_path / "all.h5", subtasks=("push_a",), **asked)

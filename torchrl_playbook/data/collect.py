@@ -198,7 +198,10 @@ def collect(
     if out.exists() and json_path(out).exists() and not parts.exists():  # a finished collection: not redone
         done = read_json(json_path(out), "delete it and the .h5 to collect again").get("generator", {})
         asked = dict(config, keep_failed=keep_failed, episodes=episodes)
-        changed = config_differences({k: done[k] for k in asked if k in done}, asked, defaults=dict(exact=False))
+        # the generator's record also holds statistics: compare the settings only ("subtasks" absent: all)
+        fields = set(asked) | {"subtasks"}
+        changed = config_differences({k: v for k, v in done.items() if k in fields}, asked,
+                                     defaults=dict(exact=False, subtasks=None))
         if not changed:
             logger.info("%s already holds this collection (%d episodes); nothing to do", out, episodes)
             return {k: v for k, v in done.items() if k not in config}
