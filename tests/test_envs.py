@@ -44,6 +44,14 @@ def test_padding_and_seeding():
         c = env.reset()["observation"]
         assert a.shape == (1, 48)
         assert torch.equal(a, b) and not torch.equal(a, c)
+        # an unseeded reset follows the last seed, whatever else drew from torch's RNG in between
+        after = []
+        for other in (0, 1):
+            env.set_seed(7)
+            env.reset()
+            torch.manual_seed(other)
+            after.append(env.reset()["observation"])
+        assert torch.equal(*after) and not torch.equal(after[0], a)
         assert (a[:, env.raw_obs_dim :] == 0).all() and a[:, : env.raw_obs_dim].abs().sum() > 0
         with pytest.raises(ValueError, match="smaller than"):
             ManiSkillEnv("LiftPegUpright-v1", obs_pad_to=4)

@@ -154,7 +154,9 @@ class ManiSkillEnv(EnvBase):
             render_backend=render_backend,
             render_mode="rgb_array",
             human_render_camera_configs=dict(width=render_size, height=render_size),
-            **maniskill_kwargs,
+            # an unseeded reset draws its episode seed from the last seed's RNG; without this, ManiSkill places
+            # the objects with the process's torch RNG, which the policy and the sampler draw from too
+            **dict(dict(enhanced_determinism=True), **maniskill_kwargs),
         )
         try:
             env = gym.make(task, **self.make_kwargs)
@@ -254,7 +256,8 @@ class ManiSkillEnv(EnvBase):
         )
 
     def _set_seed(self, seed: Optional[int]) -> None:
-        # ManiSkill seeds at reset: the next reset uses this seed, later ones follow ManiSkill's main RNG.
+        # ManiSkill seeds at reset: the next reset uses this seed, later ones episode seeds drawn from it
+        # (enhanced_determinism)
         self._next_seed = None if seed is None else int(seed)
 
     def render(self) -> torch.Tensor:
