@@ -779,3 +779,21 @@ def test_the_play_table_extension_loads_the_episodes_asked_for_from_a_fuller_fil
     assert [d.num_episodes for d in loaded] == [7, 3]
     _, _, demos = read_play_table_data(tmp_path / "run", tmp_path / "scratch")
     assert [d.num_episodes for d in demos] == [7, 3]
+
+
+def test_the_normalized_reward_is_one_at_the_goal_and_the_gpu_simulator_is_refused():
+    """ManiSkill's normalized dense reward reaches 1 at success whatever the goal's size (it was divided by the four
+    sub-tasks); the GPU simulator, whose lamp path has not run, is refused by name."""
+    import gymnasium as gym
+
+    env = ManiSkillEnv("PlayTable-v1")
+    try:
+        base = env.unwrapped
+        base.reset(seed=0, options={"goal": ["push_a", "pull_b"]})
+        base.conditions = lambda: torch.ones(1, len(SUBTASKS), dtype=torch.bool)  # every sub-task holds
+        reward = base.compute_normalized_dense_reward(None, None, base.evaluate())
+        assert torch.allclose(reward, torch.ones(1)) and bool(base.evaluate()["success"])
+    finally:
+        env.close()
+    with pytest.raises(NotImplementedError, match="CPU simulator only .*num_envs=2"):
+        gym.make("PlayTable-v1", num_envs=2)

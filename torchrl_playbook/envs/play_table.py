@@ -16,7 +16,9 @@ A's top face), so the goal "A in region 1 with C on it" is reached by pushing fi
 :meth:`PlayTableEnv.evaluate` returns, per sub-task, whether its condition holds now (``{name}_now``) and whether
 it held at some step since reset (``{name}``, latched), and ``success``: every sub-task of the episode's goal
 holds now. The goal is ``options={"goal": [names]}`` at reset (default: all four). Initial placements are drawn
-from disjoint boxes, so objects never overlap. Runs on ``physx_cpu`` and on the GPU simulator.
+from disjoint boxes, so objects never overlap. Runs on ``physx_cpu``, one env per process. The GPU simulator is
+refused for now: the button lights the lamp from inside the control step, which on the GPU needs the poses fetched
+first, the lamp's pose written for every sub-scene and applied, and that path has not run on a GPU yet.
 """
 from __future__ import annotations
 
@@ -67,6 +69,11 @@ class PlayTableEnv(BaseEnv):
     subtasks = SUBTASKS
 
     def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, **kwargs):
+        backend = str(kwargs.get("sim_backend", "auto"))
+        if kwargs.get("num_envs", 1) > 1 or backend.startswith(("physx_cuda", "gpu", "cuda")):
+            raise NotImplementedError(f"PlayTable-v1 runs on the CPU simulator only (num_envs=1, sim_backend "
+                                      f"'physx_cpu'), got num_envs={kwargs.get('num_envs', 1)}, sim_backend="
+                                      f"{backend!r}; for several envs use torchrl.envs.ParallelEnv")
         self.robot_init_qpos_noise = robot_init_qpos_noise
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
@@ -181,7 +188,8 @@ class PlayTableEnv(BaseEnv):
         return (self.conditions() & self.goal_mask).float().sum(1)
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
-        return self.compute_dense_reward(obs, action, info) / len(SUBTASKS)
+        # 1 when the goal's sub-tasks all hold, however many the goal names
+        return self.compute_dense_reward(obs, action, info) / self.goal_mask.sum(1).clamp_min(1)
 
 
 def goal_mask(goal) -> torch.Tensor:
