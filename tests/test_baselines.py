@@ -354,3 +354,36 @@ def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     table18.main(argv + ["--report-only"])  # the missing cell is left out, not recomputed
     row = (tmp_path / "table18.md").read_text().splitlines()[2]
     assert row.count("(n=1)") == 3 and row.startswith("| PushCube-v1 | – |")
+
+
+def test_the_td_baselines_refuse_files_without_the_normalized_dense_reward(tmp_path):
+    """CQL and IQL learn from the files' rewards as ManiSkill's normalized dense reward: a file recorded under another
+    reward mode, or without rewards (the loader puts success in their place), is refused before training, naming
+    the file; with the sparse reward (success) or for BC, which reads no reward, it trains."""
+    import h5py
+    import numpy as np
+
+    from torchrl_playbook.data import TrajectoryFileError
+    from torchrl_playbook.pipeline import Run
+    from torchrl_playbook.pipeline.baselines import train_baseline
+    from test_data import _episode, _write
+
+    dense = _write(tmp_path / "dense.h5", [_episode(12, seed=i) for i in range(3)])
+    meta = json.loads(dense.with_suffix(".json").read_text())
+    meta["env_info"]["env_kwargs"] = {"reward_mode": "dense"}
+    dense.with_suffix(".json").write_text(json.dumps(meta))
+    bare = _write(tmp_path / "bare.h5", [_episode(12, seed=i) for i in range(3)])
+    with h5py.File(bare, "a") as f:  # a file of another writer, with no rewards
+        for name in list(f):
+            del f[name]["rewards"]
+    cfg = BaselineConfig(steps=2, batch_size=8, hidden=16, depth=1)
+    for path, message in ((dense, "dense.json: env_info.env_kwargs.reward_mode is 'dense'"),
+                          (bare, "bare.h5: traj_0 has no rewards")):
+        demos = load_demonstrations(path, scratch_dir=tmp_path / f"rb_{path.stem}")
+        for method in ("cql", "iql"):
+            with pytest.raises(TrajectoryFileError, match=message):
+                train_baseline(method, cfg, demos, Run(tmp_path / f"{method}_{path.stem}", progress=False))
+            train_baseline(method, dataclasses.replace(cfg, reward="sparse"), demos,
+                           Run(tmp_path / f"{method}_{path.stem}_sparse", progress=False))
+        train_baseline("bc", cfg, demos, Run(tmp_path / f"bc_{path.stem}", progress=False))
+    assert np.isfinite(float(load_demonstrations(bare, scratch_dir=tmp_path / "x").storage[:]["next", "reward"].sum()))

@@ -1,10 +1,12 @@
 """The stages of an offline baseline (BC, CQL, IQL): train on one task's transitions, then act."""
 from __future__ import annotations
 
+import h5py
 import torch
 
 from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, make_actor, make_baseline
-from torchrl_playbook.data import Demonstrations
+from torchrl_playbook.data import Demonstrations, TrajectoryFileError
+from torchrl_playbook.data.trajectories import json_path, read_metadata
 from torchrl_playbook.pipeline.run import Run
 from torchrl_playbook.training import OfflineTrainer
 
@@ -15,6 +17,8 @@ def train_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run:
     actor in eval mode) and the training wall time of all its steps (from the checkpointed log, so a resumed or
     already finished run reports its whole training)."""
     baseline = make_baseline(method, cfg, demos, action_spec(demos.action_dim), match_params=match_params)
+    if baseline.uses_targets and cfg.reward == "dense":
+        check_dense_rewards(demos)
     optimizer = torch.optim.Adam(baseline.loss.parameters(), cfg.lr)
     trainer = OfflineTrainer(name or method, baseline.loss, baseline.loss_fn(), optimizer,
                              demos.step_buffer(cfg.batch_size).sample, cfg.steps,
@@ -24,6 +28,23 @@ def train_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run:
     baseline.actor.eval()
     # rows logged before "wall_s" existed: their rate was log_every over the interval's wall time
     return baseline, sum(r.get("wall_s", trainer.log_every / r["steps_per_s"]) for r in trainer.history)
+
+
+def check_dense_rewards(demos: Demonstrations) -> None:
+    """The files' rewards must be ManiSkill's normalized dense reward, the scale the TD targets are tuned for: a file
+    recorded under another ``reward_mode``, or without rewards (the loader then puts success in their place), is
+    refused naming the file, before training."""
+    for path in demos.files:
+        mode = read_metadata(path).get("env_info", {}).get("env_kwargs", {}).get("reward_mode")
+        if mode not in (None, "normalized_dense"):
+            raise TrajectoryFileError(f"{json_path(path)}: env_info.env_kwargs.reward_mode is {mode!r}, but the "
+                                      "baselines learn from ManiSkill's 'normalized_dense' reward; record the file "
+                                      "with it, or pass --baseline.reward sparse (success as the reward)")
+        with h5py.File(path) as f:
+            missing = [name for name in f if name.startswith("traj_") and "rewards" not in f[name]]
+        if missing:
+            raise TrajectoryFileError(f"{path}: {missing[0]} has no rewards (and {len(missing) - 1} more "
+                                      "episodes), which the dense reward needs; pass --baseline.reward sparse")
 
 
 def baseline_policy(baseline: Baseline, demos: Demonstrations, spec):
