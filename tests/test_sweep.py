@@ -18,6 +18,13 @@ def test_grid_names_every_combination_and_refuses_bad_items():
     assert sweep._flag_args("data.files=a.h5 b.h5") == ["--data.files", "a.h5", "b.h5"]
     with pytest.raises(ValueError, match="FLAG=V1,V2"):
         sweep.SweepConfig(grid=("playbook.horizon=",))
+    # what the sweep sets for every trial is not swept or fixed: the trials' seeds and threads would be another's
+    with pytest.raises(FieldError, match="grid 'seed' is the sweep's own \\(--seeds\\)"):
+        sweep.SweepConfig(grid=("seed=0,1",))
+    with pytest.raises(FieldError, match="fixed 'threads' is the sweep's own \\(--cpus-per-trial\\)"):
+        sweep.SweepConfig(fixed=("threads=4",))
+    with pytest.raises(FieldError, match="'eval.seed'"):
+        sweep.SweepConfig(fixed=("eval.seed=3",))
 
 
 @pytest.mark.slow

@@ -38,6 +38,12 @@ from torchrl_playbook.io import ConfigMismatchError, compare_config, read_json, 
 logger = logging.getLogger(__name__)
 
 
+SWEEP_OWNS = {"seed": "--seeds", "eval.seed": "each trial's seed", "threads": "--cpus-per-trial",
+              "run-dir": "one folder per trial under --out", "force": "a finished trial is never rerun",
+              "no-progress": "always set"}
+"""recipe flags every trial gets from the sweep itself, so neither --grid nor --fixed may set them"""
+
+
 @dataclass
 class SweepConfig:
     """A grid of recipe flags, the seeds, and where the trials run."""
@@ -77,6 +83,11 @@ class SweepConfig:
             flag, _, values = item.partition("=")
             if not flag or not values or any(v == "" for v in values.split(",")):
                 raise FieldError(self, "grid", f"items must read FLAG=V1,V2,..., got {item!r}")
+        for name in ("grid", "fixed"):
+            for item in getattr(self, name):
+                flag = item.partition("=")[0].replace("_", "-")
+                if flag in SWEEP_OWNS:
+                    raise FieldError(self, name, f"{flag!r} is the sweep's own ({SWEEP_OWNS[flag]}), got {item!r}")
 
 
 def _flag_args(item: str) -> list[str]:
