@@ -45,7 +45,7 @@ from torchrl_playbook.io import write_json
 from torchrl_playbook.pipeline import SelectorPolicy, convert, load_data, open_run, train_playbook, train_psi
 from torchrl_playbook.pipeline.extend import kept_episodes, train_extension
 from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
-from torchrl_playbook.pipeline.run import remove_matching, run_recipe
+from torchrl_playbook.pipeline.run import remove_matching, run_recipe, wall_time
 from torchrl_playbook.planning import PsiGreedy, continual_chain_table, evaluate_scenarios, make_scenarios
 from torchrl_playbook.planning.mcts import MCTSConfig, MCTSPlanner, PlanningSet, search_suffix
 from torchrl_playbook.planning.scenarios import evaluation_seed, subtask_success
@@ -234,7 +234,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
                     rows=[{f"{n}_k{k}": s for (n, k), s in row.items()} for row in rows]),
                run.dir / "results.json", indent=1)
     run.write_timings(time.time() - start)
-    return dict(rows=rows, table=table, run_dir=str(run.dir), timings=run.timings)
+    return dict(rows=rows, table=table, run_dir=str(run.dir), timings=run.timings, total_timings=run.total_timings)
 
 
 def play_origins(summary: dict | None, plays_per_step: list[int]) -> dict[str, list[float]]:
@@ -298,4 +298,4 @@ def plot(rows, usage: dict, path: Path) -> None:
 
 if __name__ == "__main__":
     run_recipe(ExtendPlanConfig, PRESETS, main, __doc__, lambda out: f"\nContinual play learning on {TASK}, run "
-               f"folder {out['run_dir']}\n\n{out['table']}\n\nwall time {out['timings']['total_s']:.0f} s")
+               f"folder {out['run_dir']}\n\n{out['table']}\n\n{wall_time(out['total_timings'], {})}")

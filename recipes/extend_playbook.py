@@ -39,7 +39,7 @@ from torchrl_playbook.pipeline.extend import (
 )
 from torchrl_playbook.modules.playbook import Normalizer
 from torchrl_playbook.modules.policy import make_playbook_policy
-from torchrl_playbook.pipeline.run import remove_matching, run_recipe
+from torchrl_playbook.pipeline.run import remove_matching, run_recipe, wall_time
 from torchrl_playbook.training.trainer import load_checkpoint, rng_state, set_rng_state
 
 
@@ -185,7 +185,7 @@ def main(cfg: ExtendConfig) -> dict:
                indent=1)
     _plot_usage(usage, cfg.tasks, run.dir / "continual_usage.png")
     run.write_timings(time.time() - start)
-    return dict(rows=rows, table=table, usage=usage, run_dir=str(run.dir), timings=run.timings)
+    return dict(rows=rows, table=table, usage=usage, run_dir=str(run.dir), timings=run.timings, total_timings=run.total_timings)
 
 
 def _resize_projection(playbook, state: dict) -> None:
@@ -243,4 +243,4 @@ def _table(tasks, rows) -> str:
 
 if __name__ == "__main__":
     run_recipe(ExtendConfig, PRESETS, main, __doc__, lambda out: f"\nContinual play learning, run folder "
-               f"{out['run_dir']}\n\n{out['table']}\n\nwall time {out['timings']['total_s']:.0f} s")
+               f"{out['run_dir']}\n\n{out['table']}\n\n{wall_time(out['total_timings'], {})}")

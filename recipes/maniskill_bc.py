@@ -20,7 +20,7 @@ from torchrl_playbook.pipeline import (
     convert, load_data, open_run, playbook_bc_policy, remove_stale_outputs, save_playbook_bc, train_play_bc,
     train_playbook,
 )
-from torchrl_playbook.pipeline.run import run_recipe
+from torchrl_playbook.pipeline.run import run_recipe, wall_time
 
 
 def main(cfg: PlaybookBCConfig) -> dict:
@@ -52,13 +52,12 @@ def main(cfg: PlaybookBCConfig) -> dict:
     table = results_table(rows)
     (run.dir / "results.md").write_text(table + "\n")
     run.write_timings(time.time() - start)
-    return dict(rows=rows, table=table, timings=run.timings, run_dir=str(run.dir))
+    return dict(rows=rows, table=table, timings=run.timings, total_timings=run.total_timings, run_dir=str(run.dir))
 
 
 def _describe(out: dict) -> str:
-    t = out["timings"]
-    return (f"\nPlaybook+BC, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: total {t['total_s']:.0f} s "
-            f"(playbook {t['playbook_s']:.0f} s, play BC {t['play_bc_s']:.0f} s, evaluation {t['eval_s']:.0f} s)")
+    parts = dict(playbook_s="playbook", play_bc_s="play BC", eval_s="evaluation")
+    return f"\nPlaybook+BC, run folder {out['run_dir']}\n\n{out['table']}\n\n{wall_time(out['total_timings'], parts)}"
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from torchrl_playbook.pipeline import (
     SelectorPolicy, convert, load_data, open_run, train_gcbc, train_playbook, train_psi,
 )
 from torchrl_playbook.pipeline.plan import remove_stale_plan_outputs, train_delta
-from torchrl_playbook.pipeline.run import run_recipe
+from torchrl_playbook.pipeline.run import run_recipe, wall_time
 from torchrl_playbook.planning.beam import BeamSearchPlanner
 from torchrl_playbook.planning.mcts import MCTSPlanner, PlanningSet
 from torchrl_playbook.planning import (
@@ -110,14 +110,12 @@ def main(cfg: PlanConfig) -> dict:
     table = "\n\n".join(chain_table({name: [summaries[name, k]] for name in selectors}, k) for k in sets)
     (run.dir / "results.md").write_text(table + "\n")
     run.write_timings(time.time() - start)
-    return dict(summaries=summaries, table=table, timings=run.timings, run_dir=str(run.dir))
+    return dict(summaries=summaries, table=table, timings=run.timings, total_timings=run.total_timings, run_dir=str(run.dir))
 
 
 def _describe(out: dict) -> str:
-    t = out["timings"]
-    return (f"\nPlaybook goal-conditioned selection, run folder {out['run_dir']}\n\n{out['table']}\n\nwall time: "
-            f"total {t['total_s']:.0f} s (" + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items() if k != "total_s")
-            + ")")
+    return (f"\nPlaybook goal-conditioned selection, run folder {out['run_dir']}\n\n{out['table']}\n\n"
+            + wall_time(out["total_timings"]))
 
 
 if __name__ == "__main__":

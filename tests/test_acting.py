@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -259,3 +260,44 @@ def test_a_killed_run_logs_each_step_once_and_a_bad_checkpoint_names_itself(tmp_
     (tmp_path / "ckpt.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(RuntimeError, match="ckpt.pt: not a loadable checkpoint .*delete it to train this stage"):
         trainer(None).run()
+
+
+def test_a_resumed_run_logs_into_the_same_wandb_run(tmp_path, monkeypatch):
+    """wandb (offline) is given one id per run folder, kept in it, so a killed and resumed run's metrics land in the
+    run it started instead of a new one per process."""
+    from torchrl_playbook.config import LoggerConfig
+    from torchrl_playbook.pipeline.run import make_logger
+
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    ids = []
+    for _ in range(2):  # the first process, then the resumed one
+        log = make_logger(LoggerConfig(backend="wandb"), tmp_path / "run", "playbook_bc")
+        ids.append(log.experiment.id)
+        log.experiment.finish()
+    other = make_logger(LoggerConfig(backend="wandb"), tmp_path / "other", "playbook_bc")
+    assert ids[0] == ids[1] == (tmp_path / "run" / "metrics" / "wandb_id").read_text() != other.experiment.id
+    other.experiment.finish()
+
+
+def test_a_resumed_folder_reports_the_wall_time_of_all_its_runs(tmp_path):
+    """timings.json sums each stage over the processes that ran in the folder (a resumed main job used to report
+    only its last sitting, its training ~0 s), written as each stage ends, with the last process's own beside."""
+    import json
+
+    from torchrl_playbook.config import RunConfig
+    from torchrl_playbook.pipeline import open_run
+    from torchrl_playbook.pipeline.run import wall_time
+
+    cfg = {"a": 1}
+    for sitting, seconds in enumerate((0.2, 0.05)):
+        run = open_run(cfg, "t", 0, RunConfig(run_dir=str(tmp_path / "run"), progress=False))
+        with run.stage("playbook"):
+            time.sleep(seconds)
+        on_disk = json.loads((tmp_path / "run" / "timings.json").read_text())
+        assert on_disk["processes"] == sitting + 1 and on_disk["this_process"]["playbook_s"] >= seconds
+        run.write_timings(seconds + 0.01)
+    total = json.loads((tmp_path / "run" / "timings.json").read_text())
+    assert total["playbook_s"] >= 0.25 and total["total_s"] == pytest.approx(0.27)
+    assert total["this_process"]["total_s"] == pytest.approx(0.06) and total == dict(run.total_timings,
+                                                                                       this_process=run.timings)
+    assert wall_time(run.total_timings, {"playbook_s": "playbook"}).endswith("summed over the 2 runs in this folder")

@@ -45,6 +45,12 @@ def atomic_save(obj, path: str | os.PathLike) -> None:
         torch.save(obj, tmp)
 
 
+def write_text(text: str, path: str | os.PathLike) -> None:
+    """A text file through :func:`atomic_path`."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
 def write_json(obj, path: str | os.PathLike, indent: int | None = None) -> None:
     """JSON through :func:`atomic_path`."""
     with atomic_path(path) as tmp:

@@ -14,7 +14,7 @@ again. New trials beside finished ones are refused when the finished trials' fla
 they recorded (a recipe default changed since): their flags are named (their old values in ``--fixed`` of another
 ``--out`` train those trials' config). Results: ``OUT/sweep.csv`` (one row per trial and task), ``OUT/sweep.md`` (mean ± std over seeds per
 grid point) and ``OUT/sweep_<axis>.png`` per swept axis. Each trial logs through the recipe's TorchRL logger
-(``--fixed logger.backend=wandb``: one wandb run per trial, offline by default).
+(``--fixed logger.backend=wandb``: one wandb run per trial, offline by default, grouped by the sweep's folder name).
 """
 from __future__ import annotations
 
@@ -176,7 +176,9 @@ def run_trial(trial: dict, cfg: SweepConfig, out: Path) -> dict:
     run_dir = out / "trials" / trial["name"]
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(ROOT / cfg.recipe), "--run-dir", str(run_dir), *trial_args(trial, cfg)]
-    env = dict(os.environ, OMP_NUM_THREADS=str(cfg.cpus_per_trial), MKL_NUM_THREADS=str(cfg.cpus_per_trial))
+    # wandb groups a sweep's trials by its folder (WANDB_RUN_GROUP: no flag, so the trials' commands stay as recorded)
+    env = dict(os.environ, OMP_NUM_THREADS=str(cfg.cpus_per_trial), MKL_NUM_THREADS=str(cfg.cpus_per_trial),
+               WANDB_RUN_GROUP=os.environ.get("WANDB_RUN_GROUP", Path(cfg.out).resolve().name))
     with open(run_dir / "log.txt", "a") as log:
         done = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     if done.returncode != 0:

@@ -21,7 +21,7 @@ from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_playbook.checks import flag_name
 from torchrl_playbook.config import LoggerConfig, RunConfig, resolve_files, to_dict
-from torchrl_playbook.io import compare_config, flatten, write_json
+from torchrl_playbook.io import compare_config, flatten, read_json, write_json, write_text
 from torchrl_playbook.training import seed_everything
 
 logger = logging.getLogger(__name__)
@@ -44,6 +44,9 @@ class Run:
     compile: bool = False
     """torch.compile the playbook loss's NLL term (``RunConfig.compile``)"""
     timings: dict = field(default_factory=dict)
+    """this process's wall time per stage"""
+    earlier_timings: dict = field(default_factory=dict)
+    """what the folder's ``timings.json`` held when this process opened it (earlier processes' totals)"""
     config_record: Optional[dict] = None
     """the config to record in ``config.json`` by :meth:`record_config` (None: recorded already)"""
 
@@ -53,7 +56,8 @@ class Run:
         logger.info("stage %s", name)
         start = time.time()
         yield
-        self.timings[f"{name}_s"] = time.time() - start
+        self.timings[f"{name}_s"] = self.timings.get(f"{name}_s", 0.0) + time.time() - start
+        self._save_timings()
 
     def record_config(self) -> None:
         """Record the run's config, once its data has loaded (so that a run refused for its data, a mistyped
@@ -66,9 +70,32 @@ class Run:
         if self.logger is not None:
             self.logger.log_scalar(key, value, step=step)
 
+    @property
+    def total_timings(self) -> dict:
+        """Wall time per stage summed over every process that ran in this folder (a resumed run's training counts
+        its earlier sittings; a stage cut short by a kill is not counted), and ``processes``, how many ran."""
+        earlier = {k: v for k, v in self.earlier_timings.items() if k not in ("processes", "this_process")}
+        total = {k: earlier.get(k, 0.0) + self.timings.get(k, 0.0) for k in {*earlier, *self.timings}}
+        return dict(total, processes=int(self.earlier_timings.get("processes", 0)) + 1)
+
+    def _save_timings(self) -> None:
+        write_json(dict(self.total_timings, this_process=self.timings), self.dir / "timings.json", indent=1)
+
     def write_timings(self, total_s: float) -> None:
+        """Record this process's whole wall time (``timings.json`` holds the folder's totals, :attr:`total_timings`,
+        and this process's own under ``this_process``)."""
         self.timings["total_s"] = total_s
-        write_json(self.timings, self.dir / "timings.json", indent=1)
+        self._save_timings()
+
+
+def wall_time(total: dict, parts: Optional[dict] = None) -> str:
+    """``wall time: total 489 s (playbook 410 s, ...)`` from :attr:`Run.total_timings`; ``parts`` maps stage keys
+    to the names shown (default: every stage); a folder several processes ran in says how many."""
+    parts = parts if parts is not None else {k: k[:-2] for k in total if k.endswith("_s") and k != "total_s"}
+    shown = ", ".join(f"{name} {total[k]:.0f} s" for k, name in parts.items() if k in total)
+    runs = total.get("processes", 1)
+    return (f"wall time: total {total.get('total_s', 0.0):.0f} s" + (f" ({shown})" if shown else "")
+            + (f", summed over the {runs} runs in this folder" if runs > 1 else ""))
 
 
 def make_logger(cfg: LoggerConfig, run_dir: Path, exp_name: str) -> Logger:
@@ -77,7 +104,15 @@ def make_logger(cfg: LoggerConfig, run_dir: Path, exp_name: str) -> Logger:
         raise ImportError(f"--logger.backend {cfg.backend} needs the {needs!r} package: pip install -e '.[{needs}]'")
     kwargs = {}
     if cfg.backend == "wandb":
-        kwargs["wandb_kwargs"] = dict(mode=cfg.wandb_mode, project=cfg.project, dir=str(run_dir))
+        # one wandb run per run folder: a resumed run logs on into the run it started (wandb resumes by id)
+        id_file = run_dir / "metrics" / "wandb_id"
+        if not id_file.exists():
+            import uuid
+
+            id_file.parent.mkdir(parents=True, exist_ok=True)
+            write_text(uuid.uuid4().hex[:16], id_file)
+        kwargs["wandb_kwargs"] = dict(mode=cfg.wandb_mode, project=cfg.project, dir=str(run_dir),
+                                      id=id_file.read_text().strip())
     return get_logger(cfg.backend, logger_name=str(run_dir / "metrics"), experiment_name=exp_name, **kwargs)
 
 
@@ -152,7 +187,10 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     run_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(seed)
     log = make_logger(logger_cfg, run_dir, name) if logger_cfg is not None else None
-    return Run(dir=run_dir, logger=log, progress=run.progress, compile=run.compile, config_record=pending)
+    timings = run_dir / "timings.json"
+    earlier = read_json(timings, "delete it (only the wall times are lost)") if timings.exists() else {}
+    return Run(dir=run_dir, logger=log, progress=run.progress, compile=run.compile, config_record=pending,
+               earlier_timings=earlier if "processes" in earlier else {})
 
 
 FILE_FIELDS = ("files", "extra_files")
