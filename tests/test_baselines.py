@@ -387,3 +387,39 @@ def test_the_td_baselines_refuse_files_without_the_normalized_dense_reward(tmp_p
                            Run(tmp_path / f"{method}_{path.stem}_sparse", progress=False))
         train_baseline("bc", cfg, demos, Run(tmp_path / f"bc_{path.stem}", progress=False))
     assert np.isfinite(float(load_demonstrations(bare, scratch_dir=tmp_path / "x").storage[:]["next", "reward"].sum()))
+
+
+def test_table18_cells_of_other_data_or_another_playbook_task_set_do_not_join_a_folder(tmp_path, monkeypatch):
+    """New cells must learn from the folder's data (cells_config.json names its data folder; a baseline's run folder
+    its file) and a new seed's playbook from the other seeds' tasks; folders recorded before these fields read as
+    the default data folder's and resume."""
+    cfg = table18.Table18Config(tasks=("PushCube-v1",), methods=("bc",), seeds=(0,), out=str(tmp_path))
+    record = table18.cells_config(cfg, 1000)
+    assert record["data_dir"] == str((ROOT / "datasets").resolve())
+    del record["data_dir"]  # a folder recorded before the field
+    (tmp_path / "cells_config.json").write_text(json.dumps(record))
+    table18.guard_cells(cfg, tmp_path, 1000)
+    other = tmp_path / "other_data"
+    (other / "PushCube-v1.h5").parent.mkdir()
+    (other / "PushCube-v1.h5").write_bytes(b"")  # another file (not opened: the guards refuse first)
+    with pytest.raises(ConfigMismatchError, match="data_dir: '<absent>' -> '.*other_data'"):
+        table18.guard_cells(dataclasses.replace(cfg, data_dir=str(other)), tmp_path, 1000)
+    # a baseline's unfinished run folder, recorded before it named its file: resumes on the default data only
+    monkeypatch.setattr(table18, "load_data", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):  # opened, recorded nothing yet
+        table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
+    run_dir = tmp_path / "runs" / "bc__PushCube-v1__0"
+    (run_dir / "config.json").write_text(json.dumps(dict(
+        method="bc", task="PushCube-v1", seed=0, baseline=dataclasses.asdict(cfg.baseline), max_episodes_per_file=None,
+        match_params=1000)))
+    with pytest.raises(KeyboardInterrupt):
+        table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
+    with pytest.raises(ConfigMismatchError, match="files: '<absent>' -> \\['.*other_data/PushCube-v1.h5'\\]"):
+        table18.run_baseline_cell(dataclasses.replace(cfg, data_dir=str(other)), tmp_path, "bc", "PushCube-v1", 0,
+                                  match_params=1000)
+    # a playbook seed learning from other tasks than the folder's playbooks did is refused before training
+    table18.write_cell(table18.cell_path(tmp_path, "playbook_bc", "PushCube-v1", 0), dict(
+        task="PushCube-v1", episodes=1, success_once_per_episode=[True], success_at_end_per_episode=[True],
+        episode_seeds=[0], method="playbook_bc", train_seed=0, playbook_tasks=["PushCube-v1", "LiftPegUpright-v1"]))
+    with pytest.raises(ConfigMismatchError, match="seed 0 learned from \\['PushCube-v1', 'LiftPegUpright-v1'\\]"):
+        table18.run_playbook_cells(cfg, tmp_path, 1)

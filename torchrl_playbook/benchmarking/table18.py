@@ -36,7 +36,7 @@ from torchrl_playbook.benchmarking.sweep import exit_if_failed, run_on_tune
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import (
     MAIN_JOB_STEPS, MAX_EVAL_SEED, DataConfig, EvalConfig, LoggerConfig, PlayBCTrainConfig, PlaybookTrainConfig,
-    RunConfig, check_window_stride, cli, main_job_playbook,
+    RunConfig, check_window_stride, cli, main_job_playbook, resolve_files,
 )
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.data import TrajectoryFileError
@@ -146,10 +146,28 @@ class PlaybookCellConfig:
 HINT = "delete that folder, or pick another --out"
 
 
+def data_file(data_dir: str, task: str) -> str:
+    """A task's demonstration file as the cells record it: resolved, so a folder run with and without --ray (whose
+    workers get absolute paths) records one file one way."""
+    return str(resolve_files([Path(data_dir) / f"{task}.h5"])[0].resolve())
+
+
+DEFAULT_DATA_DIR = Table18Config.data_dir
+"""the data of records made before they named their files"""
+
+
 def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
     """One playbook on all tasks' data, one play BC per task, each task evaluated: the main recipe's stages."""
     if all(cell_path(out, "playbook_bc", t, seed).exists() for t in cfg.tasks):
         return
+    # the other seeds' playbooks must have learned from the same tasks (cells recorded before this name none)
+    other = {(k[2], tuple(c["playbook_tasks"])) for k, c in finished_cells(out).items()
+             if k[0] == "playbook_bc" and "playbook_tasks" in c and tuple(c["playbook_tasks"]) != tuple(cfg.tasks)}
+    if other:
+        seed_other, tasks = sorted(other)[0]
+        raise ConfigMismatchError(f"{out}: the playbook of seed {seed_other} learned from {list(tasks)}; this one "
+                                  f"would learn from {list(cfg.tasks)} (--tasks), and one row would mix them; give "
+                                  "--tasks as those cells were trained, or pick another --out")
     cell = PlaybookCellConfig(
         data=DataConfig(files=tuple(str(Path(cfg.data_dir) / f"{t}.h5") for t in cfg.tasks),
                         max_episodes_per_file=cfg.max_episodes_per_file),
@@ -168,7 +186,8 @@ def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
             return playbook_bc_policy(playbook, bc, task_id, env.action_spec)
 
         row = evaluate_task(policy, task, demos.obs_dim, cell.eval, run.dir / "eval", run.progress, demos=demos)
-        write_cell(cell_path(out, "playbook_bc", task, seed), dict(row, method="playbook_bc", train_seed=seed))
+        write_cell(cell_path(out, "playbook_bc", task, seed), dict(row, method="playbook_bc", train_seed=seed,
+                                                                   playbook_tasks=list(cfg.tasks)))
 
 
 def write_cell(path: Path, row: dict) -> None:
@@ -180,10 +199,12 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
     path = cell_path(out, method, task, seed)
     if path.exists():
         return
-    run = open_run(dict(method=method, task=task, seed=seed, baseline=dataclasses.asdict(cfg.baseline),
-                        max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params),
-                   f"{method}__{task}", seed,
-                   RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT)
+    record = dict(method=method, task=task, seed=seed, baseline=dataclasses.asdict(cfg.baseline),
+                  max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params,
+                  files=[data_file(cfg.data_dir, task)])
+    run = open_run(record, f"{method}__{task}", seed,
+                   RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT,
+                   defaults=dict(record, files=[data_file(DEFAULT_DATA_DIR, task)]))
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = load_data(data, run, horizon=1)
     run.record_config()
@@ -218,7 +239,8 @@ def cells_config(cfg: Table18Config, match_params: int) -> dict:
     baselines' width matched to it, the training lengths, the episodes)."""
     return dict(playbook=dataclasses.asdict(cfg.playbook), play_bc=dataclasses.asdict(cfg.play_bc),
                 baseline=dataclasses.asdict(cfg.baseline), match_params=match_params, episodes=cfg.episodes,
-                max_episodes_per_file=cfg.max_episodes_per_file)
+                max_episodes_per_file=cfg.max_episodes_per_file,
+                data_dir=str(resolve_files([cfg.data_dir])[0].resolve()))
 
 
 def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
@@ -229,8 +251,10 @@ def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
     if not path.exists() and finished_cells(out):
         logger.warning("%s: its cells predate cells_config.json; new cells are not checked against them", out)
         return
-    check_config(path, cells_config(cfg, match_params), hint=f"pick another --out, or give the flags {out}'s "
-                 "cells were trained with (its cells_config.json)")
+    record = cells_config(cfg, match_params)
+    earlier = dict(record, data_dir=str(resolve_files([DEFAULT_DATA_DIR])[0].resolve()))  # records naming no folder
+    check_config(path, record, defaults=earlier, hint=f"pick another --out, or give the flags {out}'s cells were "
+                 "trained with (its cells_config.json)")
 
 
 def finished_cells(out: Path) -> dict:

@@ -160,6 +160,7 @@ def _defaults(config) -> Optional[dict]:
 
 def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None, *,
              on_force: Optional[Callable[[Path, list[str], dict, dict], None]] = None,
+             defaults: Optional[dict] = None,
              hint: str = "start a new --run-dir, or pass --force to resume under the new config") -> Run:
     """Create or resume the run folder of ``config`` (a recipe's whole config, a dataclass or a dict); then set
     torch's threads, seed every RNG and open the logger.
@@ -167,13 +168,15 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     A folder that holds work done under another config is refused (:class:`ConfigMismatchError` naming the flags
     that differ and ``hint``) unless ``run.force``; then ``on_force(run_dir, changed, old, new)`` (the changed
     dotted fields, the recorded and the new config flattened) removes what the changes make stale. The config is recorded by :meth:`Run.record_config`.
+    ``defaults``: how a record lacking a field is read (default: a config dataclass's own defaults).
     """
     if run.threads:
         torch.set_num_threads(run.threads)
     run_dir = Path(run.run_dir or f"runs/{name}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     record = config if isinstance(config, dict) else to_dict(config)
     compared = compare_config(run_dir / "config.json", record, ignore=NOT_RESULTS, force=run.force, hint=hint,
-                              name_of=lambda field: flag_name(config, field), defaults=_defaults(config),
+                              name_of=lambda field: flag_name(config, field),
+                              defaults=defaults if defaults is not None else _defaults(config),
                               canonical=same_files)
     pending = record
     if compared is not None:
