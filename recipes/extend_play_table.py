@@ -41,7 +41,7 @@ from torchrl_playbook.config import (
 )
 from torchrl_playbook.data import TrajectoryFileError, read_metadata
 from torchrl_playbook.envs.play_table import SUBTASKS, step_file, step_subtasks
-from torchrl_playbook.io import write_json
+from torchrl_playbook.io import write_json, write_text
 from torchrl_playbook.pipeline import SelectorPolicy, convert, load_data, open_run, train_playbook, train_psi
 from torchrl_playbook.pipeline.extend import kept_episodes, train_extension
 from torchrl_playbook.pipeline.plan import KEEPS_EVALUATIONS, train_delta
@@ -227,7 +227,7 @@ def main(cfg: ExtendPlanConfig) -> dict:
     usage = play_origins(rows[-1].get(("mcts", 1)), plays) if 1 in chains else {}
     if usage:
         table += "\n\n" + usage_table(usage, len(plays))
-    (run.dir / "results.md").write_text(table + "\n")
+    write_text(table + "\n", run.dir / "results.md")
     if 1 in chains:
         plot(rows, usage, run.dir / "results.png")
     write_json(dict(steps=list(cfg.steps), plays_per_step=plays, usage=usage,

@@ -32,7 +32,7 @@ from torchrl_playbook.config import (
 )
 from torchrl_playbook.data import TrajectoryFileError
 from torchrl_playbook.evaluation import evaluate_task
-from torchrl_playbook.io import atomic_save, write_json
+from torchrl_playbook.io import atomic_save, write_json, write_text
 from torchrl_playbook.pipeline import convert, load_data, open_run, train_play_bc, train_playbook
 from torchrl_playbook.pipeline.extend import (
     MixedSampler, PaddedSelector, distill_embedding, kept_episodes, step_extension, train_extension,
@@ -180,7 +180,7 @@ def main(cfg: ExtendConfig) -> dict:
             usage.setdefault(f"step{step}", {})[t] = hist
         rows.append(row)
     table = _table(cfg.tasks, rows)
-    (run.dir / "results.md").write_text(table + "\n")
+    write_text(table + "\n", run.dir / "results.md")
     write_json(dict(usage=usage, plays_per_step=sizes, distilled=distilled), run.dir / "continual_usage.json",
                indent=1)
     _plot_usage(usage, cfg.tasks, run.dir / "continual_usage.png")

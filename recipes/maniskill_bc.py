@@ -16,6 +16,7 @@ import time
 
 from torchrl_playbook.config import PLAYBOOK_BC_PRESETS, PlaybookBCConfig
 from torchrl_playbook.evaluation import evaluate_task, results_table
+from torchrl_playbook.io import write_text
 from torchrl_playbook.pipeline import (
     convert, load_data, open_run, playbook_bc_policy, remove_stale_outputs, save_playbook_bc, train_play_bc,
     train_playbook,
@@ -50,7 +51,7 @@ def main(cfg: PlaybookBCConfig) -> dict:
                 run.log(f"eval/{task}/success_once", rows[-1]["success_once"])
                 run.log(f"eval/{task}/success_at_end", rows[-1]["success_at_end"])
     table = results_table(rows)
-    (run.dir / "results.md").write_text(table + "\n")
+    write_text(table + "\n", run.dir / "results.md")
     run.write_timings(time.time() - start)
     return dict(rows=rows, table=table, timings=run.timings, total_timings=run.total_timings, run_dir=str(run.dir))
 

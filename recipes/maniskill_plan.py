@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from torchrl_playbook.config import PLAN_PRESETS, PlanConfig
+from torchrl_playbook.io import write_text
 from torchrl_playbook.pipeline import (
     SelectorPolicy, convert, load_data, open_run, train_gcbc, train_playbook, train_psi,
 )
@@ -108,7 +109,7 @@ def main(cfg: PlanConfig) -> dict:
                 if not cached:
                     run.log(f"eval/{name}/k{k}/avg_length", summaries[name, k]["avg_length"])
     table = "\n\n".join(chain_table({name: [summaries[name, k]] for name in selectors}, k) for k in sets)
-    (run.dir / "results.md").write_text(table + "\n")
+    write_text(table + "\n", run.dir / "results.md")
     run.write_timings(time.time() - start)
     return dict(summaries=summaries, table=table, timings=run.timings, total_timings=run.total_timings, run_dir=str(run.dir))
 

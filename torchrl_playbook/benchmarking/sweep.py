@@ -33,7 +33,9 @@ import numpy as np
 
 from torchrl_playbook.checks import FieldError, check_range, positive, run_checks
 from torchrl_playbook.config import ROOT, cli
-from torchrl_playbook.io import ConfigMismatchError, compare_config, read_json, write_json, written
+from torchrl_playbook.io import (
+    ConfigMismatchError, atomic_path, compare_config, read_json, write_json, write_text, written,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -255,7 +257,7 @@ def write_outputs(cfg: SweepConfig, results: Sequence[dict]) -> str:
     out = Path(cfg.out)
     axes = [item.partition("=")[0] for item in cfg.grid]
     rows = [dict(**r["point"], seed=r["seed"], task=task, **v) for r in results for task, v in r["tasks"].items()]
-    with open(out / "sweep.csv", "w", newline="") as f:
+    with atomic_path(out / "sweep.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=axes + ["seed", "task", "success_once", "success_at_end", "episodes"])
         w.writeheader()
         w.writerows(rows)
@@ -269,7 +271,7 @@ def write_outputs(cfg: SweepConfig, results: Sequence[dict]) -> str:
         cells = [f"{np.mean(v):.2f} ± {np.std(v):.2f} (n={len(v)})" if (v := per_task.get(t)) else "–" for t in tasks]
         lines.append("| " + " | ".join(list(key) + cells) + " |")
     table = "\n".join(lines)
-    (out / "sweep.md").write_text(table + "\n")
+    write_text(table + "\n", out / "sweep.md")
     _plots(out, axes, tasks, rows)
     return table
 

@@ -40,7 +40,9 @@ from torchrl_playbook.config import (
 )
 from torchrl_playbook.evaluation import evaluate_task
 from torchrl_playbook.data import TrajectoryFileError
-from torchrl_playbook.io import ConfigMismatchError, UnreadableFileError, check_config, read_json, write_json, written
+from torchrl_playbook.io import (
+    ConfigMismatchError, UnreadableFileError, atomic_path, check_config, read_json, write_json, write_text, written,
+)
 from torchrl_playbook.pipeline import (
     Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
@@ -273,7 +275,7 @@ def write_outputs(cfg: Table18Config, out: Path) -> str:
     rows = finished_cells(out)
     methods = [m for m in ALL_METHODS if m in cfg.methods or any(k[0] == m for k in rows)]
     tasks = list(cfg.tasks) + sorted({k[1] for k in rows} - set(cfg.tasks))
-    with open(out / "episodes.csv", "w", newline="") as f:
+    with atomic_path(out / "episodes.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "task", "seed", "episode", "episode_seed", "success_once", "success_at_end"])
         for (method, task, seed), r in sorted(rows.items()):
@@ -281,7 +283,7 @@ def write_outputs(cfg: Table18Config, out: Path) -> str:
                                                    r["episode_seeds"])):
                 w.writerow([method, task, seed, i, es, int(once), int(end)])
     table = table_from_csv(out / "episodes.csv", methods, tasks)
-    (out / "table18.md").write_text(table + "\n")
+    write_text(table + "\n", out / "table18.md")
     bar_chart(out / "episodes.csv", methods, tasks, out / "table18.png")
     return table
 
