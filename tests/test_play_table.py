@@ -797,3 +797,17 @@ def test_the_normalized_reward_is_one_at_the_goal_and_the_gpu_simulator_is_refus
         env.close()
     with pytest.raises(NotImplementedError, match="CPU simulator only .*num_envs=2"):
         gym.make("PlayTable-v1", num_envs=2)
+
+
+def test_a_recorded_play_strategy_replays_as_its_plan():
+    """An episode's recorded strategy (``push_a>press_button``) given back to the play expert is its plan (it used to
+    be ignored for a plan of the expert's own drawing)."""
+    env = ManiSkillEnv("PlayTable-v1")
+    try:
+        for seed in range(3):
+            expert = PlayTableExpert(env.unwrapped, np.random.default_rng(seed), strategy="push_a>press_button")
+            assert expert.todo == ["push_a", "press_button"] and expert.strategy == "push_a>press_button"
+        with pytest.raises(ValueError, match="unknown PlayTable-v1 sub-tasks \\['lift'\\]"):
+            PlayTableExpert(env.unwrapped, np.random.default_rng(0), strategy="push_a>lift")
+    finally:
+        env.close()

@@ -68,7 +68,8 @@ class SweepConfig:
     cpus_per_trial: int = 1
     """cores (and torch threads) per trial"""
     gpus_per_trial: float = 0.0
-    """GPU share per trial, where GPUs exist"""
+    """GPU share Ray reserves per trial, where GPUs exist (the recipes train on the CPU for now: the share only keeps
+    trials apart on a GPU machine)"""
 
     def __post_init__(self):
         run_checks(self)

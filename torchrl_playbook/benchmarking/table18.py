@@ -96,7 +96,7 @@ class Table18Config:
     cpus_per_trial: int = 1
     """with --ray: cores (and torch threads) per trial"""
     gpus_per_trial: float = 0.0
-    """with --ray: GPU share per trial, where GPUs exist"""
+    """with --ray: GPU share Ray reserves per trial, where GPUs exist (training runs on the CPU for now)"""
 
     def __post_init__(self):
         run_checks(self)

@@ -151,7 +151,11 @@ class Demonstrations:
     """the task of each of ``files``"""
 
     def window_buffer(self, horizon: int, batch_size: int, *, prefetch: Optional[int] = None) -> TensorDictReplayBuffer:
-        """A replay buffer of H-step windows inside one episode (``sample()`` returns [batch_size] windows)."""
+        """A replay buffer of H-step windows inside one episode (``sample()`` returns [batch_size] windows).
+
+        TorchRL's ``SliceSampler`` draws an episode uniformly, then a start inside it: a short episode's windows are
+        drawn more often per step than a long one's, and in a pool of tasks each task weighs by its episode count.
+        """
         if self.episode_lengths is not None and int(self.episode_lengths.max()) < horizon:
             raise ValueError(f"no episode has {horizon} steps (the longest has {int(self.episode_lengths.max())})")
         sampler = SliceSampler(slice_len=horizon, traj_key="episode", strict_length=True, cache_values=True)

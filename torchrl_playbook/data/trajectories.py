@@ -63,7 +63,7 @@ def create_file(path: str | os.PathLike) -> h5py.File:
 
 
 def read_metadata(h5_path: str | os.PathLike) -> dict:
-    """The JSON beside an ``.h5`` file; ``{}`` with a synthesized episode list when there is none."""
+    """The JSON beside an ``.h5`` file; ``{}`` when there is none."""
     path = json_path(h5_path)
     if not path.exists():
         return {}
@@ -166,8 +166,8 @@ def iter_episodes(
                 raise TrajectoryFileError(f"{where}/actions has shape {actions.shape}, expected [T, A]")
             if action_dim is not None and actions.shape[1] != action_dim:
                 raise TrajectoryFileError(
-                    f"{where}/actions has dimension {actions.shape[1]}, but the environment expects {action_dim} "
-                    "(is the file in another control mode than pd_ee_delta_pose?)"
+                    f"{where}/actions has dimension {actions.shape[1]}, but the run acts with {action_dim} (the "
+                    "control mode the run acts in must give actions of that size; was the file recorded in another?)"
                 )
             if obs.ndim != 2 or len(obs) != T + 1:
                 raise TrajectoryFileError(f"{where}/obs has shape {obs.shape}, expected [T+1={T + 1}, D]")
