@@ -301,3 +301,22 @@ def test_a_resumed_folder_reports_the_wall_time_of_all_its_runs(tmp_path):
     assert total["this_process"]["total_s"] == pytest.approx(0.06) and total == dict(run.total_timings,
                                                                                        this_process=run.timings)
     assert wall_time(run.total_timings, {"playbook_s": "playbook"}).endswith("summed over the 2 runs in this folder")
+
+
+def test_a_policy_called_without_its_play_state_warns_once():
+    """Without the primer's play_steps_left every call chooses anew (a new play each step of a rollout): said once,
+    not silently; with the state it holds the play and says nothing."""
+    import warnings
+
+    from tensordict import TensorDict
+
+    policy = _policy()
+    bare = TensorDict(observation=torch.randn(3, 35), batch_size=[3])
+    with pytest.warns(UserWarning, match="no play_steps_left .*make_tensordict_primer"):
+        policy(bare.clone())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy(bare.clone())  # once per policy
+        held = _policy()(bare.clone().update(dict(play_index=torch.zeros(3, dtype=torch.long),
+                                                  play_steps_left=torch.ones(3, 1, dtype=torch.long))))
+    assert (held["play_index"] == 0).all()

@@ -62,6 +62,16 @@ def test_mixture_log_prob_and_mode():
     expected = torch.log((p * comp.exp()).sum(-1))
     torch.testing.assert_close(dist.log_prob(a), expected)
     torch.testing.assert_close(dist.deterministic_sample, loc[torch.arange(5), w.argmax(-1)])
+    # a weight of 0 (an old play on an extension's primitives) is no share at all, however sharp that component is
+    w0 = torch.cat([w[:, :2], torch.zeros(5, 1, dtype=torch.float64)], -1)
+    sharp = scale.clone()
+    sharp[:, 2] = 1e-3
+    far = loc.clone()
+    far[:, 2] = a + 1e-4  # the zero-weight component sits on the action
+    two = MixtureOfPrimitives(w[:, :2], loc[:, :2], scale[:, :2])
+    three = MixtureOfPrimitives(w0, far, sharp)
+    assert (three.mixture_distribution.probs[:, 2] == 0).all()
+    torch.testing.assert_close(three.log_prob(a), two.log_prob(a), rtol=0, atol=1e-12)
 
 
 def test_quantization_nearest_and_straight_through():
@@ -213,6 +223,12 @@ def test_bounded_actor_equals_torchrl_safe_projection(composite):
     actor = pb.composite_actor(spec=spec)
     td = TensorDict(observation=torch.randn(64, 6), play_weights=pb.plays.plays[torch.randint(4, (64,))],
                     batch_size=[64])
+    for shape in [(1,), (3, 5)]:  # the same bounds for every env: it acts at any batch size, clamped
+        small = TensorDict(observation=torch.randn(*shape, 6), play_weights=pb.plays.plays[torch.randint(4, shape)],
+                           batch_size=shape)
+        action = actor(small)["action"]
+        assert action.shape == (*shape, 2)
+        assert (action >= spec.space.low[0]).all() and (action <= spec.space.high[0]).all()
     if composite == "product":
         reference = ProbabilisticActor(pb.composite_module(), in_keys=["loc", "scale"], spec=spec, safe=True,
                                        distribution_class=IndependentNormal, out_keys=["action"])

@@ -87,7 +87,9 @@ class MixtureOfPrimitives(_ClampedActions, D.MixtureSameFamily):
     def __init__(self, weights: torch.Tensor, prim_loc: torch.Tensor, prim_scale: torch.Tensor,
                  low: torch.Tensor | None = None, high: torch.Tensor | None = None):
         probs = weights / weights.sum(-1, keepdim=True).clamp_min(1e-8)
-        super().__init__(D.Categorical(probs=probs), D.Independent(D.Normal(prim_loc, prim_scale), 1))
+        # as logits, a weight of 0 stays exactly 0 (Categorical(probs=) clamps it to float32's eps): an old play
+        # keeps no share of the primitives an extension added
+        super().__init__(D.Categorical(logits=probs.log()), D.Independent(D.Normal(prim_loc, prim_scale), 1))
         self.low, self.high = low, high
 
     @property

@@ -208,7 +208,7 @@ class Playbook(nn.Module):
         else:
             in_keys, dist = ["loc", "scale"], BoundedNormal
         bounded = isinstance(spec, Bounded)
-        kwargs = dict(low=spec.space.low, high=spec.space.high) if bounded else {}
+        kwargs = dict(low=_per_action(spec.space.low), high=_per_action(spec.space.high)) if bounded else {}
         return ProbabilisticActor(
             composite, in_keys=in_keys, distribution_class=dist, distribution_kwargs=kwargs, spec=spec,
             safe=spec is not None and not bounded, out_keys=["action"],
@@ -225,3 +225,10 @@ class Playbook(nn.Module):
     @torch.no_grad()
     def set_normalization(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
         self.normalizer.set(loc, scale)
+
+
+def _per_action(bound: torch.Tensor) -> torch.Tensor:
+    """A batched env's bounds [*B, A] as [A] when every env has the same ones, so the policy acts at any batch size
+    (a [B, T] batch, a single env's step); bounds that differ between envs stay per env."""
+    rows = bound.reshape(-1, bound.shape[-1])
+    return rows[0] if bool((rows == rows[0]).all()) else bound

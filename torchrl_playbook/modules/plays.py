@@ -1,9 +1,11 @@
 """The play set: N learnable plays in (0, 1)^M, a subset of R^M_{>0} and vector quantization onto them (eq. 1; van den Oord 2017).
 
 Plays are kept in (0, 1)^M as the sigmoid of free parameters (as MCP's gating does), so each one is a valid
-set of MCP weights. Bounded, not merely positive: scaling every weight by k multiplies the composite's
-precision by k, so with unbounded plays the likelihood term alone drives weights (and the codebook loss)
-without limit, which is what an unbounded version of this set did in training. The
+set of MCP weights. Bounded, not merely positive: with the raw weights of eq. 6, scaling every weight by k
+multiplies the composite's precision by k, and an unbounded version of this set saw the likelihood drive weights
+(and the codebook loss) without limit. The product composite now normalizes the weights (w / sum(w),
+docs/design.md), so a play's overall scale leaves its composite unchanged; the distances of eq. 1 still count
+it, so two plays that differ in scale alone act alike. The
 forward pass returns the nearest play to each raw vector w, with a straight-through gradient to w, and its
 index. The codebook and commitment terms of eq. 3 are computed by :class:`~torchrl_playbook.objectives.PlaybookLoss`.
 

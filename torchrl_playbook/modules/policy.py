@@ -17,6 +17,7 @@ modules do, so collectors carry it across steps and reset it at episode starts:
 """
 from __future__ import annotations
 
+import warnings
 from typing import Optional
 
 import torch
@@ -98,6 +99,11 @@ class PlayScheduler(TensorDictModuleBase):
     ``ExplorationType.RANDOM`` the play is sampled from them, otherwise it is their argmax) or ``play_index``
     ([...] long: the play itself, e.g. a planner's choice). It is called on a copy of the tensordict, only when
     some env needs a new play, and only its output for those envs is used.
+
+    The held play lives in the tensordict: without the primer (``policy.make_tensordict_primer()``) every call
+    chooses a new play, which is warned about once. A collected batch keeps ``play_steps_left`` 0 at the steps a
+    play was chosen, so running the policy on it again (a log-probability recomputed for on-policy learning)
+    chooses again there: read the acted plays from its ``play_index`` instead.
     """
 
     def __init__(self, selector: TensorDictModuleBase, plays, horizon: int, context: int = 0,
@@ -118,6 +124,7 @@ class PlayScheduler(TensorDictModuleBase):
         self.plays = plays
         self.horizon = horizon
         self.context, self.obs_dim = context, obs_dim
+        self._warned = False
         extra = list(CONTEXT_KEYS) if context else []
         self.in_keys = list(dict.fromkeys(list(selector.in_keys) + [PLAY_INDEX, "play_steps_left"] + extra))
         self.out_keys = [PLAY_INDEX, "play_weights", ("next", PLAY_INDEX), ("next", "play_steps_left")] + [
@@ -138,6 +145,11 @@ class PlayScheduler(TensorDictModuleBase):
         index = tensordict.get(PLAY_INDEX, None)
         left = tensordict.get("play_steps_left", None)
         index = torch.zeros(shape, dtype=torch.long, device=device) if index is None else index.reshape(shape).long()
+        if left is None and not self._warned:
+            self._warned = True
+            warnings.warn("PlayScheduler: no play_steps_left in the tensordict, so this call chooses a new play for "
+                          "every env; in a rollout, add policy.make_tensordict_primer() to the env to hold plays",
+                          stacklevel=2)
         left = torch.zeros(shape, dtype=torch.long, device=device) if left is None else left.reshape(shape).long()
         new = left <= 0
         if self.context:
