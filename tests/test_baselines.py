@@ -181,6 +181,8 @@ def test_resume_skips_finished_cells(tmp_path, monkeypatch):
     done = dict(task="PushCube-v1", episodes=1, success_once_per_episode=[True], success_at_end_per_episode=[True],
                 episode_seeds=[0], method="bc", train_seed=0)
     table18.write_cell(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0), done)
+    written = json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text())
+    assert written == dict(done, threads=torch.get_num_threads())
 
     def boom(*a, **k):
         raise AssertionError("a finished cell was recomputed")
@@ -188,7 +190,7 @@ def test_resume_skips_finished_cells(tmp_path, monkeypatch):
     monkeypatch.setattr(table18, "load_data", boom)
     table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
     assert "1.00 ± 0.00" in table18.write_outputs(cfg, tmp_path)
-    assert json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text()) == done
+    assert json.loads(table18.cell_path(tmp_path, "bc", "PushCube-v1", 0).read_text()) == written
 
 
 def test_outputs_keep_the_cells_of_other_runs(tmp_path):

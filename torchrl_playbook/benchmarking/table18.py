@@ -193,7 +193,9 @@ def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
 
 
 def write_cell(path: Path, row: dict) -> None:
-    write_json(row, path)
+    """A finished cell, with the torch threads it ran at (a thread count changes float rounding, so results; not
+    compared on resume: --ray trials run at --cpus-per-trial, local runs at torch's default)."""
+    write_json(dict(row, threads=row.get("threads", torch.get_num_threads())), path)
 
 
 def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, seed: int, match_params: int) -> None:
