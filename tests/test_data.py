@@ -144,7 +144,7 @@ def test_padding_tasks_and_stats(tmp_path):
         ("missing", "no such demonstration file"),
         ("corrupt", "not a readable HDF5"),
         ("no_actions", "missing key 'actions'"),
-        ("action_dim", "dimension 6, but the environment expects 7"),
+        ("action_dim", "dimension 6, but the run acts with 7"),
         ("nan", "NaN or inf"),
         ("short", "fewer than the window of 10"),
         ("obs_len", "expected \\[T\\+1"),
