@@ -12,10 +12,9 @@
 Hyperparameters follow TorchRL's offline CQL / IQL recipes (``sota-implementations/{cql,iql}/offline_config.yaml``:
 lr 3e-4, gamma 0.99, tau 0.005; CQL: min_q_weight 1, 10 random actions, temperature 1, Lagrange with threshold 5,
 stochastic backup, L2 TD loss, and the actor trained by behaviour cloning for the first 40% of the steps, as the
-recipe's ``policy_eval_start`` 40k of 100k; IQL expectile 0.7) except IQL's temperature: 0.5, the IQL paper's value for
-manipulation data, instead of the recipe's 3 (a locomotion value), with which IQL left 7% success on PushCube-v1
-where the same actor unweighted reached 66%, both while a success step was terminal; at 16,000 steps without
-that, 3 reached 0.88 against 0.5's 0.63 on one seed (results/README.md, "IQL's temperature"). The MLP
+recipe's ``policy_eval_start`` 40k of 100k; IQL expectile 0.7 and temperature 3). IQL's temperature was 0.5 (the
+IQL paper's manipulation value) while a success step was terminal, under which 3 failed; with that fixed, 3 was
+chosen on validation episodes (results/README.md, "IQL's temperature"). The MLP
 width is chosen so that each method's trainable parameters match a given count (the playbook's) within a few
 percent.
 """

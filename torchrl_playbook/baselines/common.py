@@ -54,10 +54,10 @@ class BaselineConfig:
     done with the dense reward. Table 18's CQL and IQL cells measured before this field existed ran with True"""
     iql_expectile: float = 0.7
     """IQL expectile"""
-    iql_temperature: float = 0.5
-    """IQL advantage temperature (inverse, beta): 0.5 is the IQL paper's setting for its manipulation datasets
-    (Franka Kitchen, Adroit); TorchRL's locomotion recipe uses 3, which failed here while a success step was
-    terminal and did not at 16,000 steps without that (results/README.md, "IQL's temperature")"""
+    iql_temperature: float = 3.0
+    """IQL advantage temperature (inverse, beta): TorchRL's offline recipe's 3, chosen over the IQL paper's
+    manipulation value 0.5 on validation episodes by a rule fixed beforehand (results/README.md, "IQL's
+    temperature"); Table 18's IQL cells measured before that choice ran at 0.5"""
     cql_alpha: float = 1.0
     """CQL conservative weight (min_q_weight)"""
     cql_lagrange_thresh: float = 5.0
