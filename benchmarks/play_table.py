@@ -65,7 +65,9 @@ class Table2Config:
     first: int | None = None
     """report on the first this many scenarios of each chain length only (to compare with runs on fewer)"""
     plan: PlanConfig = field(default_factory=PlanConfig)
-    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    baseline: BaselineConfig = field(default_factory=lambda: BaselineConfig(iql_temperature=0.5))
+    """GC-IQL's (and TT+IQL's value's) settings; IQL's temperature 0.5, what this table's figures ran at: the default
+    3 was chosen on Table 18's tasks, not for goal-conditioned play"""
     tt: TTTrainConfig = field(default_factory=TTTrainConfig)
 
     def __post_init__(self):

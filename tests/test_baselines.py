@@ -397,10 +397,17 @@ def test_table18_cells_of_other_data_or_another_playbook_task_set_do_not_join_a_
     the default data folder's and resume."""
     cfg = table18.Table18Config(tasks=("PushCube-v1",), methods=("bc",), seeds=(0,), out=str(tmp_path))
     record = table18.cells_config(cfg, 1000)
-    assert record["data_dir"] == str((ROOT / "datasets").resolve())
+    assert record["data_dir"] == "datasets"
     del record["data_dir"]  # a folder recorded before the field
     (tmp_path / "cells_config.json").write_text(json.dumps(record))
     table18.guard_cells(cfg, tmp_path, 1000)
+    table18.guard_cells(dataclasses.replace(cfg, data_dir=str(ROOT / "datasets")), tmp_path, 1000)  # the same folder
+    lacking = json.loads(json.dumps(record))
+    del lacking["baseline"]["success_ends"]  # only the new field reads as its default: another absent one differs
+    (tmp_path / "lacking").mkdir()
+    (tmp_path / "lacking" / "cells_config.json").write_text(json.dumps(lacking))
+    with pytest.raises(ConfigMismatchError, match="baseline.success_ends: '<absent>' -> None"):
+        table18.guard_cells(cfg, tmp_path / "lacking", 1000)
     other = tmp_path / "other_data"
     (other / "PushCube-v1.h5").parent.mkdir()
     (other / "PushCube-v1.h5").write_bytes(b"")  # another file (not opened: the guards refuse first)
@@ -414,8 +421,10 @@ def test_table18_cells_of_other_data_or_another_playbook_task_set_do_not_join_a_
     (run_dir / "config.json").write_text(json.dumps(dict(
         method="bc", task="PushCube-v1", seed=0, baseline=dataclasses.asdict(cfg.baseline), max_episodes_per_file=None,
         match_params=1000)))
-    with pytest.raises(KeyboardInterrupt):
-        table18.run_baseline_cell(cfg, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
+    for data_dir in ("datasets", str(ROOT / "datasets")):  # the default data, named either way, resumes
+        with pytest.raises(KeyboardInterrupt):
+            table18.run_baseline_cell(dataclasses.replace(cfg, data_dir=data_dir), tmp_path, "bc", "PushCube-v1", 0,
+                                      match_params=1000)
     with pytest.raises(ConfigMismatchError, match="files: '<absent>' -> \\['.*other_data/PushCube-v1.h5'\\]"):
         table18.run_baseline_cell(dataclasses.replace(cfg, data_dir=str(other)), tmp_path, "bc", "PushCube-v1", 0,
                                   match_params=1000)

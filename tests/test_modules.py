@@ -72,6 +72,9 @@ def test_mixture_log_prob_and_mode():
     three = MixtureOfPrimitives(w0, far, sharp)
     assert (three.mixture_distribution.probs[:, 2] == 0).all()
     torch.testing.assert_close(three.log_prob(a), two.log_prob(a), rtol=0, atol=1e-12)
+    w0.requires_grad_(True)  # and its gradient stays finite (a log of 0 must not reach the backward pass)
+    MixtureOfPrimitives(w0, far, sharp).log_prob(a).sum().backward()
+    assert torch.isfinite(w0.grad).all()
 
 
 def test_quantization_nearest_and_straight_through():

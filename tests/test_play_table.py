@@ -805,8 +805,13 @@ def test_a_recorded_play_strategy_replays_as_its_plan():
     env = ManiSkillEnv("PlayTable-v1")
     try:
         for seed in range(3):
+            own = PlayTableExpert(env.unwrapped, np.random.default_rng(seed))
             expert = PlayTableExpert(env.unwrapped, np.random.default_rng(seed), strategy="push_a>press_button")
             assert expert.todo == ["push_a", "press_button"] and expert.strategy == "push_a>press_button"
+            # the seed's other draws are the ones its own episode made (a recording replays with its seed)
+            assert (expert.noise, expert.sides, expert.sweep_speed) == (own.noise, own.sides, own.sweep_speed)
+            drawn = PlayTableExpert(env.unwrapped, np.random.default_rng(seed), strategy="play")  # its listed name
+            assert drawn.strategy == own.strategy
         with pytest.raises(ValueError, match="unknown PlayTable-v1 sub-tasks \\['lift'\\]"):
             PlayTableExpert(env.unwrapped, np.random.default_rng(0), strategy="push_a>lift")
     finally:

@@ -98,8 +98,8 @@ def config_differences(old: dict, new: dict, ignore: tuple[str, ...] = (), defau
     old, new = flatten(json.loads(json.dumps(old))), flatten(json.loads(json.dumps(new)))
     default = flatten(json.loads(json.dumps(defaults))) if defaults is not None else {}
     skip = lambda k: any(f".{i}." in f".{k}." for i in ignore)  # noqa: E731
-    added = lambda k: k not in old and k in default and new.get(k) == default[k]  # noqa: E731
     form = (lambda k, v: v) if canonical is None else canonical  # noqa: E731
+    added = lambda k: k not in old and k in default and k in new and form(k, new[k]) == form(k, default[k])  # noqa: E731
     value = lambda config, k: form(k, config[k]) if k in config else _ABSENT  # noqa: E731
     return sorted(k for k in set(old) | set(new) if not skip(k) and not added(k) and value(old, k) != value(new, k))
 

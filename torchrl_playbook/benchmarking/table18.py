@@ -47,6 +47,7 @@ from torchrl_playbook.pipeline import (
     Run, baseline_policy, build_playbook, convert, load_data, open_run, playbook_bc_policy, save_playbook_bc,
     train_baseline, train_play_bc, train_playbook,
 )
+from torchrl_playbook.pipeline.run import same_files
 
 PAPER = {  # Table 18 of the paper: mean ± std over 3 seeds x 100 episodes
     "PushCube-v1": dict(bc="0.67 ± 0.06", cql="0.57 ± 0.13", iql="0.67 ± 0.04", playbook_bc="0.76 ± 0.04"),
@@ -149,9 +150,16 @@ HINT = "delete that folder, or pick another --out"
 
 
 def data_file(data_dir: str, task: str) -> str:
-    """A task's demonstration file as the cells record it: resolved, so a folder run with and without --ray (whose
-    workers get absolute paths) records one file one way."""
-    return str(resolve_files([Path(data_dir) / f"{task}.h5"])[0].resolve())
+    """A task's demonstration file, as given (run folders compare files resolved: ``same_files``)."""
+    return str(Path(data_dir) / f"{task}.h5")
+
+
+def _same_folder(field: str, value):
+    """``cells_config.json``'s data folder compared resolved (relative: from the working directory, then the
+    repository), its files as run folders compare them."""
+    if field == "data_dir" and isinstance(value, str):
+        return str(resolve_files([value])[0].resolve())
+    return same_files(field, value)
 
 
 DEFAULT_DATA_DIR = Table18Config.data_dir
@@ -208,7 +216,7 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
                   files=[data_file(cfg.data_dir, task)])
     run = open_run(record, f"{method}__{task}", seed,
                    RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT,
-                   defaults=dict(record, files=[data_file(DEFAULT_DATA_DIR, task)]))
+                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)]})  # a record naming no file
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = load_data(data, run, horizon=1)
     run.record_config()
@@ -243,8 +251,7 @@ def cells_config(cfg: Table18Config, match_params: int) -> dict:
     baselines' width matched to it, the training lengths, the episodes)."""
     return dict(playbook=dataclasses.asdict(cfg.playbook), play_bc=dataclasses.asdict(cfg.play_bc),
                 baseline=dataclasses.asdict(cfg.baseline), match_params=match_params, episodes=cfg.episodes,
-                max_episodes_per_file=cfg.max_episodes_per_file,
-                data_dir=str(resolve_files([cfg.data_dir])[0].resolve()))
+                max_episodes_per_file=cfg.max_episodes_per_file, data_dir=cfg.data_dir)
 
 
 def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
@@ -255,10 +262,9 @@ def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
     if not path.exists() and finished_cells(out):
         logger.warning("%s: its cells predate cells_config.json; new cells are not checked against them", out)
         return
-    record = cells_config(cfg, match_params)
-    earlier = dict(record, data_dir=str(resolve_files([DEFAULT_DATA_DIR])[0].resolve()))  # records naming no folder
-    check_config(path, record, defaults=earlier, hint=f"pick another --out, or give the flags {out}'s cells were "
-                 "trained with (its cells_config.json)")
+    check_config(path, cells_config(cfg, match_params), defaults={"data_dir": DEFAULT_DATA_DIR},  # one naming none
+                 canonical=_same_folder, hint=f"pick another --out, or give the flags {out}'s cells were trained "
+                 "with (its cells_config.json)")
 
 
 def finished_cells(out: Path) -> dict:

@@ -268,11 +268,11 @@ class PlayTableExpert(ScriptedExpert):
         from torchrl_playbook.envs.play_table import SUBTASKS
 
         super().__init__(env, rng, "play")
-        if strategy is not None and plan is None:  # a recorded strategy ("push_a>pull_b") is its plan
-            plan = strategy.split(">")
         if plan is None:  # 2 or more of the allowed sub-tasks (of all, by default), or the only one allowed
             pool = list(SUBTASKS if subtasks is None else subtasks)
             plan = [pool[i] for i in rng.permutation(len(pool))[: rng.integers(min(2, len(pool)), len(pool) + 1)]]
+            if strategy not in (None, "play"):  # a recorded strategy ("push_a>pull_b") is its plan; drawn
+                plan = strategy.split(">")  # above all the same, so the seed's later draws are the recording's
         unknown = [p for p in plan if p not in SUBTASKS]
         if unknown:
             raise ValueError(f"unknown PlayTable-v1 sub-tasks {unknown}; known: {', '.join(SUBTASKS)}")

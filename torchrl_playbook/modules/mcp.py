@@ -10,6 +10,7 @@ primitives with probabilities w / sum(w).
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -89,7 +90,8 @@ class MixtureOfPrimitives(_ClampedActions, D.MixtureSameFamily):
         probs = weights / weights.sum(-1, keepdim=True).clamp_min(1e-8)
         # as logits, a weight of 0 stays exactly 0 (Categorical(probs=) clamps it to float32's eps): an old play
         # keeps no share of the primitives an extension added
-        super().__init__(D.Categorical(logits=probs.log()), D.Independent(D.Normal(prim_loc, prim_scale), 1))
+        logits = torch.where(probs > 0, probs.clamp_min(1e-30).log(), torch.full_like(probs, -math.inf))
+        super().__init__(D.Categorical(logits=logits), D.Independent(D.Normal(prim_loc, prim_scale), 1))
         self.low, self.high = low, high
 
     @property

@@ -192,8 +192,10 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     log = make_logger(logger_cfg, run_dir, name) if logger_cfg is not None else None
     timings = run_dir / "timings.json"
     earlier = read_json(timings, "delete it (only the wall times are lost)") if timings.exists() else {}
+    if earlier and "processes" not in earlier:  # written before the sums: one process's times
+        earlier = dict(earlier, processes=1)
     return Run(dir=run_dir, logger=log, progress=run.progress, compile=run.compile, config_record=pending,
-               earlier_timings=earlier if "processes" in earlier else {})
+               earlier_timings=earlier)
 
 
 FILE_FIELDS = ("files", "extra_files")
