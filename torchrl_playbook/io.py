@@ -19,7 +19,7 @@ def temporary_path(path: str | os.PathLike) -> Path:
 def written(folder: str | os.PathLike, pattern: str) -> list[Path]:
     """``sorted(folder.glob(pattern))`` without the temporaries of :func:`atomic_path` (a kill during a write can
     leave one behind): the files written whole."""
-    return sorted(p for p in Path(folder).glob(pattern) if not Path(p.stem).suffix == ".tmp")
+    return sorted(p for p in Path(folder).glob(pattern) if Path(p.stem).suffix != ".tmp")
 
 
 @contextmanager

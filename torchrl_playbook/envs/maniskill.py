@@ -156,7 +156,7 @@ class ManiSkillEnv(EnvBase):
             human_render_camera_configs=dict(width=render_size, height=render_size),
             # an unseeded reset draws its episode seed from the last seed's RNG; without this, ManiSkill places
             # the objects with the process's torch RNG, which the policy and the sampler draw from too
-            **dict(dict(enhanced_determinism=True), **maniskill_kwargs),
+            **{"enhanced_determinism": True, **maniskill_kwargs},
         )
         try:
             env = gym.make(task, **self.make_kwargs)
