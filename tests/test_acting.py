@@ -281,7 +281,8 @@ def test_a_resumed_run_logs_into_the_same_wandb_run(tmp_path, monkeypatch):
 
 def test_a_resumed_folder_reports_the_wall_time_of_all_its_runs(tmp_path):
     """timings.json sums each stage over the processes that ran in the folder (a resumed main job used to report
-    only its last sitting, its training ~0 s), written as each stage ends, with the last process's own beside."""
+    only its last sitting, its training ~0 s), written as each stage ends, with the last process's own beside. A
+    process refused before its config was recorded (after its data stage) is not one of them."""
     import json
 
     from torchrl_playbook.config import RunConfig
@@ -289,8 +290,15 @@ def test_a_resumed_folder_reports_the_wall_time_of_all_its_runs(tmp_path):
     from torchrl_playbook.pipeline.run import wall_time
 
     cfg = {"a": 1}
+    refused = open_run(cfg, "t", 0, RunConfig(run_dir=str(tmp_path / "run"), progress=False))
+    with refused.stage("data"):
+        time.sleep(0.01)
+    assert not (tmp_path / "run" / "timings.json").exists()  # then refused for its data: no config.json either
     for sitting, seconds in enumerate((0.2, 0.05)):
         run = open_run(cfg, "t", 0, RunConfig(run_dir=str(tmp_path / "run"), progress=False))
+        with run.stage("data"):
+            pass
+        run.record_config()
         with run.stage("playbook"):
             time.sleep(seconds)
         on_disk = json.loads((tmp_path / "run" / "timings.json").read_text())

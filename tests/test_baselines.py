@@ -322,6 +322,58 @@ def test_table18_refuses_cells_under_another_config(tmp_path, caplog):
     assert "predate" in caplog.text and not (legacy / "cells_config.json").exists()
 
 
+def test_a_baseline_field_only_another_method_reads_does_not_refuse_a_folder(tmp_path):
+    """A changed CQL default must not refuse a folder's BC or IQL cells: the folder and each run compare only the
+    baseline fields of the methods they hold (records made before that held every field); CQL's are still
+    compared for CQL, and the folder's record is not rewritten."""
+    from torchrl_playbook.config import RunConfig
+    from torchrl_playbook.pipeline import open_run
+
+    old = table18.Table18Config(out=str(tmp_path), baseline=BaselineConfig(cql_lagrange_thresh=5.0))
+    table18.guard_cells(old, tmp_path, 1000)
+    new = dataclasses.replace(old, methods=("bc", "iql", "playbook_bc"), baseline=BaselineConfig(cql_lagrange_thresh=0.0))
+    table18.guard_cells(new, tmp_path, 1000)
+    with pytest.raises(ConfigMismatchError, match=r"baseline.cql_lagrange_thresh: 5.0 -> 0.0"):
+        table18.guard_cells(dataclasses.replace(new, methods=("cql",)), tmp_path, 1000)
+    assert json.loads((tmp_path / "cells_config.json").read_text())["baseline"]["cql_lagrange_thresh"] == 5.0
+    run_dir = tmp_path / "runs" / "bc__PushCube-v1__0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(dict(method="bc", baseline=dataclasses.asdict(old.baseline))))
+    trimmed = {k: v for k, v in dataclasses.asdict(new.baseline).items() if k in table18.METHODS["bc"].reads}
+    open_run(dict(method="bc", baseline=trimmed), "bc", 0, RunConfig(run_dir=str(run_dir)),
+             ignore=table18.unread_fields("bc"))
+    with pytest.raises(ConfigMismatchError, match="baseline.steps"):
+        open_run(dict(method="bc", baseline=dict(trimmed, steps=5)), "bc", 0, RunConfig(run_dir=str(run_dir)),
+                 ignore=table18.unread_fields("bc"))
+
+
+@pytest.mark.parametrize("method", ["bc", "cql", "iql"])
+def test_a_baseline_reads_no_config_field_beyond_its_reads(method, demos, tmp_path):
+    """``reads`` decides what a run compares on resume, so a field a method does read must be in it: changing any
+    other field leaves its training bit-exact; changing one it reads does not."""
+    from torchrl_playbook.pipeline import Run
+    from torchrl_playbook.pipeline.baselines import train_baseline
+
+    other = dict(steps=4, batch_size=16, lr=1e-3, depth=2, hidden=24, gamma=0.9, tau=0.1, reward="sparse",
+                 success_ends=True, iql_expectile=0.9, iql_temperature=1.0, cql_alpha=2.0, cql_lagrange_thresh=1.0,
+                 cql_bc_fraction=0.9)
+    assert set(other) == {f.name for f in dataclasses.fields(BaselineConfig)}  # a new field needs a value here
+    base = BaselineConfig(steps=3, batch_size=8, hidden=16, depth=1)
+    reads = table18.METHODS[method].reads
+
+    def trained(cfg, name):
+        seed_everything(0)
+        baseline, _ = train_baseline(method, cfg, demos, Run(tmp_path / name, progress=False))
+        return torch.cat([p.detach().flatten() for p in baseline.loss.parameters()])
+
+    reference = trained(base, "base")
+    for field, value in other.items():
+        if field not in reads:
+            assert torch.equal(trained(dataclasses.replace(base, **{field: value}), field), reference), field
+    changed = dataclasses.replace(base, lr=1e-2)
+    assert not torch.equal(trained(changed, "lr"), reference)
+
+
 @pytest.mark.slow
 def test_quick_table18_end_to_end(tmp_path, monkeypatch):
     """`table18.py --quick` (shrunk further: one task, a few dozen steps, 2 episodes) trains and evaluates all four methods on the
@@ -382,6 +434,7 @@ def test_the_td_baselines_refuse_files_without_the_normalized_dense_reward(tmp_p
     for path, message in ((dense, "dense.json: env_info.env_kwargs.reward_mode is 'dense'"),
                           (bare, "bare.h5: traj_0 has no rewards")):
         demos = load_demonstrations(path, scratch_dir=tmp_path / f"rb_{path.stem}")
+        assert demos.without_rewards == ({bare: [0, 1, 2]} if path == bare else {})
         for method in ("cql", "iql"):
             with pytest.raises(TrajectoryFileError, match=message):
                 train_baseline(method, cfg, demos, Run(tmp_path / f"{method}_{path.stem}", progress=False))
@@ -406,8 +459,8 @@ def test_table18_cells_of_other_data_or_another_playbook_task_set_do_not_join_a_
     del lacking["baseline"]["success_ends"]  # only the new field reads as its default: another absent one differs
     (tmp_path / "lacking").mkdir()
     (tmp_path / "lacking" / "cells_config.json").write_text(json.dumps(lacking))
-    with pytest.raises(ConfigMismatchError, match="baseline.success_ends: '<absent>' -> None"):
-        table18.guard_cells(cfg, tmp_path / "lacking", 1000)
+    with pytest.raises(ConfigMismatchError, match="baseline.success_ends: '<absent>' -> None"):  # a field IQL reads
+        table18.guard_cells(dataclasses.replace(cfg, methods=("iql",)), tmp_path / "lacking", 1000)
     other = tmp_path / "other_data"
     (other / "PushCube-v1.h5").parent.mkdir()
     (other / "PushCube-v1.h5").write_bytes(b"")  # another file (not opened: the guards refuse first)

@@ -26,6 +26,10 @@ def action_spec(action_dim: int) -> Bounded:
     return Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
 
 
+TD_FIELDS = ("gamma", "tau", "reward", "success_ends")
+"""the fields every method with TD targets reads"""
+
+
 @dataclass
 class BaselineConfig:
     """A baseline and its training."""
@@ -121,6 +125,9 @@ class Baseline:
 
     method: str = ""
     tanh: bool = True
+    reads: tuple[str, ...] = ("steps", "batch_size", "lr", "depth", "hidden")
+    """the :class:`BaselineConfig` fields this method's training reads (its run records only these, so a
+    default changed for another method leaves its folders resumable)"""
 
     def __init__(self, cfg: BaselineConfig, obs_dim: int, action_dim: int, spec, obs_loc, obs_scale, hidden: int):
         self.cfg, self.hidden = cfg, hidden

@@ -5,11 +5,12 @@ from __future__ import annotations
 import torch
 from torchrl.objectives import CQLLoss
 
-from torchrl_playbook.baselines.common import Baseline, make_qvalue
+from torchrl_playbook.baselines.common import TD_FIELDS, Baseline, make_qvalue
 
 
 class CQL(Baseline):
     method = "cql"
+    reads = (*Baseline.reads, *TD_FIELDS, "cql_alpha", "cql_lagrange_thresh", "cql_bc_fraction")
 
     def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale):
         cfg = self.cfg

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 from torchrl.objectives import IQLLoss
 
-from torchrl_playbook.baselines.common import Baseline, make_qvalue, make_value
+from torchrl_playbook.baselines.common import TD_FIELDS, Baseline, make_qvalue, make_value
 
 
 class IQL(Baseline):
     method = "iql"
+    reads = (*Baseline.reads, *TD_FIELDS, "iql_expectile", "iql_temperature")
 
     def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale):
         cfg = self.cfg

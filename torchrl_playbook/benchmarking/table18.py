@@ -211,12 +211,15 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
     path = cell_path(out, method, task, seed)
     if path.exists():
         return
-    record = dict(method=method, task=task, seed=seed, baseline=dataclasses.asdict(cfg.baseline),
+    reads = METHODS[method].reads  # the fields of the others' (a record made before this held every field)
+    record = dict(method=method, task=task, seed=seed,
+                  baseline={k: v for k, v in dataclasses.asdict(cfg.baseline).items() if k in reads},
                   max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params,
                   files=[data_file(cfg.data_dir, task)])
     run = open_run(record, f"{method}__{task}", seed,
                    RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT,
-                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)]})  # a record naming no file
+                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)]},  # a record naming no file
+                   ignore=unread_fields(method))
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = load_data(data, run, horizon=1)
     run.record_config()
@@ -254,15 +257,24 @@ def cells_config(cfg: Table18Config, match_params: int) -> dict:
                 max_episodes_per_file=cfg.max_episodes_per_file, data_dir=cfg.data_dir)
 
 
+def unread_fields(*methods: str) -> tuple[str, ...]:
+    """``baseline.*`` fields no baseline among ``methods`` reads: not compared on resume (a changed CQL default must
+    not refuse a folder's BC cells)."""
+    read = {f for m in methods if m in METHODS for f in METHODS[m].reads}
+    return tuple(f"baseline.{f.name}" for f in dataclasses.fields(BaselineConfig) if f.name not in read)
+
+
 def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
     """Refuse (:class:`ConfigMismatchError`, naming the fields) to add cells to a folder whose cells were trained
-    under another :func:`cells_config`; record it in a new folder. A folder whose cells predate the record is
+    under another :func:`cells_config`; record it in a new folder. Only the baseline fields the methods run now
+    read are compared; the record is not rewritten for the others. A folder whose cells predate the record is
     not checked (a warning says so)."""
     path = out / "cells_config.json"
     if not path.exists() and finished_cells(out):
         logger.warning("%s: its cells predate cells_config.json; new cells are not checked against them", out)
         return
     check_config(path, cells_config(cfg, match_params), defaults={"data_dir": DEFAULT_DATA_DIR},  # one naming none
+                 ignore=unread_fields(*cfg.methods),
                  canonical=_same_folder, hint=f"pick another --out, or give the flags {out}'s cells were trained "
                  "with (its cells_config.json)")
 

@@ -149,6 +149,8 @@ class Demonstrations:
     """[num_episodes, 2]: (index into ``files``, ``traj_<i>`` id in that file) of each stored episode"""
     file_tasks: list[str] = field(default_factory=list)
     """the task of each of ``files``"""
+    without_rewards: dict[Path, list[int]] = field(default_factory=dict)
+    """{file: ``traj_<i>`` ids} of the stored episodes whose file has no ``rewards`` (their reward is success)"""
 
     def window_buffer(self, horizon: int, batch_size: int, *, prefetch: Optional[int] = None) -> TensorDictReplayBuffer:
         """A replay buffer of H-step windows inside one episode (``sample()`` returns [batch_size] windows).
@@ -274,7 +276,7 @@ def load_demonstrations(
         cursor += len(td)
         pending, pending_steps = [], 0
 
-    sources = []
+    sources, without_rewards = [], {}
     dropped_total, longest = 0, 0
     for file_index, (f, task) in enumerate(zip(files, file_tasks)):
         task_id = tasks.index(task)
@@ -310,6 +312,8 @@ def load_demonstrations(
             )
             lengths.append(T)
             sources.append((file_index, ep.episode_id))
+            if not ep.rewards_recorded:
+                without_rewards.setdefault(f, []).append(ep.episode_id)
             episode += 1
             pending_steps += T
             if pending_steps >= _CHUNK_STEPS:
@@ -344,4 +348,5 @@ def load_demonstrations(
         episode_lengths=torch.tensor(lengths),
         episode_sources=torch.tensor(sources),
         file_tasks=file_tasks,
+        without_rewards=without_rewards,
     )

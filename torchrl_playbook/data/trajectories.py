@@ -34,6 +34,8 @@ class Episode:
     terminated: np.ndarray
     truncated: np.ndarray
     episode_id: int
+    rewards_recorded: bool = True
+    """False where the file has no ``rewards`` for the episode (``rewards`` is then its success)"""
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -199,6 +201,7 @@ def iter_episodes(
                 terminated=opt("terminated", bool, success.copy()),
                 truncated=opt("truncated", bool, np.eye(1, T, T - 1, dtype=bool)[0]),
                 episode_id=int(name.split("_")[1]),
+                rewards_recorded="rewards" in group,
             )
 
 

@@ -1,7 +1,6 @@
 """The stages of an offline baseline (BC, CQL, IQL): train on one task's transitions, then act."""
 from __future__ import annotations
 
-import h5py
 import torch
 
 from torchrl_playbook.baselines import Baseline, BaselineConfig, action_spec, make_actor, make_baseline
@@ -33,17 +32,16 @@ def train_baseline(method: str, cfg: BaselineConfig, demos: Demonstrations, run:
 def check_dense_rewards(demos: Demonstrations) -> None:
     """The files' rewards must be ManiSkill's normalized dense reward, the scale the TD targets are tuned for: a file
     recorded under another ``reward_mode``, or without rewards (the loader then puts success in their place), is
-    refused naming the file, before training."""
+    refused naming the file, before training (the loader records the episodes it read without rewards)."""
     for path in demos.files:
         mode = read_metadata(path).get("env_info", {}).get("env_kwargs", {}).get("reward_mode")
         if mode not in (None, "normalized_dense"):
             raise TrajectoryFileError(f"{json_path(path)}: env_info.env_kwargs.reward_mode is {mode!r}, but the "
                                       "baselines learn from ManiSkill's 'normalized_dense' reward; record the file "
                                       "with it, or pass --baseline.reward sparse (success as the reward)")
-        with h5py.File(path) as f:
-            missing = [name for name in f if name.startswith("traj_") and "rewards" not in f[name]]
+        missing = demos.without_rewards.get(path, [])
         if missing:
-            raise TrajectoryFileError(f"{path}: {missing[0]} has no rewards (and {len(missing) - 1} more "
+            raise TrajectoryFileError(f"{path}: traj_{missing[0]} has no rewards (and {len(missing) - 1} more "
                                       "episodes), which the dense reward needs; pass --baseline.reward sparse")
 
 

@@ -52,12 +52,14 @@ class Run:
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
-        """Time a stage: its wall time lands in ``timings[f"{name}_s"]``."""
+        """Time a stage: its wall time lands in ``timings[f"{name}_s"]``, and in ``timings.json`` once the config
+        is recorded (a run refused before that, for its data say, leaves no times to count as one more process)."""
         logger.info("stage %s", name)
         start = time.time()
         yield
         self.timings[f"{name}_s"] = self.timings.get(f"{name}_s", 0.0) + time.time() - start
-        self._save_timings()
+        if self.config_record is None:
+            self._save_timings()
 
     def record_config(self) -> None:
         """Record the run's config, once its data has loaded (so that a run refused for its data, a mistyped
@@ -65,6 +67,8 @@ class Run:
         if self.config_record is not None:
             write_json(self.config_record, self.dir / "config.json", indent=1)
             self.config_record = None
+            if self.timings:
+                self._save_timings()
 
     def log(self, key: str, value: float, step: int = 0) -> None:
         if self.logger is not None:
@@ -160,7 +164,7 @@ def _defaults(config) -> Optional[dict]:
 
 def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[LoggerConfig] = None, *,
              on_force: Optional[Callable[[Path, list[str], dict, dict], None]] = None,
-             defaults: Optional[dict] = None,
+             defaults: Optional[dict] = None, ignore: tuple[str, ...] = (),
              hint: str = "start a new --run-dir, or pass --force to resume under the new config") -> Run:
     """Create or resume the run folder of ``config`` (a recipe's whole config, a dataclass or a dict); then set
     torch's threads, seed every RNG and open the logger.
@@ -168,13 +172,14 @@ def open_run(config, name: str, seed: int, run: RunConfig, logger_cfg: Optional[
     A folder that holds work done under another config is refused (:class:`ConfigMismatchError` naming the flags
     that differ and ``hint``) unless ``run.force``; then ``on_force(run_dir, changed, old, new)`` (the changed
     dotted fields, the recorded and the new config flattened) removes what the changes make stale. The config is recorded by :meth:`Run.record_config`.
-    ``defaults``: how a record lacking a field is read (default: a config dataclass's own defaults).
+    ``defaults``: how a record lacking a field is read (default: a config dataclass's own defaults). ``ignore``:
+    dotted fields not compared (as :data:`NOT_RESULTS`), such as those a record made before it was trimmed holds.
     """
     if run.threads:
         torch.set_num_threads(run.threads)
     run_dir = Path(run.run_dir or f"runs/{name}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     record = config if isinstance(config, dict) else to_dict(config)
-    compared = compare_config(run_dir / "config.json", record, ignore=NOT_RESULTS, force=run.force, hint=hint,
+    compared = compare_config(run_dir / "config.json", record, ignore=(*NOT_RESULTS, *ignore), force=run.force, hint=hint,
                               name_of=lambda field: flag_name(config, field),
                               defaults=defaults if defaults is not None else _defaults(config),
                               canonical=same_files)
