@@ -25,13 +25,14 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 from torchrl_playbook.baselines import BaselineConfig
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import PlanConfig, RunConfig, TTTrainConfig, cli, replace
-from torchrl_playbook.io import read_json
+from torchrl_playbook.io import read_json, write_json, write_text
 from torchrl_playbook.pipeline import (
     BaselinePolicy, TTIQLPolicy, build_playbook, load_data, open_run, train_gc_baseline, train_trajectory_model,
 )
@@ -171,7 +172,7 @@ def _summaries(cfg: Table2Config, m: str, k: int) -> list[dict]:
 
 def _table_contents(table: str) -> dict[int, dict[str, int]]:
     """{k: {column label: training seeds}} of a Table-2 markdown file (its footers: "N training seed(s)" for
-    every column, or "training seeds: A 4, B 3")."""
+    every column, or "training seeds: A 4, B 3"): how a table written before ``table2.json`` is read."""
     out, k = {}, None
     for line in table.splitlines():
         if m := re.match(r"\| k = (\d+) \|(.*)\|$", line):
@@ -187,33 +188,43 @@ def _table_contents(table: str) -> dict[int, dict[str, int]]:
     return out
 
 
-def covers(new: str, old: str) -> bool:
-    """Whether table ``new`` holds every chain length and column of table ``old``, each on as many seeds."""
-    have = _table_contents(new)
-    return all(k in have and all(label in have[k] and n <= have[k][label] for label, n in cols.items())
-               for k, cols in _table_contents(old).items())
+def covers(new: dict[int, dict[str, int]], old: dict[int, dict[str, int]]) -> bool:
+    """Whether a table of contents ``new`` ({k: {column label: training seeds}}) holds every chain length and
+    column of ``old``, each on as many seeds."""
+    return all(k in new and all(label in new[k] and n <= new[k][label] for label, n in cols.items())
+               for k, cols in old.items())
+
+
+def _recorded_contents(md: Path) -> Optional[dict[int, dict[str, int]]]:
+    """What the table at ``md`` holds: its ``.json`` record, or its markdown read for a table written before."""
+    if md.with_suffix(".json").exists():
+        return {int(k): v for k, v in read_json(md.with_suffix(".json"), "delete it with its table").items()}
+    return _table_contents(md.read_text()) if md.exists() else None
 
 
 def report(cfg: Table2Config, scenarios: int | None = None) -> str:
     """Table 2 of ``cfg``'s methods and seeds (``OUT/table2.md``, ``.png``); with ``scenarios``, only the cells
     evaluated on that many scenarios (one condition per table)."""
     out = Path(cfg.out)
-    tables, bars = [], {}
+    tables, bars, contents = [], {}, {}
     for k in cfg.plan.scenarios.chains:
         cols = {LABELS[m]: v for m in cfg.methods
                 if (v := [s for s in _summaries(cfg, m, k) if scenarios is None or s["scenarios"] == scenarios])}
         if cols:
             tables.append(chain_table(cols, k))
             bars[k] = {name: [s["avg_length"] for s in v] for name, v in cols.items()}
+            contents[k] = {name: len(v) for name, v in cols.items()}
     table = "\n\n".join(tables)
     out.mkdir(parents=True, exist_ok=True)
     suffix = f"_first{cfg.first}" if cfg.first else ""
     old = out / f"table2{suffix}.md"
-    if old.exists() and not covers(table, old.read_text()):
+    recorded = _recorded_contents(old)
+    if recorded is not None and not covers(contents, recorded):
         suffix += ".partial"  # e.g. a checkout without the other columns' run folders: the fuller table stays
         logger.warning("%s holds columns or seeds this table lacks; it is kept, this one goes to table2%s.md", old,
                        suffix)
-    (out / f"table2{suffix}.md").write_text(table + "\n")
+    write_text(table + "\n", out / f"table2{suffix}.md")
+    write_json(contents, out / f"table2{suffix}.json")
     if not bars:
         return table
     try:

@@ -172,13 +172,23 @@ def test_play_table_folder_report_holds_every_finished_cell(tmp_path):
     assert (tmp_path / "table2.md").read_text() == full
     assert (tmp_path / "table2.partial.md").read_text().startswith("| k = 3 | Playbook (Psi-greedy) |\n")
     (tmp_path / "runs" / "seed1" / "eval" / "psi_greedy_k3.json").unlink()
-    (tmp_path / "table2.md").write_text((tmp_path / "table2.partial.md").read_text())
+    for ext in ("md", "json"):
+        (tmp_path / f"table2.{ext}").write_text((tmp_path / f"table2.partial.{ext}").read_text())
+    assert json.loads((tmp_path / "table2.json").read_text()) == {"3": {"Playbook (Psi-greedy)": 2}}
     folder_report(cfg)  # the same columns, one seed fewer: kept too
     assert "2 training seed(s)" in (tmp_path / "table2.md").read_text()
-    from play_table import covers
-    old = "| k = 3 | A | B |\n\n100 scenarios per seed, 3 training seed(s)"
-    assert covers("| k = 3 | A | B |\n\n100 scenarios per seed, training seeds: A 4, B 3", old)  # a seed more
-    assert not covers("| k = 3 | A | B |\n\n100 scenarios per seed, training seeds: A 4, B 2", old)
+    # what a table holds is read from its .json record; a table written before the records, from its markdown
+    from play_table import _table_contents, covers
+    old = _table_contents("| k = 3 | A | B |\n\n100 scenarios per seed, 3 training seed(s)")
+    assert old == {3: {"A": 3, "B": 3}}
+    assert covers(_table_contents("| k = 3 | A | B |\n\n100 scenarios per seed, training seeds: A 4, B 3"), old)
+    assert not covers({3: {"A": 4, "B": 2}}, old)
+    (tmp_path / "table2.json").unlink()
+    (tmp_path / "runs" / "seed0" / "eval" / "psi_greedy_k3.json").unlink()
+    cell("seed0", "psi_greedy", 2, 1.0)
+    folder_report(Table2Config(out=str(tmp_path), seeds=(0,), methods=("tt_iql",),
+                               plan=PlanConfig(scenarios=ScenarioConfig(chains=(2,), scenarios=2))))
+    assert "2 training seed(s)" in (tmp_path / "table2.md").read_text()  # k = 3 kept: the markdown's column
 
 
 def test_play_table_force_keeps_a_cell_where_only_its_evaluations_or_the_playbook_columns_change(tmp_path):
