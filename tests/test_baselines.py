@@ -99,6 +99,22 @@ def test_goal_conditioned_baselines_learn_the_goals_termination(tmp_path, demos,
     assert terminated.any() and torch.equal(terminated, eta == 1)
 
 
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_cql_backup_holds_the_entropy_term_only_when_stochastic(demos, deterministic):
+    """The stochastic backup subtracts alpha log pi(a'|s') from the TD targets, so the TD loss moves with alpha;
+    the deterministic one learns the reward's value alone, whatever alpha is."""
+    b = make_baseline("cql", BaselineConfig(hidden=32, depth=2, cql_deterministic_backup=deterministic), demos, SPEC)
+    batch = demos.step_buffer(64).sample()
+
+    def td_loss(log_alpha):
+        with torch.no_grad():
+            b.loss.log_alpha.fill_(log_alpha)
+        torch.manual_seed(1)
+        return float(b.loss(b.prepare(batch.clone()))["loss_qvalue"])
+
+    assert (td_loss(0.0) == td_loss(3.0)) == deterministic
+
+
 def test_cql_actor_clones_behaviour_first_then_follows_q(demos):
     """TorchRL's recipe trains CQL's actor by BC for its first steps (policy_eval_start); the switch step is
     checkpointed with the loss, so a resumed run switches at the same step."""
@@ -356,7 +372,7 @@ def test_a_baseline_reads_no_config_field_beyond_its_reads(method, demos, tmp_pa
 
     other = dict(steps=4, batch_size=16, lr=1e-3, depth=2, hidden=24, gamma=0.9, tau=0.1, reward="sparse",
                  success_ends=True, iql_expectile=0.9, iql_temperature=1.0, cql_alpha=2.0, cql_lagrange_thresh=1.0,
-                 cql_bc_fraction=0.9)
+                 cql_bc_fraction=0.9, cql_deterministic_backup=not BaselineConfig.cql_deterministic_backup)
     assert set(other) == {f.name for f in dataclasses.fields(BaselineConfig)}  # a new field needs a value here
     base = BaselineConfig(steps=3, batch_size=8, hidden=16, depth=1)
     reads = table18.METHODS[method].reads

@@ -68,6 +68,9 @@ class BaselineConfig:
     """CQL Lagrange threshold (tau of the CQL paper); <= 0: no Lagrange, the fixed weight cql_alpha"""
     cql_bc_fraction: float = 0.4
     """share of the steps in which CQL's actor is trained by behaviour cloning (TorchRL's policy_eval_start)"""
+    cql_deterministic_backup: bool = False
+    """CQL's TD targets without the entropy term -alpha log pi(a'|s') (``CQLLoss``'s own default); False: with it,
+    as TorchRL's offline recipe"""
 
     def __post_init__(self):
         run_checks(self)

@@ -10,14 +10,16 @@ from torchrl_playbook.baselines.common import TD_FIELDS, Baseline, make_qvalue
 
 class CQL(Baseline):
     method = "cql"
-    reads = (*Baseline.reads, *TD_FIELDS, "cql_alpha", "cql_lagrange_thresh", "cql_bc_fraction")
+    reads = (*Baseline.reads, *TD_FIELDS, "cql_alpha", "cql_lagrange_thresh", "cql_bc_fraction",
+             "cql_deterministic_backup")
 
     def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale):
         cfg = self.cfg
         q = make_qvalue(obs_dim, action_dim, self.hidden, cfg.depth, obs_loc, obs_scale)
         lagrange = cfg.cql_lagrange_thresh > 0
         loss = CQLLoss(self.actor, q, action_spec=spec, loss_function="l2", min_q_weight=cfg.cql_alpha,
-                       num_random=10, temperature=1.0, alpha_init=1.0, deterministic_backup=False,
+                       num_random=10, temperature=1.0, alpha_init=1.0,
+                       deterministic_backup=cfg.cql_deterministic_backup,
                        with_lagrange=lagrange, lagrange_thresh=cfg.cql_lagrange_thresh if lagrange else 0.0)
         # steps done, checkpointed with the loss, so a resumed run switches from BC at the same step
         loss.register_buffer("steps_done", torch.zeros((), dtype=torch.long))

@@ -164,6 +164,8 @@ def _same_folder(field: str, value):
 
 DEFAULT_DATA_DIR = Table18Config.data_dir
 """the data of records made before they named their files"""
+RECORDED_BEFORE = {"cql_deterministic_backup": False}
+"""baseline fields added later, as the records made before them ran"""
 
 
 def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
@@ -218,7 +220,7 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
                   files=[data_file(cfg.data_dir, task)])
     run = open_run(record, f"{method}__{task}", seed,
                    RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT,
-                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)]},  # a record naming no file
+                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)], "baseline": RECORDED_BEFORE},
                    ignore=unread_fields(method))
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = load_data(data, run, horizon=1)
@@ -273,7 +275,8 @@ def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:
     if not path.exists() and finished_cells(out):
         logger.warning("%s: its cells predate cells_config.json; new cells are not checked against them", out)
         return
-    check_config(path, cells_config(cfg, match_params), defaults={"data_dir": DEFAULT_DATA_DIR},  # one naming none
+    check_config(path, cells_config(cfg, match_params), defaults={"data_dir": DEFAULT_DATA_DIR,
+                                                                  "baseline": RECORDED_BEFORE},
                  ignore=unread_fields(*cfg.methods),
                  canonical=_same_folder, hint=f"pick another --out, or give the flags {out}'s cells were trained "
                  "with (its cells_config.json)")

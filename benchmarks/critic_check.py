@@ -1,0 +1,101 @@
+"""How well a trained CQL or IQL critic fits its own training data, from a Table-18 run folder's checkpoint.
+
+    python benchmarks/critic_check.py results/shipped_16k/runs/cql__PushCube-v1__0
+
+Prints, over the task's transitions: Q on the data's actions (the smaller of the two critics, as the TD target
+uses), the data's discounted returns, Q on uniform random actions and on the actor's own actions, and the
+actor's mean squared distance from the data's actions. No episode is run: this reads training data only, so it
+can choose a training setting without looking at evaluation episodes.
+
+The returns are the discounted rewards to the episode's end plus a tail ``r_T * gamma / (1 - gamma)`` (the last
+reward held for ever): the demonstrations stop at success and, with ``success_ends`` off, the TD targets
+bootstrap past it, so the return-to-go of the episode alone would understate what Q estimates.
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
+from torchrl_playbook.config import DataConfig, cli
+from torchrl_playbook.pipeline import Run, load_data
+from torchrl_playbook.training import load_checkpoint
+
+
+@dataclass
+class CriticCheckConfig:
+    """Which run to read."""
+
+    run_dir: tyro.conf.Positional[Path] = tyro.MISSING
+    """a baseline's run folder, ``OUT/runs/{cql,iql}__TASK__SEED``"""
+    data_dir: str = "datasets"
+    """folder of the task's demonstrations (TASK.h5)"""
+    max_steps: int = 20_000
+    """transitions read (the first ones in storage order)"""
+
+
+def discounted_returns(reward: torch.Tensor, episode: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Per step, the discounted reward to its episode's end plus the last reward held for ever after it.
+    ``reward`` and ``episode`` are [T], episodes contiguous in order."""
+    out = torch.empty_like(reward)
+    nxt = 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        if t == len(reward) - 1 or episode[t + 1] != episode[t]:
+            nxt = float(reward[t]) * gamma / (1 - gamma)  # the tail past the episode's last step
+        nxt = float(reward[t]) + gamma * nxt
+        out[t] = nxt
+    return out
+
+
+def q_min(loss, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The smaller of the loss's Q networks at (observation, action)."""
+    params = loss.qvalue_network_params
+    values = []
+    for i in range(params.shape[0]):
+        with params[i].to_module(loss.qvalue_network):
+            td = loss.qvalue_network(TensorDict(observation=observation, action=action, batch_size=action.shape[:1]))
+        values.append(td["state_action_value"].squeeze(-1))
+    return torch.stack(values).min(0).values
+
+
+def main(argv=None) -> None:
+    cfg = cli(CriticCheckConfig, argv=argv, description=__doc__.split("\n\n")[0])
+    method, task, _ = cfg.run_dir.name.split("__")
+    record = json.loads((cfg.run_dir / "config.json").read_text())
+    bcfg = BaselineConfig(**{k: (tuple(v) if isinstance(v, list) else v)
+                             for k, v in record["baseline"].items() if k in BaselineConfig.__dataclass_fields__})
+    scratch = tempfile.TemporaryDirectory()
+    demos = load_data(DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),)), Run(Path(scratch.name)), horizon=1)
+    # the width the run was trained at: its own, or the one matched to the playbook's parameter count
+    baseline = make_baseline(method, bcfg, demos, action_spec(demos.action_dim),
+                             match_params=record.get("match_params"))
+    state = load_checkpoint(cfg.run_dir / "checkpoint.pt")
+    baseline.loss.load_state_dict(state["module"])
+    data = demos.storage[: min(demos.num_steps, cfg.max_steps)]
+    batch = baseline.prepare(data.clone())
+    obs, act = batch["observation"], batch["action"]
+    reward = batch["next", "reward"].reshape(-1).float()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        q_data = q_min(baseline.loss, obs, act)
+        q_rand = q_min(baseline.loss, obs, torch.rand_like(act) * 2 - 1)
+        own = baseline.actor(batch.select("observation").clone())["action"]
+        q_own = q_min(baseline.loss, obs, own)
+    ret = discounted_returns(reward, data["episode"].reshape(-1), bcfg.gamma)
+    print(f"{cfg.run_dir} at step {state['step']}, {len(reward)} transitions")
+    for name, v in [("Q(s, a_data)", q_data), ("discounted return", ret), ("Q(s, a_random)", q_rand),
+                    ("Q(s, a_actor)", q_own)]:
+        print(f"  {name:18s} mean {float(v.mean()):10.2f}  5% {float(v.quantile(0.05)):10.2f}  "
+              f"95% {float(v.quantile(0.95)):10.2f}")
+    print(f"  |Q(s, a_data) - return| mean {float((q_data - ret).abs().mean()):.2f}")
+    print(f"  actor vs data action MSE {float(((own - act) ** 2).mean()):.3f}")
+
+
+if __name__ == "__main__":
+    main()
