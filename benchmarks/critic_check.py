@@ -48,7 +48,7 @@ def discounted_returns(reward: torch.Tensor, episode: torch.Tensor, gamma: float
     nxt = 0.0
     for t in range(len(reward) - 1, -1, -1):
         if t == len(reward) - 1 or episode[t + 1] != episode[t]:
-            nxt = float(reward[t]) * gamma / (1 - gamma)  # the tail past the episode's last step
+            nxt = float(reward[t]) / (1 - gamma)  # the value after the episode's last step: its reward for ever
         nxt = float(reward[t]) + gamma * nxt
         out[t] = nxt
     return out

@@ -503,3 +503,33 @@ def test_table18_cells_of_other_data_or_another_playbook_task_set_do_not_join_a_
         episode_seeds=[0], method="playbook_bc", train_seed=0, playbook_tasks=["PushCube-v1", "LiftPegUpright-v1"]))
     with pytest.raises(ConfigMismatchError, match="seed 0 learned from \\['PushCube-v1', 'LiftPegUpright-v1'\\]"):
         table18.run_playbook_cells(cfg, tmp_path, 1)
+
+
+def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the_smaller_critic(demos):
+    """benchmarks/critic_check.py: the discounted return of each step runs to its episode's end, then the last reward
+    for ever (the TD targets bootstrap past a success); Q is the smaller of CQL's two critics, as the TD target's."""
+    import sys
+
+    from conftest import ROOT as root
+    sys.path.insert(0, str(root / "benchmarks"))
+    from critic_check import discounted_returns, q_min
+
+    reward = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
+    episode = torch.tensor([0, 0, 0, 1, 1])
+    g = 0.5
+    tail_0, tail_1 = 3.0 / (1 - g), 5.0 / (1 - g)  # the value after each episode's last step
+    expected = [1 + g * 2 + g * g * 3 + g ** 3 * tail_0, 2 + g * 3 + g * g * tail_0, 3 + g * tail_0,
+                4 + g * 5 + g * g * tail_1, 5 + g * tail_1]
+    assert torch.allclose(discounted_returns(reward, episode, g), torch.tensor(expected))
+    assert torch.allclose(discounted_returns(torch.ones(4), torch.zeros(4), 0.9), torch.full((4,), 10.0))
+    b = make_baseline("cql", BaselineConfig(hidden=16, depth=1), demos, SPEC)
+    batch = demos.step_buffer(32).sample()
+    with torch.no_grad():
+        b.loss.qvalue_network_params[1].apply_(lambda p: p.add_(0.3))  # the two critics differ
+        q = q_min(b.loss, batch["observation"], batch["action"])
+        each = []
+        for i in range(2):
+            with b.loss.qvalue_network_params[i].to_module(b.loss.qvalue_network):
+                each.append(b.loss.qvalue_network(batch.select("observation", "action").clone())["state_action_value"])
+    each = torch.cat(each, -1)
+    assert not torch.equal(each[:, 0], each[:, 1]) and torch.equal(q, each.min(-1).values)
