@@ -36,9 +36,9 @@ class CriticCheckConfig:
     run_dir: tyro.conf.Positional[Path] = tyro.MISSING
     """a baseline's run folder, ``OUT/runs/{cql,iql}__TASK__SEED``"""
     data_dir: str = "datasets"
-    """folder of the task's demonstrations (TASK.h5)"""
+    """folder of the task's demonstrations (TASK.h5), for a run whose record names no file"""
     max_steps: int = 20_000
-    """transitions read (the first ones in storage order)"""
+    """transitions read: the first whole episodes, in storage order, up to this many steps"""
 
 
 def discounted_returns(reward: torch.Tensor, episode: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -68,17 +68,27 @@ def q_min(loss, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor
 def main(argv=None) -> None:
     cfg = cli(CriticCheckConfig, argv=argv, description=__doc__.split("\n\n")[0])
     method, task, _ = cfg.run_dir.name.split("__")
+    if method not in ("cql", "iql"):
+        raise SystemExit(f"{cfg.run_dir}: a {method!r} run has no critic (cql or iql runs only)")
     record = json.loads((cfg.run_dir / "config.json").read_text())
-    bcfg = BaselineConfig(**{k: (tuple(v) if isinstance(v, list) else v)
-                             for k, v in record["baseline"].items() if k in BaselineConfig.__dataclass_fields__})
+    if record["baseline"].get("success_ends", True) is True:  # absent: recorded before the field, when it was True
+        raise SystemExit(f"{cfg.run_dir}: trained with success terminal, where the value at a success is its reward "
+                         "alone; these returns bootstrap past it (runs with --baseline.success-ends off only)")
+    bcfg = BaselineConfig(**{k: v for k, v in record["baseline"].items() if k in BaselineConfig.__dataclass_fields__})
+    if bcfg.success_terminal:
+        raise SystemExit(f"{cfg.run_dir}: trained with the sparse reward, whose success is terminal")
     scratch = tempfile.TemporaryDirectory()
-    demos = load_data(DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),)), Run(Path(scratch.name)), horizon=1)
+    files = tuple(record.get("files") or [str(Path(cfg.data_dir) / f"{task}.h5")])  # the run's own data
+    demos = load_data(DataConfig(files=files, max_episodes_per_file=record.get("max_episodes_per_file")),
+                      Run(Path(scratch.name)), horizon=1)
     # the width the run was trained at: its own, or the one matched to the playbook's parameter count
     baseline = make_baseline(method, bcfg, demos, action_spec(demos.action_dim),
                              match_params=record.get("match_params"))
     state = load_checkpoint(cfg.run_dir / "checkpoint.pt")
     baseline.loss.load_state_dict(state["module"])
-    data = demos.storage[: min(demos.num_steps, cfg.max_steps)]
+    ends = torch.cumsum(demos.episode_lengths, 0)
+    whole = int(ends[ends <= cfg.max_steps][-1]) if bool((ends <= cfg.max_steps).any()) else int(ends[0])
+    data = demos.storage[:whole]  # whole episodes: a cut one would end where its return's tail starts
     batch = baseline.prepare(data.clone())
     obs, act = batch["observation"], batch["action"]
     reward = batch["next", "reward"].reshape(-1).float()

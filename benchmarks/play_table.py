@@ -29,7 +29,7 @@ from typing import Optional
 
 import numpy as np
 
-from torchrl_playbook.baselines import BaselineConfig
+from torchrl_playbook.baselines import RECORDED_BEFORE, BaselineConfig, unread_fields
 from torchrl_playbook.checks import FieldError, run_checks
 from torchrl_playbook.config import PlanConfig, RunConfig, TTTrainConfig, cli, replace
 from torchrl_playbook.io import read_json, write_json, write_text
@@ -103,7 +103,10 @@ def run_seed(cfg: Table2Config, seed: int, plan_main) -> None:
         run = open_run(described, m,
                        seed, RunConfig(run_dir=str(out / "runs" / f"seed{seed}_{m}"), threads=cfg.threads,
                                        progress=plan.run.progress, force=plan.run.force),
-                       on_force=remove_stale_cell_outputs, hint="pass --plan.force to resume under the new config")
+                       on_force=remove_stale_cell_outputs, hint="pass --plan.force to resume under the new config",
+                       ignore=unread_fields(BASELINES[m]),  # a default changed for another method stales nothing
+                       # records made before these fields: the goal-conditioned baselines refuse any other value
+                       defaults={"baseline": dict(RECORDED_BEFORE, success_ends=None)})
         demos = load_data(plan.data, run, plan.playbook.horizon)
         run.record_config()
         playbook = build_playbook(plan.playbook, demos)

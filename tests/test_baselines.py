@@ -338,13 +338,10 @@ def test_table18_refuses_cells_under_another_config(tmp_path, caplog):
     assert "predate" in caplog.text and not (legacy / "cells_config.json").exists()
 
 
-def test_a_baseline_field_only_another_method_reads_does_not_refuse_a_folder(tmp_path):
+def test_a_baseline_field_only_another_method_reads_does_not_refuse_a_folder(tmp_path, monkeypatch):
     """A changed CQL default must not refuse a folder's BC or IQL cells: the folder and each run compare only the
     baseline fields of the methods they hold (records made before that held every field); CQL's are still
     compared for CQL, and the folder's record is not rewritten."""
-    from torchrl_playbook.config import RunConfig
-    from torchrl_playbook.pipeline import open_run
-
     old = table18.Table18Config(out=str(tmp_path), baseline=BaselineConfig(cql_lagrange_thresh=5.0))
     table18.guard_cells(old, tmp_path, 1000)
     new = dataclasses.replace(old, methods=("bc", "iql", "playbook_bc"), baseline=BaselineConfig(cql_lagrange_thresh=0.0))
@@ -352,21 +349,27 @@ def test_a_baseline_field_only_another_method_reads_does_not_refuse_a_folder(tmp
     with pytest.raises(ConfigMismatchError, match=r"baseline.cql_lagrange_thresh: 5.0 -> 0.0"):
         table18.guard_cells(dataclasses.replace(new, methods=("cql",)), tmp_path, 1000)
     assert json.loads((tmp_path / "cells_config.json").read_text())["baseline"]["cql_lagrange_thresh"] == 5.0
-    run_dir = tmp_path / "runs" / "bc__PushCube-v1__0"
-    run_dir.mkdir(parents=True)
-    (run_dir / "config.json").write_text(json.dumps(dict(method="bc", baseline=dataclasses.asdict(old.baseline))))
-    trimmed = {k: v for k, v in dataclasses.asdict(new.baseline).items() if k in table18.METHODS["bc"].reads}
-    open_run(dict(method="bc", baseline=trimmed), "bc", 0, RunConfig(run_dir=str(run_dir)),
-             ignore=table18.unread_fields("bc"))
+    # an unfinished run folder whose record holds every field (as made before the records were trimmed)
+    monkeypatch.setattr(table18, "load_data", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    for method in ("bc", "cql"):
+        run_dir = tmp_path / "runs" / f"{method}__PushCube-v1__0"
+        run_dir.mkdir(parents=True)
+        (run_dir / "config.json").write_text(json.dumps(dict(
+            method=method, task="PushCube-v1", seed=0, baseline=dataclasses.asdict(old.baseline),
+            max_episodes_per_file=None, match_params=1000, files=["datasets/PushCube-v1.h5"])))
+    with pytest.raises(KeyboardInterrupt):  # resumes (then stopped where it would load its data)
+        table18.run_baseline_cell(new, tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
+    with pytest.raises(ConfigMismatchError, match="baseline.cql_lagrange_thresh: 5.0 -> 0.0"):
+        table18.run_baseline_cell(new, tmp_path, "cql", "PushCube-v1", 0, match_params=1000)
     with pytest.raises(ConfigMismatchError, match="baseline.steps"):
-        open_run(dict(method="bc", baseline=dict(trimmed, steps=5)), "bc", 0, RunConfig(run_dir=str(run_dir)),
-                 ignore=table18.unread_fields("bc"))
+        table18.run_baseline_cell(dataclasses.replace(new, baseline=dataclasses.replace(new.baseline, steps=5)),
+                                  tmp_path, "bc", "PushCube-v1", 0, match_params=1000)
 
 
 @pytest.mark.parametrize("method", ["bc", "cql", "iql"])
 def test_a_baseline_reads_no_config_field_beyond_its_reads(method, demos, tmp_path):
     """``reads`` decides what a run compares on resume, so a field a method does read must be in it: changing any
-    other field leaves its training bit-exact; changing one it reads does not."""
+    other field leaves its training bit-exact (and the learning rate, which every method reads, does not)."""
     from torchrl_playbook.pipeline import Run
     from torchrl_playbook.pipeline.baselines import train_baseline
 

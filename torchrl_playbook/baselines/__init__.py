@@ -20,6 +20,7 @@ percent.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional
 
 from torchrl_playbook.baselines.bc import BC
@@ -29,6 +30,17 @@ from torchrl_playbook.baselines.iql import IQL
 
 METHODS: dict[str, type[Baseline]] = {cls.method: cls for cls in (BC, CQL, IQL)}
 """the registry: method name -> its :class:`Baseline`"""
+
+RECORDED_BEFORE = {"cql_deterministic_backup": False}
+""":class:`BaselineConfig` fields added later, as a run recorded before them ran"""
+
+
+def unread_fields(*methods: str, prefix: str = "baseline.") -> tuple[str, ...]:
+    """The dotted config fields (``prefix`` + field) of :class:`BaselineConfig` that no baseline among ``methods``
+    reads (others are ignored): a run compares only the rest on resume, so a default changed for CQL does not
+    refuse BC's folders."""
+    read = {f for m in methods if m in METHODS for f in METHODS[m].reads}
+    return tuple(prefix + f.name for f in dataclasses.fields(BaselineConfig) if f.name not in read)
 
 
 def make_baseline(method: str, cfg: BaselineConfig, demos, spec, match_params: Optional[int] = None) -> Baseline:
@@ -50,4 +62,5 @@ def make_baseline(method: str, cfg: BaselineConfig, demos, spec, match_params: O
     return cls(*args, hidden=best)
 
 
-__all__ = ["BC", "CQL", "IQL", "METHODS", "Baseline", "BaselineConfig", "action_spec", "make_actor", "make_baseline"]
+__all__ = ["BC", "CQL", "IQL", "METHODS", "RECORDED_BEFORE", "Baseline", "BaselineConfig", "action_spec",
+           "make_actor", "make_baseline", "unread_fields"]

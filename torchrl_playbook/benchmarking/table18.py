@@ -31,7 +31,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from torchrl_playbook.baselines import METHODS, BaselineConfig
+from torchrl_playbook.baselines import METHODS, RECORDED_BEFORE, BaselineConfig, unread_fields
 from torchrl_playbook.benchmarking.sweep import exit_if_failed, run_on_tune
 from torchrl_playbook.checks import FieldError, positive, run_checks
 from torchrl_playbook.config import (
@@ -164,8 +164,6 @@ def _same_folder(field: str, value):
 
 DEFAULT_DATA_DIR = Table18Config.data_dir
 """the data of records made before they named their files"""
-RECORDED_BEFORE = {"cql_deterministic_backup": False}
-"""baseline fields added later, as the records made before them ran"""
 
 
 def run_playbook_cells(cfg: Table18Config, out: Path, seed: int) -> None:
@@ -213,14 +211,15 @@ def run_baseline_cell(cfg: Table18Config, out: Path, method: str, task: str, see
     path = cell_path(out, method, task, seed)
     if path.exists():
         return
-    reads = METHODS[method].reads  # the fields of the others' (a record made before this held every field)
+    reads = METHODS[method].reads  # only these are recorded (a record made before this held every field)
     record = dict(method=method, task=task, seed=seed,
                   baseline={k: v for k, v in dataclasses.asdict(cfg.baseline).items() if k in reads},
                   max_episodes_per_file=cfg.max_episodes_per_file, match_params=match_params,
                   files=[data_file(cfg.data_dir, task)])
     run = open_run(record, f"{method}__{task}", seed,
                    RunConfig(run_dir=str(out / "runs" / f"{method}__{task}__{seed}"), progress=cfg.progress), hint=HINT,
-                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)], "baseline": RECORDED_BEFORE},
+                   defaults={"files": [data_file(DEFAULT_DATA_DIR, task)],  # a record naming no file
+                             "baseline": RECORDED_BEFORE},
                    ignore=unread_fields(method))
     data = DataConfig(files=(str(Path(cfg.data_dir) / f"{task}.h5"),), max_episodes_per_file=cfg.max_episodes_per_file)
     demos = load_data(data, run, horizon=1)
@@ -257,13 +256,6 @@ def cells_config(cfg: Table18Config, match_params: int) -> dict:
     return dict(playbook=dataclasses.asdict(cfg.playbook), play_bc=dataclasses.asdict(cfg.play_bc),
                 baseline=dataclasses.asdict(cfg.baseline), match_params=match_params, episodes=cfg.episodes,
                 max_episodes_per_file=cfg.max_episodes_per_file, data_dir=cfg.data_dir)
-
-
-def unread_fields(*methods: str) -> tuple[str, ...]:
-    """``baseline.*`` fields no baseline among ``methods`` reads: not compared on resume (a changed CQL default must
-    not refuse a folder's BC cells)."""
-    read = {f for m in methods if m in METHODS for f in METHODS[m].reads}
-    return tuple(f"baseline.{f.name}" for f in dataclasses.fields(BaselineConfig) if f.name not in read)
 
 
 def guard_cells(cfg: Table18Config, out: Path, match_params: int) -> None:

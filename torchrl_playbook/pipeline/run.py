@@ -133,7 +133,7 @@ def remove_matching(run_dir: Path, patterns) -> list[Path]:
     return removed
 
 
-RECORDED_BEFORE = {"beam.roots": 1, "tt.plan.roots": 1, "cql_deterministic_backup": False}
+RECORDED_BEFORE = {"beam.roots": 1, "tt.plan.roots": 1}
 """Fields added to the code with a default that changes what a run computes, and the value a run folder recorded
 without them ran with (matched at any depth: ``plan.beam.roots`` too). Such a folder then differs from the new
 default, so its results are not taken for the new behaviour's."""
