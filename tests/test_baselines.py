@@ -6,6 +6,7 @@ import logging
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_playbook.baselines import BaselineConfig, make_baseline
@@ -375,7 +376,7 @@ def test_a_baseline_reads_no_config_field_beyond_its_reads(method, demos, tmp_pa
 
     other = dict(steps=4, batch_size=16, lr=1e-3, depth=2, hidden=24, gamma=0.9, tau=0.1, reward="sparse",
                  success_ends=True, iql_expectile=0.9, iql_temperature=1.0, cql_alpha=2.0, cql_lagrange_thresh=1.0,
-                 cql_bc_fraction=0.9, cql_deterministic_backup=not BaselineConfig.cql_deterministic_backup)
+                 cql_bc_fraction=0.9, cql_deterministic_backup=not BaselineConfig.cql_deterministic_backup, obs_clip=0.5)
     assert set(other) == {f.name for f in dataclasses.fields(BaselineConfig)}  # a new field needs a value here
     base = BaselineConfig(steps=3, batch_size=8, hidden=16, depth=1)
     reads = table18.METHODS[method].reads
@@ -536,3 +537,24 @@ def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the
                 each.append(b.loss.qvalue_network(batch.select("observation", "action").clone())["state_action_value"])
     each = torch.cat(each, -1)
     assert not torch.equal(each[:, 0], each[:, 1]) and torch.equal(q, each.min(-1).values)
+
+
+def test_obs_clip_bounds_every_network_input_and_the_rebuilt_actor_keeps_it(demos):
+    """With ``obs_clip`` a state beyond the clip acts and is valued as the state at the clip, in the critics, the
+    value net and the actor rebuilt for an env; without it they differ."""
+    from torchrl_playbook.pipeline import baseline_policy
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    obs = demos.obs_loc + 50 * demos.obs_scale  # 50 scales out in every dimension
+    at_clip = demos.obs_loc + 3 * demos.obs_scale
+    action = torch.zeros(1, 7)
+    for clip in (3.0, None):
+        b = make_baseline("iql", BaselineConfig(hidden=16, depth=1, obs_clip=clip), demos, SPEC)
+        actor = baseline_policy(b, demos, SPEC)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            far, near = [(b.loss.value_network(TensorDict(observation=o[None], batch_size=[1]))["state_value"],
+                          actor(TensorDict(observation=o[None], batch_size=[1]))["action"],
+                          b.loss.qvalue_network(TensorDict(observation=o[None], action=action, batch_size=[1]))[
+                              "state_action_value"]) for o in (obs, at_clip)]
+        same = [torch.allclose(x, y) for x, y in zip(far, near)]
+        assert same == [clip is not None] * 3, clip

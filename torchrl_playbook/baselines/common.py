@@ -44,6 +44,8 @@ class BaselineConfig:
     """hidden layers of every MLP"""
     hidden: Optional[int] = None
     """MLP width; None: matched to ``match_params``"""
+    obs_clip: Optional[float] = None
+    """clip every network's normalized observation to [-obs_clip, obs_clip] (None: no clip)"""
     gamma: float = 0.99
     """discount"""
     tau: float = 0.005
@@ -78,6 +80,7 @@ class BaselineConfig:
     def check(self) -> None:
         positive(self, "steps", "batch_size", "depth")
         positive(self, "hidden", optional=True)
+        check_range(self, "obs_clip", 0, lo_open=True, optional=True)
         check_range(self, "lr", 0, lo_open=True)
         check_range(self, "gamma", 0, 1)
         check_range(self, "tau", 0, 1, lo_open=True)
@@ -93,31 +96,37 @@ class BaselineConfig:
 
 
 class _Obs(nn.Module):
-    def __init__(self, normalizer: Normalizer, net: nn.Module):
+    def __init__(self, normalizer: Normalizer, net: nn.Module, clip: Optional[float] = None):
         super().__init__()
-        self.normalizer, self.net = normalizer, net
+        self.normalizer, self.net, self.clip = normalizer, net, clip
 
     def forward(self, observation, *rest):
-        return self.net(torch.cat([self.normalizer(observation), *rest], -1))
+        obs = self.normalizer(observation)
+        if self.clip is not None:
+            obs = obs.clamp(-self.clip, self.clip)
+        return self.net(torch.cat([obs, *rest], -1))
 
 
-def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tanh: bool) -> ProbabilisticActor:
+def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tanh: bool,
+               obs_clip: Optional[float] = None) -> ProbabilisticActor:
     net = nn.Sequential(mlp(obs_dim, 2 * action_dim, hidden, depth),
                         NormalParamExtractor())
-    module = TensorDictModule(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net), in_keys=["observation"],
+    module = TensorDictModule(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net, obs_clip), in_keys=["observation"],
                               out_keys=["loc", "scale"])
     return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal if tanh
                               else IndependentNormal, safe=not tanh, return_log_prob=False)
 
 
-def make_qvalue(obs_dim, action_dim, hidden, depth, obs_loc, obs_scale) -> ValueOperator:
+def make_qvalue(obs_dim, action_dim, hidden, depth, obs_loc, obs_scale, obs_clip: Optional[float] = None
+                ) -> ValueOperator:
     net = mlp(obs_dim + action_dim, 1, hidden, depth)
-    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net), in_keys=["observation", "action"])
+    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net, obs_clip),
+                         in_keys=["observation", "action"])
 
 
-def make_value(obs_dim, hidden, depth, obs_loc, obs_scale) -> ValueOperator:
+def make_value(obs_dim, hidden, depth, obs_loc, obs_scale, obs_clip: Optional[float] = None) -> ValueOperator:
     net = mlp(obs_dim, 1, hidden, depth)
-    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net), in_keys=["observation"])
+    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net, obs_clip), in_keys=["observation"])
 
 
 class Baseline:
@@ -128,13 +137,14 @@ class Baseline:
 
     method: str = ""
     tanh: bool = True
-    reads: tuple[str, ...] = ("steps", "batch_size", "lr", "depth", "hidden")
+    reads: tuple[str, ...] = ("steps", "batch_size", "lr", "depth", "hidden", "obs_clip")
     """the :class:`BaselineConfig` fields this method's training reads (its run records only these, so a
     default changed for another method leaves its folders resumable)"""
 
     def __init__(self, cfg: BaselineConfig, obs_dim: int, action_dim: int, spec, obs_loc, obs_scale, hidden: int):
         self.cfg, self.hidden = cfg, hidden
-        self.actor = make_actor(obs_dim, action_dim, hidden, cfg.depth, spec, obs_loc, obs_scale, tanh=self.tanh)
+        self.actor = make_actor(obs_dim, action_dim, hidden, cfg.depth, spec, obs_loc, obs_scale, tanh=self.tanh,
+                                obs_clip=cfg.obs_clip)
         self.loss: LossModule = self.build_loss(obs_dim, action_dim, spec, obs_loc, obs_scale)
         self.updater = None
         if self.uses_targets:
