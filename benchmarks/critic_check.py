@@ -23,7 +23,7 @@ import tyro
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
+from torchrl_playbook.baselines import action_spec, make_baseline, recorded_config
 from torchrl_playbook.config import DataConfig, cli
 from torchrl_playbook.pipeline import Run, load_data
 from torchrl_playbook.training import load_checkpoint
@@ -74,7 +74,7 @@ def main(argv=None) -> None:
     if record["baseline"].get("success_ends", True) is True:  # absent: recorded before the field, when it was True
         raise SystemExit(f"{cfg.run_dir}: trained with success terminal, where the value at a success is its reward "
                          "alone; these returns bootstrap past it (runs with --baseline.success-ends off only)")
-    bcfg = BaselineConfig(**{k: v for k, v in record["baseline"].items() if k in BaselineConfig.__dataclass_fields__})
+    bcfg = recorded_config(record["baseline"])
     if bcfg.success_terminal:
         raise SystemExit(f"{cfg.run_dir}: trained with the sparse reward, whose success is terminal")
     scratch = tempfile.TemporaryDirectory()

@@ -66,7 +66,7 @@ class Table2Config:
     first: int | None = None
     """report on the first this many scenarios of each chain length only (to compare with runs on fewer)"""
     plan: PlanConfig = field(default_factory=PlanConfig)
-    baseline: BaselineConfig = field(default_factory=lambda: BaselineConfig(iql_temperature=0.5))
+    baseline: BaselineConfig = field(default_factory=lambda: BaselineConfig(iql_temperature=0.5, obs_clip=None))
     """GC-IQL's (and TT+IQL's value's) settings; IQL's temperature 0.5, what this table's figures ran at: the default
     3 was chosen on Table 18's tasks, not for goal-conditioned play"""
     tt: TTTrainConfig = field(default_factory=TTTrainConfig)

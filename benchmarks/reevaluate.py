@@ -24,7 +24,7 @@ from typing import Optional
 import numpy as np
 import tyro
 
-from torchrl_playbook.baselines import BaselineConfig, action_spec, make_baseline
+from torchrl_playbook.baselines import action_spec, make_baseline, recorded_config
 from torchrl_playbook.benchmarking.table18 import cell_path
 from torchrl_playbook.config import DataConfig, EvalConfig, cli
 from torchrl_playbook.evaluation import evaluate_task
@@ -75,8 +75,13 @@ def cell_policy(out: Path, method: str, task: str, seed: int, cell: dict, data_d
         return ((lambda env: playbook_bc_policy(pb, bc, task_id, env.action_spec, replan_every)), pb.config.obs_dim,
                 demonstrations(DataConfig.from_dict(config["data"])))
     demos = demonstrations(DataConfig(files=(str(Path(data_dir) / f"{task}.h5"),)))
-    baseline = make_baseline(method, BaselineConfig(hidden=cell["hidden"]), demos, action_spec(demos.action_dim))
-    state = load_checkpoint(out / "runs" / f"{method}__{task}__{seed}" / "checkpoint.pt")
+    run_dir = out / "runs" / f"{method}__{task}__{seed}"
+    record = json.loads((run_dir / "config.json").read_text())["baseline"] if (run_dir / "config.json").exists() \
+        else None
+    # the actor as it was trained (a clip of its inputs, say): the run's record, not today's defaults
+    baseline = make_baseline(method, recorded_config(record, hidden=cell["hidden"]), demos,
+                             action_spec(demos.action_dim))
+    state = load_checkpoint(run_dir / "checkpoint.pt")
     baseline.loss.load_state_dict(state["module"])
     actor = baseline.actor.eval()
     return (lambda env: actor), demos.obs_dim, demos

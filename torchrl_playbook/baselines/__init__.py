@@ -35,6 +35,14 @@ RECORDED_BEFORE = {"cql_deterministic_backup": False, "obs_clip": None}
 """:class:`BaselineConfig` fields added later, as a run recorded before them ran"""
 
 
+def recorded_config(record: Optional[dict], **changes) -> BaselineConfig:
+    """The :class:`BaselineConfig` a run's record (its config.json's ``"baseline"``; None: a run too old to have
+    one) trained under: fields it lacks as :data:`RECORDED_BEFORE` has them, else their defaults."""
+    known = {f.name for f in dataclasses.fields(BaselineConfig)}
+    fields = {**RECORDED_BEFORE, **{k: v for k, v in (record or {}).items() if k in known}}
+    return BaselineConfig(**{**fields, **changes})
+
+
 def unread_fields(*methods: str, prefix: str = "baseline.") -> tuple[str, ...]:
     """The dotted config fields (``prefix`` + field) of :class:`BaselineConfig` that no baseline among ``methods``
     reads (others are ignored): a run compares only the rest on resume, so a default changed for CQL does not
@@ -63,4 +71,4 @@ def make_baseline(method: str, cfg: BaselineConfig, demos, spec, match_params: O
 
 
 __all__ = ["BC", "CQL", "IQL", "METHODS", "RECORDED_BEFORE", "Baseline", "BaselineConfig", "action_spec",
-           "make_actor", "make_baseline", "unread_fields"]
+           "make_actor", "make_baseline", "recorded_config", "unread_fields"]

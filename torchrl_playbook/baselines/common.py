@@ -26,7 +26,7 @@ def action_spec(action_dim: int) -> Bounded:
     return Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
 
 
-TD_FIELDS = ("gamma", "tau", "reward", "success_ends")
+TD_FIELDS = ("gamma", "tau", "reward", "success_ends", "obs_clip")
 """the fields every method with TD targets reads"""
 
 
@@ -44,8 +44,12 @@ class BaselineConfig:
     """hidden layers of every MLP"""
     hidden: Optional[int] = None
     """MLP width; None: matched to ``match_params``"""
-    obs_clip: Optional[float] = None
-    """clip every network's normalized observation to [-obs_clip, obs_clip] (None: no clip)"""
+    obs_clip: Optional[float] = 10.0
+    """CQL and IQL: clip their networks' normalized observations to [-obs_clip, obs_clip] (None: no clip; BC, which
+    bootstraps nothing, reads none). PushCube-v1's shipped states reach 197 scales in some dimensions; unclipped,
+    IQL's TD loss rose from 0.02 to 1,788 and its Q to 7,500 against returns of 95 (results/README.md, "Outlying
+    states and the critics"). 10 is the clip of common observation normalizers (e.g. Stable-Baselines3's
+    VecNormalize); Table 18's CQL and IQL cells measured before this field ran unclipped"""
     gamma: float = 0.99
     """discount"""
     tau: float = 0.005
@@ -137,14 +141,14 @@ class Baseline:
 
     method: str = ""
     tanh: bool = True
-    reads: tuple[str, ...] = ("steps", "batch_size", "lr", "depth", "hidden", "obs_clip")
+    reads: tuple[str, ...] = ("steps", "batch_size", "lr", "depth", "hidden")
     """the :class:`BaselineConfig` fields this method's training reads (its run records only these, so a
     default changed for another method leaves its folders resumable)"""
 
     def __init__(self, cfg: BaselineConfig, obs_dim: int, action_dim: int, spec, obs_loc, obs_scale, hidden: int):
         self.cfg, self.hidden = cfg, hidden
         self.actor = make_actor(obs_dim, action_dim, hidden, cfg.depth, spec, obs_loc, obs_scale, tanh=self.tanh,
-                                obs_clip=cfg.obs_clip)
+                                obs_clip=self.obs_clip)
         self.loss: LossModule = self.build_loss(obs_dim, action_dim, spec, obs_loc, obs_scale)
         self.updater = None
         if self.uses_targets:
@@ -152,6 +156,11 @@ class Baseline:
             self.updater = SoftUpdate(self.loss, tau=cfg.tau)
 
     uses_targets = True
+
+    @property
+    def obs_clip(self) -> Optional[float]:
+        """The clip of this method's normalized observations (``cfg.obs_clip`` for the methods with TD targets)."""
+        return self.cfg.obs_clip if self.uses_targets else None
 
     def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale) -> LossModule:
         raise NotImplementedError

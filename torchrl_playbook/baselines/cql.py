@@ -15,7 +15,7 @@ class CQL(Baseline):
 
     def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale):
         cfg = self.cfg
-        q = make_qvalue(obs_dim, action_dim, self.hidden, cfg.depth, obs_loc, obs_scale, cfg.obs_clip)
+        q = make_qvalue(obs_dim, action_dim, self.hidden, cfg.depth, obs_loc, obs_scale, self.obs_clip)
         lagrange = cfg.cql_lagrange_thresh > 0
         loss = CQLLoss(self.actor, q, action_spec=spec, loss_function="l2", min_q_weight=cfg.cql_alpha,
                        num_random=10, temperature=1.0, alpha_init=1.0,

@@ -12,6 +12,6 @@ class IQL(Baseline):
 
     def build_loss(self, obs_dim, action_dim, spec, obs_loc, obs_scale):
         cfg = self.cfg
-        q = make_qvalue(obs_dim, action_dim, self.hidden, cfg.depth, obs_loc, obs_scale, cfg.obs_clip)
-        v = make_value(obs_dim, self.hidden, cfg.depth, obs_loc, obs_scale, cfg.obs_clip)
+        q = make_qvalue(obs_dim, action_dim, self.hidden, cfg.depth, obs_loc, obs_scale, self.obs_clip)
+        v = make_value(obs_dim, self.hidden, cfg.depth, obs_loc, obs_scale, self.obs_clip)
         return IQLLoss(self.actor, q, v, expectile=cfg.iql_expectile, temperature=cfg.iql_temperature)

@@ -48,6 +48,6 @@ def check_dense_rewards(demos: Demonstrations) -> None:
 def baseline_policy(baseline: Baseline, demos: Demonstrations, spec):
     """The trained actor of ``baseline``, rebuilt with ``spec`` (an env's action spec) for acting in that env."""
     actor = make_actor(demos.obs_dim, demos.action_dim, baseline.hidden, baseline.cfg.depth, spec, demos.obs_loc,
-                       demos.obs_scale, tanh=baseline.tanh, obs_clip=baseline.cfg.obs_clip)
+                       demos.obs_scale, tanh=baseline.tanh, obs_clip=baseline.obs_clip)
     actor.load_state_dict(baseline.actor.state_dict())
     return actor.eval()

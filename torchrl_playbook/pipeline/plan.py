@@ -203,7 +203,7 @@ class BaselinePolicy:
         view = _goal_view(demos)
         self.sizes = (view.obs_dim, demos.action_dim, baseline.hidden, baseline.cfg.depth)
         self.obs_loc, self.obs_scale, self.tanh = view.obs_loc, view.obs_scale, baseline.tanh
-        self.obs_clip = baseline.cfg.obs_clip
+        self.obs_clip = baseline.obs_clip
         self.state = {k: v.detach().clone() for k, v in baseline.actor.state_dict().items()}
 
     def __call__(self, env) -> GoalConditionedActor:
