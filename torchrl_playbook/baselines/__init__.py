@@ -14,7 +14,8 @@ lr 3e-4, gamma 0.99, tau 0.005; CQL: min_q_weight 1, 10 random actions, temperat
 stochastic backup, L2 TD loss, and the actor trained by behaviour cloning for the first 40% of the steps, as the
 recipe's ``policy_eval_start`` 40k of 100k; IQL expectile 0.7 and temperature 3). IQL's temperature was 0.5 (the
 IQL paper's manipulation value) while a success step was terminal, under which 3 failed; with that fixed, 3 was
-chosen on validation episodes (results/README.md, "IQL's temperature"). The MLP
+chosen on validation episodes (results/README.md, "IQL's temperature"). CQL's and IQL's networks clip their
+normalized states at 10 (``obs_clip``: unclipped, IQL's critic diverged on PushCube-v1's outlying states). The MLP
 width is chosen so that each method's trainable parameters match a given count (the playbook's) within a few
 percent.
 """
