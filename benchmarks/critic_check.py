@@ -3,8 +3,8 @@
     python benchmarks/critic_check.py results/shipped_16k/runs/cql__PushCube-v1__0
 
 Prints, over the task's transitions: Q on the data's actions (the smaller of the two critics, as the TD target
-uses), the data's discounted returns, Q on uniform random actions and on the actor's own actions, and the
-actor's mean squared distance from the data's actions. No episode is run: this reads training data only, so it
+uses), the data's discounted returns, Q on uniform random actions and on the actor's own actions, the actor's
+mean squared distance from the data's actions, and the TD target's mean excess over Q on the data. No episode is run: this reads training data only, so it
 can choose a training setting without looking at evaluation episodes.
 
 The returns are the discounted rewards to the episode's end plus a tail ``r_T * gamma / (1 - gamma)`` (the last
@@ -54,15 +54,30 @@ def discounted_returns(reward: torch.Tensor, episode: torch.Tensor, gamma: float
     return out
 
 
-def q_min(loss, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """The smaller of the loss's Q networks at (observation, action)."""
-    params = loss.qvalue_network_params
+def q_min(loss, observation: torch.Tensor, action: torch.Tensor, target: bool = False) -> torch.Tensor:
+    """The smaller of the loss's Q networks at (observation, action); ``target``: of its target networks."""
+    params = loss.target_qvalue_network_params if target else loss.qvalue_network_params
     values = []
     for i in range(params.shape[0]):
         with params[i].to_module(loss.qvalue_network):
             td = loss.qvalue_network(TensorDict(observation=observation, action=action, batch_size=action.shape[:1]))
         values.append(td["state_action_value"].squeeze(-1))
     return torch.stack(values).min(0).values
+
+
+def td_target(baseline, batch) -> torch.Tensor:
+    """The TD target of each transition as the loss forms it (its mean over the next action for CQL: one sample),
+    without the entropy term: IQL's r + gamma V(s'), CQL's r + gamma min Q_target(s', a' ~ pi)."""
+    loss, nxt = baseline.loss, batch["next"]
+    if baseline.method == "iql":
+        with loss.value_network_params.to_module(loss.value_network):
+            value = loss.value_network(nxt.select("observation").clone())["state_value"].squeeze(-1)
+    else:
+        with set_exploration_type(ExplorationType.RANDOM):
+            action = baseline.actor(nxt.select("observation").clone())["action"]
+        value = q_min(loss, nxt["observation"], action, target=True)
+    going_on = (~nxt["terminated"].reshape(-1)).float()
+    return nxt["reward"].reshape(-1).float() + baseline.cfg.gamma * going_on * value
 
 
 def main(argv=None) -> None:
@@ -104,6 +119,8 @@ def main(argv=None) -> None:
         print(f"  {name:18s} mean {float(v.mean()):10.2f}  5% {float(v.quantile(0.05)):10.2f}  "
               f"95% {float(v.quantile(0.95)):10.2f}")
     print(f"  |Q(s, a_data) - return| mean {float((q_data - ret).abs().mean()):.2f}")
+    with torch.no_grad():  # > 0: the TD term pulls Q up on the data; a Q falling anyway is pushed by another term
+        print(f"  TD target - Q(s, a_data) mean {float((td_target(baseline, batch) - q_data).mean()):+.2f}")
     print(f"  actor vs data action MSE {float(((own - act) ** 2).mean()):.3f}")
 
 

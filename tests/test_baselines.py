@@ -516,7 +516,7 @@ def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the
 
     from conftest import ROOT as root
     sys.path.insert(0, str(root / "benchmarks"))
-    from critic_check import discounted_returns, q_min
+    from critic_check import discounted_returns, q_min, td_target
 
     reward = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
     episode = torch.tensor([0, 0, 0, 1, 1])
@@ -537,6 +537,13 @@ def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the
                 each.append(b.loss.qvalue_network(batch.select("observation", "action").clone())["state_action_value"])
     each = torch.cat(each, -1)
     assert not torch.equal(each[:, 0], each[:, 1]) and torch.equal(q, each.min(-1).values)
+    for method in ("cql", "iql"):  # the target bootstraps where the step goes on, and is the reward where it ends
+        b = make_baseline(method, BaselineConfig(hidden=16, depth=1), demos, SPEC)
+        ends = batch.clone()
+        ends["next", "terminated"] = torch.ones_like(ends["next", "terminated"])
+        with torch.no_grad():
+            assert torch.equal(td_target(b, ends), ends["next", "reward"].reshape(-1))
+            assert not torch.equal(td_target(b, b.prepare(batch.clone())), batch["next", "reward"].reshape(-1))
 
 
 def test_obs_clip_bounds_every_network_input_and_the_rebuilt_actor_keeps_it(demos):
