@@ -565,3 +565,15 @@ def test_obs_clip_bounds_every_network_input_and_the_rebuilt_actor_keeps_it(demo
                               "state_action_value"]) for o in (obs, at_clip)]
         same = [torch.allclose(x, y) for x, y in zip(far, near)]
         assert same == [clip is not None] * 3, clip
+
+
+def test_a_run_record_rebuilds_the_config_it_trained_under():
+    """reevaluate.py and critic_check.py rebuild a run's networks from its record: a field the record lacks reads
+    as runs made before the field ran (unclipped, the stochastic backup), not as today's default."""
+    from torchrl_playbook.baselines import RECORDED_BEFORE, recorded_config
+
+    old = recorded_config({"steps": 5, "iql_temperature": 0.5, "unknown_field": 1})
+    assert old.obs_clip is None and old.cql_deterministic_backup is False and old.steps == 5
+    assert BaselineConfig().obs_clip == 10.0  # today's default differs, so the record decides
+    assert recorded_config(None, hidden=7) == BaselineConfig(**RECORDED_BEFORE, hidden=7)
+    assert recorded_config({"obs_clip": 10.0}).obs_clip == 10.0
