@@ -4,8 +4,8 @@
 
 Prints, over the task's transitions: Q on the data's actions (the smaller of the two critics, as the TD target
 uses), the data's discounted returns, Q on uniform random actions and on the actor's own actions, the actor's
-mean squared distance from the data's actions, and the TD target's mean excess over Q on the data. No episode is run: this reads training data only, so it
-can choose a training setting without looking at evaluation episodes.
+mean squared distance from the data's actions, and the TD target's mean excess over Q on the data. No episode is
+run: this reads training data only, so it can choose a training setting without looking at evaluation episodes.
 
 The returns are the discounted rewards to the episode's end plus a tail ``r_T * gamma / (1 - gamma)`` (the last
 reward held for ever): the demonstrations stop at success and, with ``success_ends`` off, the TD targets
@@ -85,13 +85,13 @@ def main(argv=None) -> None:
     method, task, _ = cfg.run_dir.name.split("__")
     if method not in ("cql", "iql"):
         raise SystemExit(f"{cfg.run_dir}: a {method!r} run has no critic (cql or iql runs only)")
+    if not (cfg.run_dir / "config.json").exists():
+        raise SystemExit(f"{cfg.run_dir}: no config.json, so the settings it trained under are unknown")
     record = json.loads((cfg.run_dir / "config.json").read_text())
-    if record["baseline"].get("success_ends", True) is True:  # absent: recorded before the field, when it was True
-        raise SystemExit(f"{cfg.run_dir}: trained with success terminal, where the value at a success is its reward "
-                         "alone; these returns bootstrap past it (runs with --baseline.success-ends off only)")
     bcfg = recorded_config(record["baseline"])
     if bcfg.success_terminal:
-        raise SystemExit(f"{cfg.run_dir}: trained with the sparse reward, whose success is terminal")
+        raise SystemExit(f"{cfg.run_dir}: trained with success terminal, where the value at a success is its reward "
+                         "alone; these returns bootstrap past it (runs with --baseline.success-ends off only)")
     scratch = tempfile.TemporaryDirectory()
     files = tuple(record.get("files") or [str(Path(cfg.data_dir) / f"{task}.h5")])  # the run's own data
     demos = load_data(DataConfig(files=files, max_episodes_per_file=record.get("max_episodes_per_file")),

@@ -476,7 +476,7 @@ def test_table18_cells_of_other_data_or_another_playbook_task_set_do_not_join_a_
     table18.guard_cells(cfg, tmp_path, 1000)
     table18.guard_cells(dataclasses.replace(cfg, data_dir=str(ROOT / "datasets")), tmp_path, 1000)  # the same folder
     lacking = json.loads(json.dumps(record))
-    del lacking["baseline"]["success_ends"]  # only the new field reads as its default: another absent one differs
+    del lacking["baseline"]["success_ends"]  # reads as True, as such records ran: not the default None, so it differs
     (tmp_path / "lacking").mkdir()
     (tmp_path / "lacking" / "cells_config.json").write_text(json.dumps(lacking))
     with pytest.raises(ConfigMismatchError, match="baseline.success_ends: '<absent>' -> None"):  # a field IQL reads

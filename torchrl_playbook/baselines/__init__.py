@@ -32,7 +32,7 @@ from torchrl_playbook.baselines.iql import IQL
 METHODS: dict[str, type[Baseline]] = {cls.method: cls for cls in (BC, CQL, IQL)}
 """the registry: method name -> its :class:`Baseline`"""
 
-RECORDED_BEFORE = {"cql_deterministic_backup": False, "obs_clip": None}
+RECORDED_BEFORE = {"success_ends": True, "cql_deterministic_backup": False, "obs_clip": None}
 """:class:`BaselineConfig` fields added later, as a run recorded before them ran"""
 
 

@@ -100,22 +100,19 @@ class BaselineConfig:
 
 
 class _Obs(nn.Module):
-    def __init__(self, normalizer: Normalizer, net: nn.Module, clip: Optional[float] = None):
+    def __init__(self, normalizer: Normalizer, net: nn.Module):
         super().__init__()
-        self.normalizer, self.net, self.clip = normalizer, net, clip
+        self.normalizer, self.net = normalizer, net
 
     def forward(self, observation, *rest):
-        obs = self.normalizer(observation)
-        if self.clip is not None:
-            obs = obs.clamp(-self.clip, self.clip)
-        return self.net(torch.cat([obs, *rest], -1))
+        return self.net(torch.cat([self.normalizer(observation), *rest], -1))
 
 
 def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tanh: bool,
                obs_clip: Optional[float] = None) -> ProbabilisticActor:
     net = nn.Sequential(mlp(obs_dim, 2 * action_dim, hidden, depth),
                         NormalParamExtractor())
-    module = TensorDictModule(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net, obs_clip), in_keys=["observation"],
+    module = TensorDictModule(_Obs(Normalizer.from_stats(obs_loc, obs_scale, obs_clip), net), in_keys=["observation"],
                               out_keys=["loc", "scale"])
     return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal if tanh
                               else IndependentNormal, safe=not tanh, return_log_prob=False)
@@ -124,13 +121,13 @@ def make_actor(obs_dim, action_dim, hidden, depth, spec, obs_loc, obs_scale, tan
 def make_qvalue(obs_dim, action_dim, hidden, depth, obs_loc, obs_scale, obs_clip: Optional[float] = None
                 ) -> ValueOperator:
     net = mlp(obs_dim + action_dim, 1, hidden, depth)
-    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net, obs_clip),
+    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale, obs_clip), net),
                          in_keys=["observation", "action"])
 
 
 def make_value(obs_dim, hidden, depth, obs_loc, obs_scale, obs_clip: Optional[float] = None) -> ValueOperator:
     net = mlp(obs_dim, 1, hidden, depth)
-    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale), net, obs_clip), in_keys=["observation"])
+    return ValueOperator(_Obs(Normalizer.from_stats(obs_loc, obs_scale, obs_clip), net), in_keys=["observation"])
 
 
 class Baseline:

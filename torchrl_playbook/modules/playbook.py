@@ -74,16 +74,17 @@ class PlaybookConfig:
 
 
 class Normalizer(nn.Module):
-    """(x - loc) / scale with fixed statistics (from the demonstrations)."""
+    """(x - loc) / scale with fixed statistics (from the demonstrations), clipped to [-clip, clip] if ``clip``."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, clip: Optional[float] = None):
         super().__init__()
         self.register_buffer("loc", torch.zeros(dim))
         self.register_buffer("scale", torch.ones(dim))
+        self.clip = clip
 
     @classmethod
-    def from_stats(cls, loc: torch.Tensor, scale: torch.Tensor) -> "Normalizer":
-        n = cls(loc.shape[-1])
+    def from_stats(cls, loc: torch.Tensor, scale: torch.Tensor, clip: Optional[float] = None) -> "Normalizer":
+        n = cls(loc.shape[-1], clip)
         n.set(loc, scale)
         return n
 
@@ -92,7 +93,8 @@ class Normalizer(nn.Module):
         self.scale.copy_(scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.loc) / self.scale
+        x = (x - self.loc) / self.scale
+        return x if self.clip is None else x.clamp(-self.clip, self.clip)
 
 
 class _Embed(nn.Module):
