@@ -4,7 +4,9 @@
 
 Prints, over the task's transitions: Q on the data's actions (the smaller of the two critics, as the TD target
 uses), the data's discounted returns, Q on uniform random actions and on the actor's own actions, the actor's
-mean squared distance from the data's actions, and the TD target's mean excess over Q on the data. No episode is
+mean squared distance from the data's actions, the TD target's mean excess over Q on the data, Q at the episodes'
+last steps against the others, and how far the value each TD target bootstraps from lies below the target critics'
+Q at the data's own next action (:func:`next_action_deficit`). No episode is
 run: this reads training data only, so it can choose a training setting without looking at evaluation episodes.
 
 The returns are the discounted rewards to the episode's end plus a tail ``r_T * gamma / (1 - gamma)`` (the last
@@ -65,19 +67,34 @@ def q_min(loss, observation: torch.Tensor, action: torch.Tensor, target: bool = 
     return torch.stack(values).min(0).values
 
 
-def td_target(baseline, batch) -> torch.Tensor:
-    """The TD target of each transition as the loss forms it (its mean over the next action for CQL: one sample),
-    without the entropy term: IQL's r + gamma V(s'), CQL's r + gamma min Q_target(s', a' ~ pi)."""
-    loss, nxt = baseline.loss, batch["next"]
+def bootstrap_value(baseline, observation: torch.Tensor) -> torch.Tensor:
+    """The value the TD target reads at next states [T, D], without the entropy term: IQL's V(s'), CQL's
+    min Q_target(s', a' ~ pi) (one sampled action)."""
+    loss, td = baseline.loss, TensorDict(observation=observation, batch_size=observation.shape[:1])
     if baseline.method == "iql":
         with loss.value_network_params.to_module(loss.value_network):
-            value = loss.value_network(nxt.select("observation").clone())["state_value"].squeeze(-1)
-    else:
-        with set_exploration_type(ExplorationType.RANDOM):
-            action = baseline.actor(nxt.select("observation").clone())["action"]
-        value = q_min(loss, nxt["observation"], action, target=True)
+            return loss.value_network(td)["state_value"].squeeze(-1)
+    with set_exploration_type(ExplorationType.RANDOM):
+        action = baseline.actor(td)["action"]
+    return q_min(loss, observation, action, target=True)
+
+
+def td_target(baseline, batch) -> torch.Tensor:
+    """The TD target of each transition as the loss forms it: r + gamma :func:`bootstrap_value` (s')."""
+    nxt = batch["next"]
     going_on = (~nxt["terminated"].reshape(-1)).float()
-    return nxt["reward"].reshape(-1).float() + baseline.cfg.gamma * going_on * value
+    return nxt["reward"].reshape(-1).float() + baseline.cfg.gamma * going_on * bootstrap_value(baseline,
+                                                                                           nxt["observation"])
+
+
+def next_action_deficit(baseline, batch, episode: torch.Tensor) -> torch.Tensor:
+    """Per transition whose episode goes on in the data: min Q_target(s', a'_data) - the bootstrap value at s',
+    a'_data the action the data took at s' (the next row). > 0 on average: every TD target reads less than the data's
+    own next step is worth, a deficit carried back along the episode (for CQL it tends Q to
+    (r - gamma * deficit) / (1 - gamma)). ``batch`` rows [T] in storage order, ``episode`` [T] their episodes."""
+    same = episode[1:] == episode[:-1]
+    nxt = batch["next", "observation"][:-1][same]
+    return q_min(baseline.loss, nxt, batch["action"][1:][same], target=True) - bootstrap_value(baseline, nxt)
 
 
 def main(argv=None) -> None:
@@ -122,6 +139,16 @@ def main(argv=None) -> None:
     with torch.no_grad():  # > 0: the TD term pulls Q up on the data; a Q falling anyway is pushed by another term
         print(f"  TD target - Q(s, a_data) mean {float((td_target(baseline, batch) - q_data).mean()):+.2f}")
     print(f"  actor vs data action MSE {float(((own - act) ** 2).mean()):.3f}")
+    episode = data["episode"].reshape(-1)
+    last = torch.ones_like(episode, dtype=torch.bool)
+    last[:-1] = episode[1:] != episode[:-1]
+    with torch.no_grad():
+        deficit = next_action_deficit(baseline, batch, episode)
+    # each episode's last next state is no state of the data: only the bootstrap reads Q there
+    print(f"  Q(s, a_data) mean at episodes' last steps {float(q_data[last].mean()):.2f}, at the others "
+          f"{float(q_data[~last].mean()):.2f}")
+    print(f"  Q_target(s', a'_data) - bootstrap value mean {float(deficit.mean()):+.2f} "
+          f"(over the {len(deficit)} steps whose episode goes on)")
 
 
 if __name__ == "__main__":

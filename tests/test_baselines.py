@@ -516,7 +516,7 @@ def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the
 
     from conftest import ROOT as root
     sys.path.insert(0, str(root / "benchmarks"))
-    from critic_check import discounted_returns, q_min, td_target
+    from critic_check import bootstrap_value, discounted_returns, next_action_deficit, q_min, td_target
 
     reward = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
     episode = torch.tensor([0, 0, 0, 1, 1])
@@ -544,6 +544,18 @@ def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the
         with torch.no_grad():
             assert torch.equal(td_target(b, ends), ends["next", "reward"].reshape(-1))
             assert not torch.equal(td_target(b, b.prepare(batch.clone())), batch["next", "reward"].reshape(-1))
+    # the deficit pairs each next state with the action the data took there, within an episode only
+    rows = demos.storage[:12].clone()
+    episode = torch.tensor([0] * 5 + [1] * 4 + [2] * 3)
+    rows["action"] = torch.rand_like(rows["action"]) * 2 - 1
+    b = make_baseline("iql", BaselineConfig(hidden=16, depth=1), demos, SPEC)  # deterministic bootstrap
+    with torch.no_grad():
+        deficit = next_action_deficit(b, rows, episode)
+        keep = [t for t in range(11) if episode[t + 1] == episode[t]]
+        nxt = rows["next", "observation"][keep]
+        expected = q_min(b.loss, nxt, rows["action"][[t + 1 for t in keep]], target=True) - bootstrap_value(b, nxt)
+        wrong = q_min(b.loss, nxt, rows["action"][keep], target=True) - bootstrap_value(b, nxt)
+    assert len(deficit) == 9 and torch.allclose(deficit, expected) and not torch.allclose(deficit, wrong)
 
 
 def test_obs_clip_bounds_every_network_input_and_the_rebuilt_actor_keeps_it(demos):

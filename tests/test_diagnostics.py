@@ -15,10 +15,12 @@ from conftest import ROOT
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import multimodality  # noqa: E402
 import plays_vs_strategies  # noqa: E402
+import state_outliers  # noqa: E402
 
 
-def _fork_file(path, n=40, T=12, seed=0):
-    """Two strategies from the same start states: 'up' moves +x, 'down' moves -x, so states split after step 0."""
+def _fork_file(path, n=40, T=12, seed=0, outlier=0.0):
+    """Two strategies from the same start states: 'up' moves +x, 'down' moves -x, so states split after step 0.
+    ``outlier``: episode 0's last next state holds it in dimension 2, zero in every other state."""
     rng = np.random.default_rng(seed)
     meta = []
     with h5py.File(path, "w") as h5:
@@ -30,6 +32,7 @@ def _fork_file(path, n=40, T=12, seed=0):
             actions[:, 0] = sign
             actions[:, 1:3] = rng.normal(scale=0.01, size=(T, 2))
             obs[1:, 0] = np.cumsum(actions[:, 0])
+            obs[T, 2] = outlier if i == 0 else 0.0
             z = np.zeros(T, bool)
             write_episode(h5, i, dict(obs=obs, actions=actions, rewards=np.zeros(T, np.float32), terminated=z,
                                       truncated=np.eye(1, T, T - 1, dtype=bool)[0], success=z))
@@ -44,6 +47,23 @@ def test_multimodality_finds_the_fork(tmp_path):
     assert rows["0"]["mixed"] > 0.3 and rows["0"]["gap"] > 10 and rows["0"]["avg_err"] > 5
     # afterwards the state names the strategy
     assert rows["3-7"]["mixed"] == 0.0 and rows["3-7"]["avg_err"] == pytest.approx(1.0)
+
+
+def test_state_outliers_measures_states_and_next_states_by_the_files_statistics(tmp_path, capsys):
+    import torch
+
+    obs, nxt = torch.zeros(4, 2), torch.zeros(4, 2)
+    obs[1, 0], nxt[3, 1] = 12.0, -30.0
+    fig = state_outliers.outlier_figures(obs, nxt, torch.zeros(2), torch.tensor([1.0, 2.0]), clip=10.0)
+    assert fig["dim_max"].tolist() == [12.0, 15.0] and fig["beyond"] == 0.5  # transitions 1 and 3
+    # a next state far out where every state is constant: the loader's scale 1 there, so |z| is the value itself
+    path = _fork_file(tmp_path / "f.h5", outlier=1000.0)
+    state_outliers.main([str(path)])
+    out = capsys.readouterr().out
+    assert "480 transitions, max |z| 1000.0" in out and "beyond 10: 0.21% of transitions" in out, out
+    assert "furthest: dim 2: 1000.0 (scale 1.0e+00)" in out, out
+    with pytest.raises(SystemExit, match="nothing.h5: no such file"):
+        state_outliers.main([str(tmp_path / "nothing.h5")])
 
 
 def test_multimodality_needs_strategies(tmp_path):
