@@ -24,6 +24,7 @@ import torch
 import tyro
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.distributions.utils import rsample_and_log_prob
 
 from torchrl_playbook.baselines import action_spec, make_baseline, recorded_config
 from torchrl_playbook.config import DataConfig, cli
@@ -68,15 +69,17 @@ def q_min(loss, observation: torch.Tensor, action: torch.Tensor, target: bool = 
 
 
 def bootstrap_value(baseline, observation: torch.Tensor) -> torch.Tensor:
-    """The value the TD target reads at next states [T, D], without the entropy term: IQL's V(s'), CQL's
-    min Q_target(s', a' ~ pi) (one sampled action)."""
+    """The value the TD target reads at next states [T, D], as the loss forms it: IQL's V(s') (``IQLLoss`` keeps no
+    target value net); CQL's min Q_target(s', a') at one action a' drawn from the actor, less alpha log pi(a'|s')
+    unless the backup is deterministic (``CQLLoss._get_value_v``)."""
     loss, td = baseline.loss, TensorDict(observation=observation, batch_size=observation.shape[:1])
     if baseline.method == "iql":
         with loss.value_network_params.to_module(loss.value_network):
             return loss.value_network(td)["state_value"].squeeze(-1)
     with set_exploration_type(ExplorationType.RANDOM):
-        action = baseline.actor(td)["action"]
-    return q_min(loss, observation, action, target=True)
+        action, log_prob = rsample_and_log_prob(baseline.actor.get_dist(td))
+    value = q_min(loss, observation, action, target=True)
+    return value if loss.deterministic_backup else value - loss._alpha * log_prob
 
 
 def td_target(baseline, batch) -> torch.Tensor:
@@ -89,9 +92,8 @@ def td_target(baseline, batch) -> torch.Tensor:
 
 def next_action_deficit(baseline, batch, episode: torch.Tensor) -> torch.Tensor:
     """Per transition whose episode goes on in the data: min Q_target(s', a'_data) - the bootstrap value at s',
-    a'_data the action the data took at s' (the next row). > 0 on average: every TD target reads less than the data's
-    own next step is worth, a deficit carried back along the episode (for CQL it tends Q to
-    (r - gamma * deficit) / (1 - gamma)). ``batch`` rows [T] in storage order, ``episode`` [T] their episodes."""
+    a'_data the action the data took at s' (the next row). > 0 on average: the TD targets read less than the target
+    critics give the data's own next step. ``batch`` rows [T] in storage order, ``episode`` [T] their episodes."""
     same = episode[1:] == episode[:-1]
     nxt = batch["next", "observation"][:-1][same]
     return q_min(baseline.loss, nxt, batch["action"][1:][same], target=True) - bootstrap_value(baseline, nxt)

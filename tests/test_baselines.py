@@ -544,6 +544,24 @@ def test_critic_check_returns_hold_the_last_reward_past_the_episode_and_q_is_the
         with torch.no_grad():
             assert torch.equal(td_target(b, ends), ends["next", "reward"].reshape(-1))
             assert not torch.equal(td_target(b, b.prepare(batch.clone())), batch["next", "reward"].reshape(-1))
+    # the target as TorchRL's CQLLoss forms it (target critics, one draw from the actor, the entropy term unless
+    # the backup is deterministic), with target critics and alpha apart from their initial values
+    for deterministic in (False, True):
+        b = make_baseline("cql", BaselineConfig(hidden=16, depth=1, cql_deterministic_backup=deterministic), demos,
+                          SPEC)
+        rows = b.prepare(batch.clone())
+        with torch.no_grad():
+            b.loss.target_qvalue_network_params.apply_(lambda p: p.add_(0.2))
+            b.loss.log_alpha.fill_(0.7)
+            torch.manual_seed(3)
+            ours = td_target(b, rows)
+            torch.manual_seed(3)
+            theirs = b.loss._get_value_v(rows.clone(), b.loss._alpha, b.loss.actor_network_params,
+                                         b.loss.target_qvalue_network_params)
+            torch.manual_seed(3)
+            online = b.loss._get_value_v(rows.clone(), b.loss._alpha, b.loss.actor_network_params,
+                                         b.loss.qvalue_network_params)
+        assert torch.allclose(ours, theirs.reshape(-1), atol=1e-5) and not torch.allclose(ours, online.reshape(-1))
     # the deficit pairs each next state with the action the data took there, within an episode only
     rows = demos.storage[:12].clone()
     episode = torch.tensor([0] * 5 + [1] * 4 + [2] * 3)
